@@ -1,0 +1,170 @@
+/* piezod C core: the one header, used both by the C sources and as the cffi cdef.
+ *
+ * Units are SI throughout: metres, volts, seconds, kilograms, newtons.
+ * Every function works on caller-owned structs; nothing here allocates, does I/O or
+ * touches globals.  The header is kept free of preprocessor conditionals so that
+ * cffi can read it as it is (the build strips nothing but comments).
+ */
+
+#define PZ_OK 0
+#define PZ_EINVAL -1
+#define PZ_ERANGE -2
+
+#define PZ_MAX_DELAY 64
+
+/* controller kinds */
+#define PZ_CTRL_OPEN 0
+#define PZ_CTRL_PI 1
+#define PZ_CTRL_SMCPE 2
+#define PZ_CTRL_SMCPE_PID 3
+
+/* switching functions, eq. (8) and (9) */
+#define PZ_SW_SAT 0
+#define PZ_SW_SGN 1
+
+/* flags set in pz_ctrl.flags on each step */
+#define PZ_FLAG_SAT_HIGH 1
+#define PZ_FLAG_SAT_LOW 2
+#define PZ_FLAG_SLEW 4
+
+/* ---- voltage -> displacement curve (paper 2.2.1): x = p1 u^3 + p2 u^2 + p3 u + p4 ---- */
+typedef struct {
+    double p1, p2, p3, p4;   /* m/V^3, m/V^2, m/V, m */
+    double u_min, u_max;     /* drive range, V */
+} pz_curve;
+
+double pz_curve_eval(const pz_curve *c, double u);    /* m */
+double pz_curve_slope(const pz_curve *c, double u);   /* m/V */
+/* Inverse on [u_min, u_max]; x outside the curve's image is clamped to the end voltage
+ * and *status (if not NULL) is set to PZ_ERANGE, else PZ_OK. */
+double pz_curve_inverse(const pz_curve *c, double x, int *status);
+/* PZ_OK when the curve is strictly increasing on the drive range, else PZ_EINVAL. */
+int pz_curve_check(const pz_curve *c);
+
+/* ---- Bouc-Wen hysteresis, eq. (2): h' = a d u' - b |u'| |h|^(n-1) h - g u' |h|^n ---- */
+typedef struct {
+    double alpha;   /* 1 */
+    double beta;    /* 1/(V m^(n-1)) */
+    double gamma;   /* 1/(V m^(n-1)) */
+    double n;       /* >= 1 */
+    double d;       /* m/V, the linear piezo coefficient in alpha*d*u' */
+} pz_bw;
+
+/* h after the input moves monotonically by du volts from a state h (m).  Eq. (2) is
+ * rate-independent, so only du matters: exact for n = 1, RK4 in u for other n. */
+double pz_bw_advance(const pz_bw *p, double h, double du);
+
+/* ---- third-order state-variable filter: y, y', y'' of a Butterworth-filtered input ---- */
+typedef struct {
+    double z[3];       /* y (input unit), y' (per s), y'' (per s^2) */
+    double phi[9];     /* exact zero-order-hold transition over one tick, row-major */
+    double gam[3];
+} pz_svf;
+
+/* omega: bandwidth, rad/s; T: tick, s; y0: initial (steady) value. */
+int pz_svf_init(pz_svf *f, double omega, double T, double y0);
+void pz_svf_update(pz_svf *f, double input);
+
+/* ---- simulated plant, eq. (1) + (2) with the cubic curve ---- */
+typedef struct {
+    double m, b, k;          /* kg, N s/m, N/m */
+    pz_curve curve;          /* replaces d*u in eq. (1) */
+    pz_bw bw;
+    int substeps;            /* RK4 substeps per tick */
+    double noise_rms;        /* sensor noise, m (Gaussian, seeded) */
+    double sensor_lsb;       /* sensor quantum, m; 0 = none */
+    double dac_lsb;          /* output quantum, V; 0 = none */
+    int delay_ticks;         /* transport delay of the command, 0..PZ_MAX_DELAY */
+    double creep_gain;       /* creep: static extra displacement as a fraction of the curve, 1 */
+    double creep_tau;        /* creep time constant, s */
+    double p_const;          /* constant perturbation force, N */
+    double p_amp, p_freq;    /* sinusoidal perturbation force, N, Hz */
+} pz_plant_params;
+
+typedef struct {
+    pz_plant_params p;
+    double T;                 /* tick, s */
+    double t;                 /* time, s */
+    double x, v, h;           /* m, m/s, m */
+    double creep;             /* creep state, m */
+    double u;                 /* voltage applied now, V */
+    double line[65];          /* delay line of commands, V (PZ_MAX_DELAY + 1) */
+    int head;
+    unsigned long long rng;
+    int has_spare;
+    double spare;
+} pz_plant;
+
+int pz_plant_check(const pz_plant_params *p);
+/* At rest at voltage u0 (h = 0, creep settled); T the tick. */
+int pz_plant_init(pz_plant *pl, const pz_plant_params *p, double T, double u0,
+                  unsigned long long seed);
+/* The rest voltage that puts the virgin plant at position x; *status as for the inverse. */
+double pz_plant_rest_voltage(const pz_plant_params *p, double x, int *status);
+double pz_plant_measure(pz_plant *pl);     /* position with noise and quantisation, m */
+double pz_plant_quantize(const pz_plant *pl, double u); /* what the DAC makes of u, V */
+void pz_plant_step(pz_plant *pl, double u_cmd);          /* one tick with u_cmd held */
+
+/* ---- controllers (paper 2.3) ---- */
+typedef struct {
+    int kind;                /* PZ_CTRL_* */
+    int switching;           /* PZ_SW_* */
+    int hyst_comp;           /* 1: the law uses the model's h (Section 3.1), 0: h left out */
+    double m, b, k;          /* nominal model, kg, N s/m, N/m */
+    pz_curve curve;
+    pz_bw bw;
+    double lambda1;          /* 1/s (lambda of the PD surface, lambda1 of the PID one) */
+    double lambda2;          /* 1/s^2 (PID surface only) */
+    double eta;              /* switching gain, V */
+    double delta;            /* boundary layer, m/s */
+    double kp;               /* PI: V/m */
+    double ki;               /* PI: V/(m s) */
+    double filter_omega;     /* differentiator / estimator bandwidth, rad/s */
+    double u_min, u_max;     /* output clamp, V */
+    double slew;             /* slew limit, V/s */
+} pz_ctrl_params;
+
+typedef struct {
+    pz_ctrl_params p;
+    double T;
+    pz_svf fx;               /* position filter: x, x', x'' */
+    pz_svf fv;               /* the same filter on curve(u) - h: the "delayed input" of eq. (3) */
+    double u;                /* last applied voltage, V */
+    double h;                /* model hysteresis at u, m */
+    double integ;            /* integral of e, m s (PID surface), or PI integrator, V */
+    double e, e1, s, p_est;  /* m, m/s, m/s, N (last step) */
+    double u_raw;            /* law output before the clamps, V */
+    double u_prev, h_prev;   /* applied voltage and model h one tick before, V, m */
+    double x_last;           /* last measured position, m */
+    int flags;               /* PZ_FLAG_* of the last step */
+} pz_ctrl;
+
+int pz_ctrl_check(const pz_ctrl_params *p, double T);
+/* At rest: position x0 (m) measured, voltage u0 (V) applied, model h = 0. */
+int pz_ctrl_init(pz_ctrl *c, const pz_ctrl_params *p, double T, double x0, double u0);
+/* One tick: measured x, reference x_d, x_d', x_d'' (m, m/s, m/s^2) -> voltage (V). */
+double pz_ctrl_step(pz_ctrl *c, double x, double xd, double xd1, double xd2);
+/* Tell the controller what was really applied (e.g. after DAC quantisation), V. */
+void pz_ctrl_set_applied(pz_ctrl *c, double u);
+/* Change parameters while running, keeping u continuous (bumpless). */
+int pz_ctrl_retune(pz_ctrl *c, const pz_ctrl_params *p, double x, double xd);
+
+/* ---- batch runner: plant + controller for n ticks, every signal into caller arrays ---- */
+typedef struct {
+    double *x;        /* measured position, m */
+    double *x_true;   /* true position, m */
+    double *e;        /* m */
+    double *s;        /* m/s */
+    double *u;        /* applied voltage, V */
+    double *h;        /* controller's hysteresis estimate, m */
+    double *p_est;    /* perturbation estimate, N */
+} pz_trace;           /* any pointer may be NULL */
+
+int pz_run(pz_plant *pl, pz_ctrl *c, const double *xd, const double *xd1,
+           const double *xd2, long n, pz_trace *out);
+/* The controller alone over recorded measurements x[i] (m): u[i] (V) out. */
+int pz_ctrl_run(pz_ctrl *c, const double *x, const double *xd, const double *xd1,
+                const double *xd2, long n, double *u);
+/* Open loop: voltages u[i] (V) applied tick by tick; x_meas, x_true, h may be NULL. */
+int pz_run_open(pz_plant *pl, const double *u, long n, double *x_meas, double *x_true,
+                double *h);

@@ -1,0 +1,276 @@
+/* Controllers of the paper's Section 2.3 and the batch runner.
+ *
+ * Discretisation (why the same gains work at every loop rate): the paper's incremental
+ * law (12) adds its terms once per tick, which makes its gains rate-dependent.  Here the
+ * time delay T of eq. (3) is replaced by a third-order Butterworth state-variable filter
+ * F of bandwidth filter_omega (rad/s), applied identically to the measured position
+ * (giving x, x', x'') and to the input side curve(u) - h.  Then eq. (3) reads
+ *     p_est = m F[x]'' + b F[x]' + k F[x] - k F[curve(u) - h],
+ * an estimate of F[p] whose lag is set in seconds, not ticks, and law (7)/(11) is applied
+ * in its absolute form.  Both filters are discretised exactly (zero-order hold), so the
+ * closed loop converges to the continuous-time design as the rate grows.
+ */
+#include <math.h>
+#include <stddef.h>
+#include "piezod_core.h"
+
+static double clampd(double v, double lo, double hi)
+{
+    return v < lo ? lo : (v > hi ? hi : v);
+}
+
+static int pos_finite(double v) { return isfinite(v) && v > 0.0; }
+static int nonneg_finite(double v) { return isfinite(v) && v >= 0.0; }
+
+/* inverse curve, extended linearly past the drive range so a demand beyond it stays
+ * visible (and is then clamped, with the saturation flag, by the output stage) */
+static double inverse_ext(const pz_curve *c, double x)
+{
+    double xlo = pz_curve_eval(c, c->u_min), xhi = pz_curve_eval(c, c->u_max);
+    if (x > xhi)
+        return c->u_max + (x - xhi) / pz_curve_slope(c, c->u_max);
+    if (x < xlo)
+        return c->u_min + (x - xlo) / pz_curve_slope(c, c->u_min);
+    return pz_curve_inverse(c, x, NULL);
+}
+
+int pz_ctrl_check(const pz_ctrl_params *p, double T)
+{
+    if (!pos_finite(T))
+        return PZ_EINVAL;
+    if (p->kind < PZ_CTRL_OPEN || p->kind > PZ_CTRL_SMCPE_PID)
+        return PZ_EINVAL;
+    if (p->switching != PZ_SW_SAT && p->switching != PZ_SW_SGN)
+        return PZ_EINVAL;
+    if (!(pos_finite(p->m) && pos_finite(p->b) && pos_finite(p->k)))
+        return PZ_EINVAL;
+    if (pz_curve_check(&p->curve) != PZ_OK)
+        return PZ_EINVAL;
+    if (!(p->bw.n >= 1.0 && isfinite(p->bw.alpha) && isfinite(p->bw.beta) &&
+          isfinite(p->bw.gamma) && pos_finite(p->bw.d)))
+        return PZ_EINVAL;
+    if (p->kind == PZ_CTRL_SMCPE || p->kind == PZ_CTRL_SMCPE_PID) {
+        if (!pos_finite(p->lambda1))
+            return PZ_EINVAL;
+        /* s^2 + lambda1 s + lambda2 is Hurwitz iff both are positive */
+        if (p->kind == PZ_CTRL_SMCPE_PID && !pos_finite(p->lambda2))
+            return PZ_EINVAL;
+        if (!nonneg_finite(p->eta) || !pos_finite(p->delta))
+            return PZ_EINVAL;
+    }
+    if (!(nonneg_finite(p->kp) && nonneg_finite(p->ki)))
+        return PZ_EINVAL;
+    /* the filter must sit below the Nyquist frequency of the loop */
+    if (!pos_finite(p->filter_omega) || p->filter_omega * T >= 3.14159)
+        return PZ_EINVAL;
+    if (!(isfinite(p->u_min) && isfinite(p->u_max) && p->u_min < p->u_max &&
+          p->u_min >= p->curve.u_min && p->u_max <= p->curve.u_max))
+        return PZ_EINVAL;
+    if (!pos_finite(p->slew))
+        return PZ_EINVAL;
+    return PZ_OK;
+}
+
+int pz_ctrl_init(pz_ctrl *c, const pz_ctrl_params *p, double T, double x0, double u0)
+{
+    if (pz_ctrl_check(p, T) != PZ_OK || !isfinite(x0) || !isfinite(u0))
+        return PZ_EINVAL;
+    c->p = *p;
+    c->T = T;
+    c->u = clampd(u0, p->u_min, p->u_max);
+    c->h = 0.0;
+    c->u_prev = c->u;
+    c->h_prev = 0.0;
+    pz_svf_init(&c->fx, p->filter_omega, T, x0);
+    pz_svf_init(&c->fv, p->filter_omega, T, pz_curve_eval(&p->curve, c->u));
+    c->integ = (p->kind == PZ_CTRL_PI) ? c->u : 0.0;
+    c->e = c->e1 = c->s = c->p_est = 0.0;
+    c->u_raw = c->u;
+    c->x_last = x0;
+    c->flags = 0;
+    return PZ_OK;
+}
+
+static double switching(const pz_ctrl_params *p, double s)
+{
+    if (p->switching == PZ_SW_SGN)
+        return s > 0.0 ? 1.0 : (s < 0.0 ? -1.0 : 0.0);
+    return clampd(s / p->delta, -1.0, 1.0);
+}
+
+/* the voltage whose curve value minus the model's h (after moving there) is w */
+static double solve_with_h(const pz_ctrl *c, double w)
+{
+    const pz_ctrl_params *p = &c->p;
+    if (!p->hyst_comp)
+        return inverse_ext(&p->curve, w);
+    double u0 = inverse_ext(&p->curve, w + c->h);
+    double u0c = clampd(u0, p->curve.u_min, p->curve.u_max);
+    double hp = pz_bw_advance(&p->bw, c->h, u0c - c->u);
+    return inverse_ext(&p->curve, w + hp);
+}
+
+double pz_ctrl_step(pz_ctrl *c, double x, double xd, double xd1, double xd2)
+{
+    const pz_ctrl_params *p = &c->p;
+    const double T = c->T;
+    if (!isfinite(x))
+        x = c->fx.z[0];   /* never feed NaN into the states; the loop owner faults on it */
+    /* eq. (3) with the filter F standing in for the delay T.  Both filters advance over the
+     * tick that just ended: the input side held the voltage applied then, the position is
+     * taken as the mean of the samples at its ends, so neither path leads the other. */
+    pz_svf_update(&c->fx, 0.5 * (x + c->x_last));
+    c->x_last = x;
+    double hin = p->hyst_comp ? c->h : 0.0;
+    pz_svf_update(&c->fv, pz_curve_eval(&p->curve, c->u) - hin);
+    const double xf = c->fx.z[0], xf1 = c->fx.z[1], xf2 = c->fx.z[2];
+    const double e = x - xd;          /* eq. (5), raw position: no filter lag in e */
+    const double e1 = xf1 - xd1;
+    c->e = e;
+    c->e1 = e1;
+    c->p_est = p->m * xf2 + p->b * xf1 + p->k * xf - p->k * c->fv.z[0];
+
+    /* the held output acts, on average, half a tick after the samples: evaluate the law there */
+    const double lead = 0.5 * T;
+    const double el = e + lead * e1;
+    const double e1l = e1 + lead * (xf2 - xd2);
+    const double xl = xf + lead * xf1, x1l = xf1 + lead * xf2;
+    const double xd2l = xd2;
+    double u_raw;
+    switch (p->kind) {
+    case PZ_CTRL_PI:
+        c->s = 0.0;
+        u_raw = c->integ - p->kp * e;
+        break;
+    case PZ_CTRL_SMCPE:
+    case PZ_CTRL_SMCPE_PID: {
+        double s, ad;
+        if (p->kind == PZ_CTRL_SMCPE) {          /* eq. (6) and (7) */
+            s = e1l + p->lambda1 * el;
+            ad = xd2l - p->lambda1 * e1l;
+        } else {                                 /* eq. (10) and (11) */
+            s = e1l + p->lambda1 * el + p->lambda2 * c->integ;
+            ad = xd2l - p->lambda1 * e1l - p->lambda2 * el;
+        }
+        c->s = s;
+        /* (1/d)[(b/k) x' + x - p_est/k + (m/k) a_d] + h/d, with the curve for d */
+        double w = xl + (p->b / p->k) * x1l - c->p_est / p->k + (p->m / p->k) * ad;
+        u_raw = solve_with_h(c, w) - p->eta * switching(p, s);
+        break;
+    }
+    default:                                     /* open loop: inverse curve feedforward */
+        c->s = 0.0;
+        u_raw = solve_with_h(c, xd);
+        break;
+    }
+    if (!isfinite(u_raw))
+        u_raw = c->u;
+
+    /* output stage: slew limit, then the drive range */
+    double du = p->slew * T;
+    double u = clampd(u_raw, c->u - du, c->u + du);
+    int flags = (u != u_raw) ? PZ_FLAG_SLEW : 0;
+    if (u >= p->u_max) {
+        u = p->u_max;
+        if (u_raw > p->u_max)
+            flags |= PZ_FLAG_SAT_HIGH;
+    } else if (u <= p->u_min) {
+        u = p->u_min;
+        if (u_raw < p->u_min)
+            flags |= PZ_FLAG_SAT_LOW;
+    }
+    if (u == u_raw)
+        flags &= ~PZ_FLAG_SLEW;
+    c->flags = flags;
+    c->u_raw = u_raw;
+
+    /* anti-windup: no integration in the direction that deepens a clamp */
+    int clamped = u != u_raw;
+    int wants_up = u_raw > u;
+    int deepens = clamped && ((wants_up && e < 0.0) || (!wants_up && e > 0.0));
+    if (!deepens) {
+        if (p->kind == PZ_CTRL_PI)
+            c->integ -= p->ki * e * T;
+        else if (p->kind == PZ_CTRL_SMCPE_PID)
+            c->integ += e * T;
+    }
+
+    /* the model h follows the voltage actually applied */
+    c->u_prev = c->u;
+    c->h_prev = c->h;
+    if (p->hyst_comp)
+        c->h = pz_bw_advance(&p->bw, c->h, u - c->u);
+    c->u = u;
+    return u;
+}
+
+void pz_ctrl_set_applied(pz_ctrl *c, double u)
+{
+    if (!isfinite(u))
+        return;
+    u = clampd(u, c->p.curve.u_min, c->p.curve.u_max);
+    if (c->p.hyst_comp)
+        c->h = pz_bw_advance(&c->p.bw, c->h_prev, u - c->u_prev);
+    c->u = u;
+}
+
+int pz_ctrl_retune(pz_ctrl *c, const pz_ctrl_params *p, double x, double xd)
+{
+    if (pz_ctrl_check(p, c->T) != PZ_OK || !isfinite(x) || !isfinite(xd))
+        return PZ_EINVAL;
+    int old_kind = c->p.kind;
+    double omega_old = c->p.filter_omega;
+    c->p = *p;
+    if (p->filter_omega != omega_old) {
+        /* new coefficients, same states: the estimates stay continuous */
+        double zx[3] = {c->fx.z[0], c->fx.z[1], c->fx.z[2]};
+        double zv[3] = {c->fv.z[0], c->fv.z[1], c->fv.z[2]};
+        pz_svf_init(&c->fx, p->filter_omega, c->T, 0.0);
+        pz_svf_init(&c->fv, p->filter_omega, c->T, 0.0);
+        for (int i = 0; i < 3; i++) {
+            c->fx.z[i] = zx[i];
+            c->fv.z[i] = zv[i];
+        }
+    }
+    if (!p->hyst_comp)
+        c->h = 0.0;
+    /* bumpless: the PI integrator takes the present voltage; the PID surface restarts */
+    if (p->kind == PZ_CTRL_PI)
+        c->integ = c->u + p->kp * (x - xd);
+    else if (p->kind != old_kind)
+        c->integ = 0.0;
+    return PZ_OK;
+}
+
+int pz_run(pz_plant *pl, pz_ctrl *c, const double *xd, const double *xd1,
+           const double *xd2, long n, pz_trace *out)
+{
+    if (n < 0 || xd == NULL || xd1 == NULL || xd2 == NULL || out == NULL)
+        return PZ_EINVAL;
+    for (long i = 0; i < n; i++) {
+        double y = pz_plant_measure(pl);
+        double u = pz_ctrl_step(c, y, xd[i], xd1[i], xd2[i]);
+        double uq = pz_plant_quantize(pl, u);
+        if (uq != u)
+            pz_ctrl_set_applied(c, uq);
+        if (out->x) out->x[i] = y;
+        if (out->x_true) out->x_true[i] = pl->x;
+        if (out->e) out->e[i] = c->e;
+        if (out->s) out->s[i] = c->s;
+        if (out->u) out->u[i] = c->u;
+        if (out->h) out->h[i] = c->h;
+        if (out->p_est) out->p_est[i] = c->p_est;
+        pz_plant_step(pl, c->u);
+    }
+    return PZ_OK;
+}
+
+int pz_ctrl_run(pz_ctrl *c, const double *x, const double *xd, const double *xd1,
+                const double *xd2, long n, double *u)
+{
+    if (n < 0 || !x || !xd || !xd1 || !xd2 || !u)
+        return PZ_EINVAL;
+    for (long i = 0; i < n; i++)
+        u[i] = pz_ctrl_step(c, x[i], xd[i], xd1[i], xd2[i]);
+    return PZ_OK;
+}

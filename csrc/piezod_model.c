@@ -1,0 +1,398 @@
+/* Curve, Bouc-Wen integrator, state-variable filter and the simulated plant. */
+#include <math.h>
+#include <stddef.h>
+#include "piezod_core.h"
+
+/* ---------------------------------------------------------------- curve */
+
+double pz_curve_eval(const pz_curve *c, double u)
+{
+    return ((c->p1 * u + c->p2) * u + c->p3) * u + c->p4;
+}
+
+double pz_curve_slope(const pz_curve *c, double u)
+{
+    return (3.0 * c->p1 * u + 2.0 * c->p2) * u + c->p3;
+}
+
+int pz_curve_check(const pz_curve *c)
+{
+    if (!(isfinite(c->p1) && isfinite(c->p2) && isfinite(c->p3) && isfinite(c->p4)))
+        return PZ_EINVAL;
+    if (!(isfinite(c->u_min) && isfinite(c->u_max) && c->u_min < c->u_max))
+        return PZ_EINVAL;
+    /* the slope is a quadratic: its minimum on the range is at an end or at its vertex */
+    if (pz_curve_slope(c, c->u_min) <= 0.0 || pz_curve_slope(c, c->u_max) <= 0.0)
+        return PZ_EINVAL;
+    if (c->p1 != 0.0) {
+        double uv = -c->p2 / (3.0 * c->p1);
+        if (uv > c->u_min && uv < c->u_max && pz_curve_slope(c, uv) <= 0.0)
+            return PZ_EINVAL;
+    }
+    return PZ_OK;
+}
+
+double pz_curve_inverse(const pz_curve *c, double x, int *status)
+{
+    double lo = c->u_min, hi = c->u_max;
+    double xlo = pz_curve_eval(c, lo), xhi = pz_curve_eval(c, hi);
+    if (status)
+        *status = PZ_OK;
+    if (!(x > xlo)) {           /* also catches NaN: the safe end */
+        if (status && !(x == xlo))
+            *status = PZ_ERANGE;
+        return lo;
+    }
+    if (x >= xhi) {
+        if (status && x > xhi)
+            *status = PZ_ERANGE;
+        return hi;
+    }
+    /* safeguarded Newton on a bracket: monotonic curve, so the root is unique */
+    double u = lo + (hi - lo) * (x - xlo) / (xhi - xlo);
+    for (int i = 0; i < 60; i++) {
+        double f = pz_curve_eval(c, u) - x;
+        if (f > 0.0)
+            hi = u;
+        else
+            lo = u;
+        double step = f / pz_curve_slope(c, u);
+        double un = u - step;
+        if (!(un > lo && un < hi))
+            un = 0.5 * (lo + hi);
+        if (fabs(un - u) <= 1e-13 * (1.0 + fabs(u))) {
+            u = un;
+            break;
+        }
+        u = un;
+    }
+    return u;
+}
+
+/* ---------------------------------------------------------------- Bouc-Wen */
+
+/* (1 - exp(-c w)) / c, with its limit w at c = 0 */
+static double one_minus_exp_over(double c, double w)
+{
+    double cw = c * w;
+    if (fabs(cw) < 1e-12)
+        return w;
+    return -expm1(-cw) / c;
+}
+
+/* n = 1: dh/du = a d - c h on each side of h = 0, with c = beta*sgn(du) +/- gamma */
+static double bw_advance_n1(const pz_bw *p, double h, double du)
+{
+    double ad = p->alpha * p->d;
+    double sig = du > 0.0 ? 1.0 : -1.0;
+    double w = fabs(du);                  /* progress along u, V */
+    for (int pass = 0; pass < 3 && w > 0.0; pass++) {
+        int pos = h > 0.0 || (h == 0.0 && ad * sig > 0.0);
+        double c = p->beta + (pos ? p->gamma : -p->gamma) * sig;
+        /* along the progress w = |u - u0|: dh/dw = A - C h, solved exactly */
+        double A = sig * ad, C = c;
+        double hn = h + (A - C * h) * one_minus_exp_over(C, w);
+        if (h != 0.0 && (hn > 0.0) != (h > 0.0) && hn != 0.0) {
+            /* crossed h = 0: find the progress w0 at which it did, then go on */
+            double r = (A - C * h) / A;  /* exp(-C w0) = A / (A - C h0) */
+            double w0 = (fabs(C) < 1e-300) ? -h / A : log(r) / C;
+            if (!(w0 > 0.0) || w0 >= w)
+                return hn;
+            w -= w0;
+            h = 0.0;
+            continue;
+        }
+        return hn;
+    }
+    return h;
+}
+
+static double bw_rate(const pz_bw *p, double h, double sig)
+{
+    /* dh/du = a d - beta sgn(du) |h|^(n-1) h - gamma |h|^n */
+    double ah = fabs(h);
+    double hn1 = pow(ah, p->n - 1.0);
+    return p->alpha * p->d - p->beta * sig * hn1 * h - p->gamma * hn1 * ah;
+}
+
+double pz_bw_advance(const pz_bw *p, double h, double du)
+{
+    if (du == 0.0 || !isfinite(du))
+        return h;
+    if (p->n == 1.0)
+        return bw_advance_n1(p, h, du);
+    /* general n: RK4 in u with substeps no larger than 0.25 V */
+    double sig = du > 0.0 ? 1.0 : -1.0;
+    int ns = (int)ceil(fabs(du) / 0.25);
+    if (ns < 1)
+        ns = 1;
+    if (ns > 100000)
+        ns = 100000;
+    double step = du / ns;
+    for (int i = 0; i < ns; i++) {
+        double k1 = bw_rate(p, h, sig);
+        double k2 = bw_rate(p, h + 0.5 * step * k1, sig);
+        double k3 = bw_rate(p, h + 0.5 * step * k2, sig);
+        double k4 = bw_rate(p, h + step * k3, sig);
+        h += step * (k1 + 2.0 * k2 + 2.0 * k3 + k4) / 6.0;
+    }
+    return h;
+}
+
+/* ---------------------------------------------------------------- filter */
+
+/* E = expm(M) for a 4x4 M by scaling and squaring with a Taylor series. */
+static void expm4(const double M[16], double E[16])
+{
+    double norm = 0.0;
+    for (int i = 0; i < 4; i++) {
+        double r = 0.0;
+        for (int j = 0; j < 4; j++)
+            r += fabs(M[4 * i + j]);
+        if (r > norm)
+            norm = r;
+    }
+    int sq = 0;
+    double scale = 1.0;
+    while (norm * scale > 0.25 && sq < 60) {
+        scale *= 0.5;
+        sq++;
+    }
+    double A[16], term[16], tmp[16];
+    for (int i = 0; i < 16; i++) {
+        A[i] = M[i] * scale;
+        E[i] = (i % 5 == 0) ? 1.0 : 0.0;
+        term[i] = E[i];
+    }
+    for (int kterm = 1; kterm <= 14; kterm++) {
+        for (int i = 0; i < 4; i++)
+            for (int j = 0; j < 4; j++) {
+                double s = 0.0;
+                for (int l = 0; l < 4; l++)
+                    s += term[4 * i + l] * A[4 * l + j];
+                tmp[4 * i + j] = s / kterm;
+            }
+        for (int i = 0; i < 16; i++) {
+            term[i] = tmp[i];
+            E[i] += term[i];
+        }
+    }
+    for (int q = 0; q < sq; q++) {
+        for (int i = 0; i < 4; i++)
+            for (int j = 0; j < 4; j++) {
+                double s = 0.0;
+                for (int l = 0; l < 4; l++)
+                    s += E[4 * i + l] * E[4 * l + j];
+                tmp[4 * i + j] = s;
+            }
+        for (int i = 0; i < 16; i++)
+            E[i] = tmp[i];
+    }
+}
+
+int pz_svf_init(pz_svf *f, double omega, double T, double y0)
+{
+    if (!(omega > 0.0 && isfinite(omega) && T > 0.0 && isfinite(T)))
+        return PZ_EINVAL;
+    /* y''' = w^3 (x - y) - 2 w^2 y' - 2 w y''  (Butterworth, third order), augmented with
+     * the held input so one matrix exponential gives the exact zero-order-hold step. */
+    double w = omega;
+    double M[16] = {
+        0, 1, 0, 0,
+        0, 0, 1, 0,
+        -w * w * w, -2 * w * w, -2 * w, w * w * w,
+        0, 0, 0, 0,
+    };
+    for (int i = 0; i < 16; i++)
+        M[i] *= T;
+    double E[16];
+    expm4(M, E);
+    for (int i = 0; i < 3; i++) {
+        for (int j = 0; j < 3; j++)
+            f->phi[3 * i + j] = E[4 * i + j];
+        f->gam[i] = E[4 * i + 3];
+    }
+    f->z[0] = y0;
+    f->z[1] = 0.0;
+    f->z[2] = 0.0;
+    return PZ_OK;
+}
+
+void pz_svf_update(pz_svf *f, double input)
+{
+    double z0 = f->z[0], z1 = f->z[1], z2 = f->z[2];
+    const double *P = f->phi;
+    f->z[0] = P[0] * z0 + P[1] * z1 + P[2] * z2 + f->gam[0] * input;
+    f->z[1] = P[3] * z0 + P[4] * z1 + P[5] * z2 + f->gam[1] * input;
+    f->z[2] = P[6] * z0 + P[7] * z1 + P[8] * z2 + f->gam[2] * input;
+}
+
+/* ---------------------------------------------------------------- plant */
+
+static int pos_finite(double v) { return isfinite(v) && v > 0.0; }
+static int nonneg_finite(double v) { return isfinite(v) && v >= 0.0; }
+
+int pz_plant_check(const pz_plant_params *p)
+{
+    if (!(pos_finite(p->m) && pos_finite(p->b) && pos_finite(p->k)))
+        return PZ_EINVAL;
+    if (pz_curve_check(&p->curve) != PZ_OK)
+        return PZ_EINVAL;
+    if (!(p->bw.n >= 1.0 && isfinite(p->bw.alpha) && isfinite(p->bw.beta) &&
+          isfinite(p->bw.gamma) && pos_finite(p->bw.d)))
+        return PZ_EINVAL;
+    if (p->substeps < 1 || p->substeps > 10000)
+        return PZ_EINVAL;
+    if (!(nonneg_finite(p->noise_rms) && nonneg_finite(p->sensor_lsb) &&
+          nonneg_finite(p->dac_lsb)))
+        return PZ_EINVAL;
+    if (p->delay_ticks < 0 || p->delay_ticks > PZ_MAX_DELAY)
+        return PZ_EINVAL;
+    if (!(nonneg_finite(p->creep_gain) && (p->creep_gain == 0.0 || pos_finite(p->creep_tau))))
+        return PZ_EINVAL;
+    if (!(isfinite(p->p_const) && isfinite(p->p_amp) && nonneg_finite(p->p_freq)))
+        return PZ_EINVAL;
+    return PZ_OK;
+}
+
+double pz_plant_rest_voltage(const pz_plant_params *p, double x, int *status)
+{
+    /* at rest with h = 0: k x = k curve(u) (1 + creep_gain) + p_const */
+    double target = (x - p->p_const / p->k) / (1.0 + p->creep_gain);
+    return pz_curve_inverse(&p->curve, target, status);
+}
+
+static double clampd(double v, double lo, double hi)
+{
+    return v < lo ? lo : (v > hi ? hi : v);
+}
+
+double pz_plant_quantize(const pz_plant *pl, double u)
+{
+    u = clampd(u, pl->p.curve.u_min, pl->p.curve.u_max);
+    if (pl->p.dac_lsb > 0.0)
+        u = pl->p.curve.u_min + nearbyint((u - pl->p.curve.u_min) / pl->p.dac_lsb) * pl->p.dac_lsb;
+    return clampd(u, pl->p.curve.u_min, pl->p.curve.u_max);
+}
+
+int pz_plant_init(pz_plant *pl, const pz_plant_params *p, double T, double u0,
+                  unsigned long long seed)
+{
+    if (pz_plant_check(p) != PZ_OK || !pos_finite(T) || !isfinite(u0))
+        return PZ_EINVAL;
+    pl->p = *p;
+    pl->T = T;
+    pl->t = 0.0;
+    pl->u = pz_plant_quantize(pl, u0);
+    double xc = pz_curve_eval(&p->curve, pl->u);
+    pl->h = 0.0;
+    pl->creep = xc;
+    pl->x = xc * (1.0 + p->creep_gain) + p->p_const / p->k;
+    pl->v = 0.0;
+    for (int i = 0; i <= PZ_MAX_DELAY; i++)
+        pl->line[i] = pl->u;
+    pl->head = 0;
+    pl->rng = seed ^ 0x9E3779B97F4A7C15ULL;
+    pl->has_spare = 0;
+    pl->spare = 0.0;
+    return PZ_OK;
+}
+
+static unsigned long long splitmix(unsigned long long *s)
+{
+    unsigned long long z = (*s += 0x9E3779B97F4A7C15ULL);
+    z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ULL;
+    z = (z ^ (z >> 27)) * 0x94D049BB133111EBULL;
+    return z ^ (z >> 31);
+}
+
+static double gauss(pz_plant *pl)
+{
+    if (pl->has_spare) {
+        pl->has_spare = 0;
+        return pl->spare;
+    }
+    double u1, u2;
+    do {
+        u1 = (splitmix(&pl->rng) >> 11) * (1.0 / 9007199254740992.0);
+    } while (u1 <= 0.0);
+    u2 = (splitmix(&pl->rng) >> 11) * (1.0 / 9007199254740992.0);
+    double r = sqrt(-2.0 * log(u1));
+    pl->spare = r * sin(6.283185307179586 * u2);
+    pl->has_spare = 1;
+    return r * cos(6.283185307179586 * u2);
+}
+
+double pz_plant_measure(pz_plant *pl)
+{
+    double y = pl->x;
+    if (pl->p.noise_rms > 0.0)
+        y += pl->p.noise_rms * gauss(pl);
+    if (pl->p.sensor_lsb > 0.0)
+        y = nearbyint(y / pl->p.sensor_lsb) * pl->p.sensor_lsb;
+    return y;
+}
+
+/* state derivative with the curve term and h held over the tick */
+static void plant_deriv(const pz_plant *pl, double drive, double t, const double s[3],
+                        double ds[3])
+{
+    const pz_plant_params *p = &pl->p;
+    double force = p->p_const + p->k * p->creep_gain * s[2];
+    if (p->p_amp != 0.0)
+        force += p->p_amp * sin(6.283185307179586 * p->p_freq * t);
+    ds[0] = s[1];
+    ds[1] = (p->k * (drive - pl->h) + force - p->b * s[1] - p->k * s[0]) / p->m;
+    ds[2] = p->creep_gain > 0.0 ? (drive - s[2]) / p->creep_tau : 0.0;
+}
+
+void pz_plant_step(pz_plant *pl, double u_cmd)
+{
+    const pz_plant_params *p = &pl->p;
+    /* transport delay: the command enters the line, the one delay_ticks old comes out */
+    pl->line[pl->head] = isfinite(u_cmd) ? u_cmd : pl->u;
+    int out = pl->head - p->delay_ticks;
+    if (out < 0)
+        out += PZ_MAX_DELAY + 1;
+    double u = pz_plant_quantize(pl, pl->line[out]);
+    pl->head = (pl->head + 1) % (PZ_MAX_DELAY + 1);
+    /* the held voltage jumps at the tick's start: eq. (2) integrated over the jump */
+    pl->h = pz_bw_advance(&p->bw, pl->h, u - pl->u);
+    pl->u = u;
+    double drive = pz_curve_eval(&p->curve, u);
+    double dt = pl->T / p->substeps;
+    double s[3] = {pl->x, pl->v, pl->creep};
+    double k1[3], k2[3], k3[3], k4[3], tmp[3];
+    double t = pl->t;
+    for (int i = 0; i < p->substeps; i++) {
+        plant_deriv(pl, drive, t, s, k1);
+        for (int j = 0; j < 3; j++) tmp[j] = s[j] + 0.5 * dt * k1[j];
+        plant_deriv(pl, drive, t + 0.5 * dt, tmp, k2);
+        for (int j = 0; j < 3; j++) tmp[j] = s[j] + 0.5 * dt * k2[j];
+        plant_deriv(pl, drive, t + 0.5 * dt, tmp, k3);
+        for (int j = 0; j < 3; j++) tmp[j] = s[j] + dt * k3[j];
+        plant_deriv(pl, drive, t + dt, tmp, k4);
+        for (int j = 0; j < 3; j++)
+            s[j] += dt * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j]) / 6.0;
+        t += dt;
+    }
+    pl->x = s[0];
+    pl->v = s[1];
+    pl->creep = s[2];
+    pl->t += pl->T;
+}
+
+int pz_run_open(pz_plant *pl, const double *u, long n, double *x_meas, double *x_true,
+                double *h)
+{
+    if (n < 0 || u == NULL)
+        return PZ_EINVAL;
+    for (long i = 0; i < n; i++) {
+        double y = pz_plant_measure(pl);
+        if (x_meas) x_meas[i] = y;
+        if (x_true) x_true[i] = pl->x;
+        if (h) h[i] = pl->h;
+        pz_plant_step(pl, u[i]);
+    }
+    return PZ_OK;
+}

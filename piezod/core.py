@@ -1,0 +1,273 @@
+"""The only importer of the cffi extension: typed wrappers over the C core.
+
+Everything in SI units (metres, volts, seconds).  C status codes become exceptions; the
+structs are allocated here once and passed to C, which never allocates.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import IntEnum
+
+import numpy as np
+
+from piezod._core import ffi, lib
+from piezod.params import ControllerParams, Curve, Hysteresis, ModelParams, PlantOptions
+
+__all__ = [
+    "CoreError",
+    "Kind",
+    "Switching",
+    "Flags",
+    "curve_eval",
+    "curve_slope",
+    "curve_inverse",
+    "bw_advance",
+    "Plant",
+    "Controller",
+    "Trace",
+    "run_closed_loop",
+    "run_controller",
+    "run_open_loop",
+]
+
+
+class CoreError(ValueError):
+    """The C core refused its arguments (it names no key: the Python layer checks first)."""
+
+
+class Kind(IntEnum):
+    OPEN = lib.PZ_CTRL_OPEN
+    PI = lib.PZ_CTRL_PI
+    SMCPE = lib.PZ_CTRL_SMCPE
+    SMCPE_PID = lib.PZ_CTRL_SMCPE_PID
+
+
+class Switching(IntEnum):
+    SAT = lib.PZ_SW_SAT
+    SGN = lib.PZ_SW_SGN
+
+
+class Flags(IntEnum):
+    SAT_HIGH = lib.PZ_FLAG_SAT_HIGH
+    SAT_LOW = lib.PZ_FLAG_SAT_LOW
+    SLEW = lib.PZ_FLAG_SLEW
+
+
+KIND_NAMES = {"open": Kind.OPEN, "pi": Kind.PI, "smcpe": Kind.SMCPE, "smcpe-pid": Kind.SMCPE_PID}
+
+
+def _check(status: int, what: str) -> None:
+    if status != lib.PZ_OK:
+        raise CoreError(f"{what}: C core returned status {status}")
+
+
+def _fill_curve(dst, c: Curve) -> None:
+    dst.p1, dst.p2, dst.p3, dst.p4 = c.p1, c.p2, c.p3, c.p4
+    dst.u_min, dst.u_max = c.u_min, c.u_max
+
+
+def _fill_bw(dst, hy: Hysteresis) -> None:
+    dst.alpha, dst.beta, dst.gamma, dst.n, dst.d = hy.alpha, hy.beta, hy.gamma, hy.n, hy.d
+
+
+def _curve_struct(c: Curve):
+    s = ffi.new("pz_curve *")
+    _fill_curve(s, c)
+    return s
+
+
+def curve_eval(c: Curve, u: float) -> float:
+    """Displacement (m) of the curve at voltage u (V)."""
+    return lib.pz_curve_eval(_curve_struct(c), u)
+
+
+def curve_slope(c: Curve, u: float) -> float:
+    """Slope (m/V) of the curve at u (V)."""
+    return lib.pz_curve_slope(_curve_struct(c), u)
+
+
+def curve_inverse(c: Curve, x: float, strict: bool = True) -> float:
+    """Voltage (V) whose curve value is x (m); outside the curve's image raises when strict."""
+    st = ffi.new("int *")
+    u = lib.pz_curve_inverse(_curve_struct(c), x, st)
+    if strict and st[0] != lib.PZ_OK:
+        lo, hi = curve_eval(c, c.u_min), curve_eval(c, c.u_max)
+        raise ValueError(f"position {x:.6g} m is outside the curve's range [{lo:.6g}, {hi:.6g}] m")
+    return u
+
+
+def bw_advance(hy: Hysteresis, h: float, du: float) -> float:
+    """Bouc-Wen state h (m) after a monotonic input change du (V)."""
+    s = ffi.new("pz_bw *")
+    _fill_bw(s, hy)
+    return lib.pz_bw_advance(s, h, du)
+
+
+def _plant_params(model: ModelParams, opts: PlantOptions, rate: float):
+    p = ffi.new("pz_plant_params *")
+    p.m, p.b, p.k = model.m, model.b, model.k
+    _fill_curve(p.curve, model.curve)
+    _fill_bw(p.bw, model.hysteresis)
+    p.substeps = opts.substeps_for(model, rate)
+    p.noise_rms = opts.noise_rms
+    p.sensor_lsb = opts.sensor_lsb
+    p.dac_lsb = opts.dac_lsb
+    p.delay_ticks = opts.delay_ticks
+    p.creep_gain = opts.creep_gain
+    p.creep_tau = opts.creep_tau
+    p.p_const = opts.p_const
+    p.p_amp = opts.p_amp
+    p.p_freq = opts.p_freq
+    return p
+
+
+class Plant:
+    """Simulated actuator, eq. (1) + (2) with the cubic curve, advanced one tick at a time."""
+
+    def __init__(self, model: ModelParams, opts: PlantOptions, rate: float, x0: float,
+                 seed: int = 0) -> None:
+        self.model, self.opts, self.rate = model, opts, float(rate)
+        self._params = _plant_params(model, opts, rate)
+        _check(lib.pz_plant_check(self._params), "plant parameters")
+        st = ffi.new("int *")
+        u0 = lib.pz_plant_rest_voltage(self._params, x0, st)
+        if st[0] != lib.PZ_OK:
+            raise ValueError(f"start position {x0:.6g} m cannot be held at rest on this plant")
+        self.struct = ffi.new("pz_plant *")
+        _check(lib.pz_plant_init(self.struct, self._params, 1.0 / rate, u0, seed & (2**64 - 1)),
+               "plant init")
+
+    @property
+    def u0(self) -> float:
+        return self.struct.u
+
+    @property
+    def x(self) -> float:
+        return self.struct.x
+
+    @property
+    def t(self) -> float:
+        return self.struct.t
+
+    def measure(self) -> float:
+        return lib.pz_plant_measure(self.struct)
+
+    def quantize(self, u: float) -> float:
+        return lib.pz_plant_quantize(self.struct, u)
+
+    def step(self, u: float) -> None:
+        lib.pz_plant_step(self.struct, u)
+
+
+def _ctrl_params(cp: ControllerParams, model: ModelParams):
+    p = ffi.new("pz_ctrl_params *")
+    p.kind = int(KIND_NAMES[cp.kind])
+    p.switching = int(Switching.SGN if cp.switching == "sgn" else Switching.SAT)
+    p.hyst_comp = 1 if cp.hysteresis_compensation else 0
+    p.m, p.b, p.k = model.m, model.b, model.k
+    _fill_curve(p.curve, model.curve)
+    _fill_bw(p.bw, model.hysteresis)
+    p.lambda1, p.lambda2 = cp.lambda1, cp.lambda2
+    p.eta, p.delta = cp.eta, cp.delta
+    p.kp, p.ki = cp.kp, cp.ki
+    p.filter_omega = 2.0 * np.pi * cp.filter_hz
+    p.u_min, p.u_max = cp.u_min, cp.u_max
+    p.slew = cp.slew
+    return p
+
+
+class Controller:
+    """One of the paper's controllers on its nominal model, stepped once per tick."""
+
+    def __init__(self, cp: ControllerParams, model: ModelParams, rate: float, x0: float,
+                 u0: float) -> None:
+        self.params, self.model, self.rate = cp, model, float(rate)
+        cp.check_rate(rate)
+        self._params = _ctrl_params(cp, model)
+        self.struct = ffi.new("pz_ctrl *")
+        _check(lib.pz_ctrl_init(self.struct, self._params, 1.0 / rate, x0, u0), "controller init")
+
+    def step(self, x: float, xd: float, xd1: float, xd2: float) -> float:
+        return lib.pz_ctrl_step(self.struct, x, xd, xd1, xd2)
+
+    def set_applied(self, u: float) -> None:
+        lib.pz_ctrl_set_applied(self.struct, u)
+
+    def retune(self, cp: ControllerParams, x: float, xd: float) -> None:
+        cp.check_rate(self.rate)
+        p = _ctrl_params(cp, self.model)
+        _check(lib.pz_ctrl_retune(self.struct, p, x, xd), "controller retune")
+        self.params, self._params = cp, p
+
+    @property
+    def u(self) -> float:
+        return self.struct.u
+
+    @property
+    def h(self) -> float:
+        return self.struct.h
+
+    @property
+    def flags(self) -> int:
+        return self.struct.flags
+
+
+@dataclass
+class Trace:
+    """Every per-tick signal of a run: t (s), x, x_true, x_d, e, h (m), s (m/s), u (V), p_est (N)."""
+
+    t: np.ndarray
+    x: np.ndarray
+    x_true: np.ndarray
+    x_d: np.ndarray
+    e: np.ndarray
+    s: np.ndarray
+    u: np.ndarray
+    h: np.ndarray
+    p_est: np.ndarray
+    rate: float
+
+
+def _ptr(a: np.ndarray):
+    return ffi.cast("double *", ffi.from_buffer(a))
+
+
+def run_closed_loop(plant: Plant, ctrl: Controller, xd: np.ndarray, xd1: np.ndarray,
+                    xd2: np.ndarray) -> Trace:
+    """Run plant + controller over the reference arrays (m, m/s, m/s^2), all in C."""
+    xd = np.ascontiguousarray(xd, dtype=np.float64)
+    xd1 = np.ascontiguousarray(xd1, dtype=np.float64)
+    xd2 = np.ascontiguousarray(xd2, dtype=np.float64)
+    n = len(xd)
+    if not (len(xd1) == n and len(xd2) == n):
+        raise ValueError("x_d, x_d' and x_d'' must have the same length")
+    bufs = {k: np.empty(n) for k in ("x", "x_true", "e", "s", "u", "h", "p_est")}
+    tr = ffi.new("pz_trace *")
+    for k, a in bufs.items():
+        setattr(tr, k, _ptr(a))
+    t0 = plant.t
+    _check(lib.pz_run(plant.struct, ctrl.struct, _ptr(xd), _ptr(xd1), _ptr(xd2), n, tr), "run")
+    t = t0 + np.arange(n) / plant.rate
+    return Trace(t=t, x_d=xd, rate=plant.rate, **bufs)
+
+
+def run_controller(ctrl: Controller, x: np.ndarray, xd: np.ndarray, xd1: np.ndarray,
+                   xd2: np.ndarray) -> np.ndarray:
+    """Step the controller over recorded positions x (m) and references; voltages (V) out."""
+    arrs = [np.ascontiguousarray(a, dtype=np.float64) for a in (x, xd, xd1, xd2)]
+    n = len(arrs[0])
+    if any(len(a) != n for a in arrs):
+        raise ValueError("x, x_d, x_d' and x_d'' must have the same length")
+    u = np.empty(n)
+    _check(lib.pz_ctrl_run(ctrl.struct, *(_ptr(a) for a in arrs), n, _ptr(u)), "controller run")
+    return u
+
+
+def run_open_loop(plant: Plant, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Apply voltages u (V) tick by tick; returns measured x, true x and h (m)."""
+    u = np.ascontiguousarray(u, dtype=np.float64)
+    n = len(u)
+    xm, xt, h = np.empty(n), np.empty(n), np.empty(n)
+    _check(lib.pz_run_open(plant.struct, _ptr(u), n, _ptr(xm), _ptr(xt), _ptr(h)), "open run")
+    return xm, xt, h

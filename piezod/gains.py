@@ -1,0 +1,31 @@
+"""Default controller gains, in piezod's rate-independent units (docs/controller.md).
+
+Tuned on the pk4fyc2 pair with 2 nm RMS sensor noise so that one set serves 1-10 kHz.
+Where they depart from the paper's Table 2, docs/controller.md says why.
+"""
+
+from __future__ import annotations
+
+from piezod.params import ControllerParams
+
+__all__ = ["DEFAULT_GAINS", "default_gains"]
+
+DEFAULT_GAINS: dict[str, ControllerParams] = {
+    "open": ControllerParams(kind="open", filter_hz=50.0),
+    # Table 2's Kp = 1 with 1 V of sensor = 3.85 um and 1 V of command = 15 V of drive;
+    # Ki as a corner of 50 1/s (the paper counts Ki per sample at an unstated rate)
+    "pi": ControllerParams(kind="pi", kp=3.9e6, ki=1.95e8, filter_hz=50.0),
+    # lambda and eta as in Table 2; delta = 1 mm/s keeps sat(s/delta) linear (see docs)
+    "smcpe": ControllerParams(kind="smcpe", lambda1=1000.0, eta=25.0, delta=1.0e-3,
+                              filter_hz=50.0),
+    # lambda1, lambda2 as in Table 2; eta 0.5 -> 5 V and delta 18 -> 60 um/s (see docs)
+    "smcpe-pid": ControllerParams(kind="smcpe-pid", lambda1=450.0, lambda2=300.0, eta=5.0,
+                                  delta=60e-6, filter_hz=50.0),
+}
+
+
+def default_gains(kind: str) -> ControllerParams:
+    """The default ControllerParams of a controller kind (open, pi, smcpe, smcpe-pid)."""
+    if kind not in DEFAULT_GAINS:
+        raise ValueError(f"unknown controller {kind!r} (known: {', '.join(DEFAULT_GAINS)})")
+    return DEFAULT_GAINS[kind]

@@ -1,0 +1,385 @@
+"""Model parameters, simulation options and controller gains, with validation.
+
+All values are SI.  Files are TOML with a unit on every dimensional quantity; anything
+unknown, unitless where a unit is due, or non-physical is rejected with the key named.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import asdict, dataclass, field, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from piezod.units import UnitError, parse_quantity
+
+__all__ = [
+    "ParamError",
+    "Curve",
+    "Hysteresis",
+    "ModelParams",
+    "PlantOptions",
+    "ControllerParams",
+    "Preset",
+    "PRESETS",
+    "load_preset",
+    "load_model_file",
+    "model_from_dict",
+    "controller_from_dict",
+]
+
+
+class ParamError(ValueError):
+    """A parameter is missing, unknown, of the wrong unit or non-physical (the key is named)."""
+
+
+@dataclass(frozen=True)
+class Curve:
+    """x = p1 u^3 + p2 u^2 + p3 u + p4 (m, u in V) on the drive range [u_min, u_max] (V)."""
+
+    p1: float
+    p2: float
+    p3: float
+    p4: float
+    u_min: float = 0.0
+    u_max: float = 150.0
+
+    def slope(self, u: float) -> float:
+        return 3 * self.p1 * u * u + 2 * self.p2 * u + self.p3
+
+    def __call__(self, u: float) -> float:
+        return ((self.p1 * u + self.p2) * u + self.p3) * u + self.p4
+
+    def validate(self, where: str = "curve") -> None:
+        if not self.u_min < self.u_max:
+            raise ParamError(f"{where}.u_min must be below {where}.u_max")
+        pts = [self.u_min, self.u_max]
+        if self.p1 != 0.0:
+            uv = -self.p2 / (3 * self.p1)
+            if self.u_min < uv < self.u_max:
+                pts.append(uv)
+        bad = [u for u in pts if not self.slope(u) > 0.0]
+        if bad:
+            raise ParamError(
+                f"{where}: not strictly increasing on {self.u_min:g}-{self.u_max:g} V "
+                f"(slope {self.slope(bad[0]):.3g} m/V at {bad[0]:.4g} V)")
+
+
+@dataclass(frozen=True)
+class Hysteresis:
+    """Bouc-Wen, eq. (2): alpha (1), beta and gamma (1/(V m^(n-1))), n (1), d (m/V)."""
+
+    alpha: float
+    beta: float
+    gamma: float
+    n: float = 1.0
+    d: float = 38.5e-6 / 150.0
+
+    def validate(self, where: str = "hysteresis") -> None:
+        if not self.n >= 1.0:
+            raise ParamError(f"{where}.n must be >= 1 (got {self.n:g})")
+        if not self.d > 0.0:
+            raise ParamError(f"{where}.d must be positive (got {self.d:g} m/V)")
+        if not self.alpha >= 0.0:
+            raise ParamError(f"{where}.alpha must be >= 0 (got {self.alpha:g})")
+        if not self.beta + self.gamma > 0.0:
+            raise ParamError(f"{where}: beta + gamma must be positive (the loop would not close)")
+
+    @property
+    def passive(self) -> bool:
+        """The well-posed Bouc-Wen class: beta + gamma > 0 and beta >= |gamma|."""
+        return self.beta + self.gamma > 0 and self.beta >= abs(self.gamma)
+
+    def bound(self) -> float:
+        """|h| never exceeds this (m) from h = 0, for n = 1 and a passive model."""
+        return self.alpha * self.d / (self.beta + self.gamma)
+
+
+@dataclass(frozen=True)
+class ModelParams:
+    """Eq. (1) + (2): m (kg), b (N s/m), k (N/m), the curve and the hysteresis."""
+
+    name: str
+    m: float
+    b: float
+    k: float
+    curve: Curve
+    hysteresis: Hysteresis
+    description: str = ""
+
+    def validate(self) -> None:
+        for key in ("m", "b", "k"):
+            v = getattr(self, key)
+            if not (math.isfinite(v) and v > 0.0):
+                raise ParamError(f"{key} must be positive and finite (got {v:g})")
+        self.curve.validate()
+        self.hysteresis.validate()
+        hy, c = self.hysteresis, self.curve
+        if hy.n == 1.0:
+            # x = curve(u) - h must rise with u on every branch: right after a reversal
+            # dh/du reaches alpha d max(1, 2 beta/(beta + gamma)); the curve must beat it
+            worst = hy.alpha * hy.d * max(1.0, 2 * hy.beta / (hy.beta + hy.gamma))
+            umin = min((c.u_min, c.u_max) + ((-c.p2 / (3 * c.p1),) if c.p1 else ()),
+                       key=lambda u: c.slope(u) if c.u_min <= u <= c.u_max else math.inf)
+            if not c.slope(umin) > worst:
+                raise ParamError(
+                    f"hysteresis: the loop is not monotonic (after a reversal dh/du reaches "
+                    f"{worst:.3g} m/V, above the curve's slope {c.slope(umin):.3g} m/V at "
+                    f"{umin:.4g} V); lower alpha or raise beta + gamma")
+
+    @property
+    def fastest_pole(self) -> float:
+        """Magnitude (rad/s) of the faster pole of m s^2 + b s + k."""
+        disc = self.b * self.b - 4 * self.m * self.k
+        if disc <= 0:
+            return math.sqrt(self.k / self.m)
+        return (self.b + math.sqrt(disc)) / (2 * self.m)
+
+
+@dataclass(frozen=True)
+class PlantOptions:
+    """What the simulated plant adds to the model: sensor noise (m RMS), quantisation of the
+    sensor (m) and the DAC (V), a transport delay (ticks), creep (gain 1, time constant s),
+    and perturbation forces (constant N; sine N at Hz).  substeps=None picks RK4 substeps
+    so that each is at most a tenth of the fastest time constant."""
+
+    noise_rms: float = 0.0
+    sensor_lsb: float = 0.0
+    dac_lsb: float = 0.0
+    delay_ticks: int = 0
+    substeps: int | None = None
+    creep_gain: float = 0.0
+    creep_tau: float = 1.0
+    p_const: float = 0.0
+    p_amp: float = 0.0
+    p_freq: float = 0.0
+
+    def substeps_for(self, model: ModelParams, rate: float) -> int:
+        if self.substeps is not None:
+            return self.substeps
+        return max(2, math.ceil(model.fastest_pole / (0.1 * rate)))
+
+    def validate(self) -> None:
+        for key in ("noise_rms", "sensor_lsb", "dac_lsb", "creep_gain", "p_freq"):
+            v = getattr(self, key)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ParamError(f"{key} must be >= 0 (got {v:g})")
+        if not 0 <= self.delay_ticks <= 64:
+            raise ParamError(f"delay_ticks must be 0..64 (got {self.delay_ticks})")
+        if self.creep_gain > 0 and not self.creep_tau > 0:
+            raise ParamError("creep_tau must be positive when creep_gain is set")
+
+
+CONTROLLER_KINDS = ("open", "pi", "smcpe", "smcpe-pid")
+
+
+@dataclass(frozen=True)
+class ControllerParams:
+    """Gains, in continuous-time units so that one set means the same at every rate.
+
+    lambda1 (1/s) is lambda of the PD surface (6) or lambda1 of the PID surface (10);
+    lambda2 (1/s^2); eta (V) the switching gain; delta (m/s) the boundary layer of (9);
+    kp (V/m), ki (V/(m s)) the PI baseline; filter_hz (Hz) the bandwidth of the
+    state-variable filter that gives x' and x'' and stands for the delay T of eq. (3);
+    u_min, u_max (V) the output clamp; slew (V/s) the slew limit.
+    """
+
+    kind: str = "smcpe-pid"
+    switching: str = "sat"
+    hysteresis_compensation: bool = True
+    lambda1: float = 450.0
+    lambda2: float = 300.0
+    eta: float = 5.0
+    delta: float = 60e-6
+    kp: float = 0.0
+    ki: float = 0.0
+    filter_hz: float = 50.0
+    u_min: float = 0.0
+    u_max: float = 150.0
+    slew: float = 1.0e4
+
+    def validate(self) -> None:
+        if self.kind not in CONTROLLER_KINDS:
+            raise ParamError(f"kind must be one of {', '.join(CONTROLLER_KINDS)} (got {self.kind!r})")
+        if self.switching not in ("sat", "sgn"):
+            raise ParamError(f"switching must be 'sat' or 'sgn' (got {self.switching!r})")
+        if self.kind in ("smcpe", "smcpe-pid"):
+            if not self.lambda1 > 0:
+                raise ParamError(f"lambda1 must be positive (got {self.lambda1:g} 1/s)")
+            if self.kind == "smcpe-pid" and not self.lambda2 > 0:
+                raise ParamError(
+                    f"lambda2 must be positive so that s^2 + lambda1 s + lambda2 is Hurwitz "
+                    f"(got {self.lambda2:g} 1/s^2)")
+            if not self.eta >= 0:
+                raise ParamError(f"eta must be >= 0 (got {self.eta:g} V)")
+            if not self.delta > 0:
+                raise ParamError(f"delta must be positive (got {self.delta:g} m/s)")
+        for key in ("kp", "ki"):
+            if not getattr(self, key) >= 0:
+                raise ParamError(f"{key} must be >= 0")
+        if not self.filter_hz > 0:
+            raise ParamError(f"filter_hz must be positive (got {self.filter_hz:g} Hz)")
+        if not self.u_min < self.u_max:
+            raise ParamError("u_min must be below u_max")
+        if not self.slew > 0:
+            raise ParamError(f"slew must be positive (got {self.slew:g} V/s)")
+
+    def check_rate(self, rate: float) -> None:
+        self.validate()
+        if not rate > 0:
+            raise ParamError(f"rate must be positive (got {rate:g} Hz)")
+        if not self.filter_hz < 0.45 * rate:
+            raise ParamError(
+                f"filter_hz ({self.filter_hz:g} Hz) must be below 0.45 x the loop rate "
+                f"({0.45 * rate:g} Hz at {rate:g} Hz)")
+
+    def with_(self, **kw: Any) -> "ControllerParams":
+        return replace(self, **kw)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+# ---------------------------------------------------------------- files
+
+_MODEL_KEYS = {"m": "kg", "b": "N s/m", "k": "N/m"}
+_CURVE_KEYS = {"p1": "m/V^3", "p2": "m/V^2", "p3": "m/V", "p4": "m", "u_min": "V", "u_max": "V"}
+_HYST_KEYS = {"alpha": "1", "beta": "1/V", "gamma": "1/V", "n": "1", "d": "m/V"}
+
+
+def _unknown(where: str, got: dict[str, Any], allowed: set[str]) -> None:
+    extra = sorted(set(got) - allowed)
+    if extra:
+        import difflib
+
+        hints = []
+        for k in extra:
+            close = difflib.get_close_matches(k, sorted(allowed), n=1)
+            hints.append(f"{where}{k}" + (f" (did you mean {close[0]!r}?)" if close else ""))
+        raise ParamError("unknown key " + ", ".join(hints))
+
+
+def _quantities(where: str, table: dict[str, Any], keys: dict[str, str]) -> dict[str, float]:
+    out = {}
+    for key, kind in keys.items():
+        if key not in table:
+            raise ParamError(f"missing key {where}{key} ({kind})")
+        try:
+            out[key] = parse_quantity(where + key, table[key], kind)
+        except UnitError as exc:
+            raise ParamError(str(exc)) from None
+    return out
+
+
+def model_from_dict(d: dict[str, Any], name: str = "model", where: str = "") -> ModelParams:
+    """A validated ModelParams from a TOML table (keys m, b, k, [curve], [hysteresis])."""
+    _unknown(where, d, {"m", "b", "k", "curve", "hysteresis", "description", "name"})
+    base = _quantities(where, d, _MODEL_KEYS)
+    for sub in ("curve", "hysteresis"):
+        if not isinstance(d.get(sub), dict):
+            raise ParamError(f"missing table {where}{sub}")
+    cd, hd = d["curve"], d["hysteresis"]
+    _unknown(where + "curve.", cd, set(_CURVE_KEYS))
+    _unknown(where + "hysteresis.", hd, set(_HYST_KEYS))
+    curve = Curve(**_quantities(where + "curve.", cd, _CURVE_KEYS))
+    hkeys = dict(_HYST_KEYS)
+    n = hd.get("n", 1)
+    if isinstance(n, (int, float)) and not isinstance(n, bool) and n != 1:
+        # beta and gamma carry 1/(V m^(n-1)) for n != 1: given as plain SI numbers then
+        hkeys["beta"] = hkeys["gamma"] = "1"
+    hyst = Hysteresis(**_quantities(where + "hysteresis.", hd, hkeys))
+    m = ModelParams(name=str(d.get("name", name)), curve=curve, hysteresis=hyst,
+                    description=str(d.get("description", "")), **base)
+    try:
+        m.validate()
+    except ParamError as exc:
+        raise ParamError(f"{where}{exc}") from None
+    return m
+
+
+_CTRL_UNITS = {"lambda1": "1/s", "lambda2": "1/s^2", "eta": "V", "delta": "m/s", "kp": "V/m",
+               "ki": "V/(m s)", "filter_hz": "Hz", "u_min": "V", "u_max": "V", "slew": "V/s"}
+
+
+def controller_from_dict(d: dict[str, Any], base: ControllerParams | None = None,
+                         where: str = "") -> ControllerParams:
+    """ControllerParams from a TOML table; keys not given keep the values of `base`."""
+    base = base or ControllerParams()
+    _unknown(where, d, set(_CTRL_UNITS) | {"kind", "switching", "hysteresis_compensation"})
+    kw: dict[str, Any] = {}
+    for key, kind in _CTRL_UNITS.items():
+        if key in d:
+            try:
+                kw[key] = parse_quantity(where + key, d[key], kind)
+            except UnitError as exc:
+                raise ParamError(str(exc)) from None
+    for key in ("kind", "switching"):
+        if key in d:
+            if not isinstance(d[key], str):
+                raise ParamError(f"{where}{key} must be a string")
+            kw[key] = d[key]
+    if "hysteresis_compensation" in d:
+        if not isinstance(d["hysteresis_compensation"], bool):
+            raise ParamError(f"{where}hysteresis_compensation must be true or false")
+        kw["hysteresis_compensation"] = d["hysteresis_compensation"]
+    cp = replace(base, **kw)
+    try:
+        cp.validate()
+    except ParamError as exc:
+        raise ParamError(f"{where}{exc}") from None
+    return cp
+
+
+@dataclass(frozen=True)
+class Preset:
+    """A plant and the nominal model its controller uses (equal for `paper`)."""
+
+    name: str
+    plant: ModelParams
+    model: ModelParams
+    description: str = ""
+    gains: dict[str, ControllerParams] = field(default_factory=dict)
+
+
+def _preset_from_toml(name: str, data: dict[str, Any]) -> Preset:
+    _unknown("", data, {"description", "plant", "model", "gains"})
+    if not isinstance(data.get("plant"), dict):
+        raise ParamError("missing table plant")
+    plant = model_from_dict(data["plant"], name=f"{name}-plant", where="plant.")
+    model = (model_from_dict(data["model"], name=f"{name}-model", where="model.")
+             if isinstance(data.get("model"), dict) else plant)
+    gains: dict[str, ControllerParams] = {}
+    for kind, table in (data.get("gains") or {}).items():
+        if kind not in CONTROLLER_KINDS:
+            raise ParamError(f"unknown key gains.{kind} (expected one of {', '.join(CONTROLLER_KINDS)})")
+        gains[kind] = controller_from_dict(table, ControllerParams(kind=kind), where=f"gains.{kind}.")
+    return Preset(name=name, plant=plant, model=model,
+                  description=str(data.get("description", "")), gains=gains)
+
+
+def load_model_file(path: str | Path) -> Preset:
+    """A preset from a TOML file (a [plant] table, optional [model] and [gains.*])."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ParamError(f"{path}: not valid TOML: {exc}") from None
+    except OSError as exc:
+        raise ParamError(f"{path}: {exc.strerror}") from None
+    try:
+        return _preset_from_toml(path.stem, data)
+    except ParamError as exc:
+        raise ParamError(f"{path}: {exc}") from None
+
+
+PRESETS = ("paper", "pk4fyc2")
+
+
+def load_preset(name_or_path: str) -> Preset:
+    """A built-in preset by name, or a model file by path."""
+    if name_or_path in PRESETS:
+        text = resources.files("piezod").joinpath(f"presets/{name_or_path}.toml").read_text()
+        return _preset_from_toml(name_or_path, tomllib.loads(text))
+    return load_model_file(name_or_path)

@@ -1,0 +1,271 @@
+"""Pure-Python reference implementation of the C core's equations.
+
+Written separately from csrc/ (plain floats, no cffi) so the tests can check the C core's
+whole trajectories against it, and `piezod bench core` can time the same controller step in
+Python.  Same discretisation, same units (SI); slow by design.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from piezod.params import ControllerParams, Hysteresis, ModelParams, PlantOptions
+
+__all__ = ["bw_advance", "curve_inverse", "Svf", "PyController", "PyPlant", "run"]
+
+_MASK = (1 << 64) - 1
+
+
+def bw_advance(hy: Hysteresis, h: float, du: float) -> float:
+    """Eq. (2) over a monotonic input change du (V).  n = 1 solved in closed form, piece by
+    piece on each side of h = 0; other n by RK4 in u with steps of at most 0.25 V."""
+    if du == 0.0 or not math.isfinite(du):
+        return h
+    sig = 1.0 if du > 0 else -1.0
+    if hy.n != 1.0:
+        ns = min(100000, max(1, math.ceil(abs(du) / 0.25)))
+        st = du / ns
+
+        def f(hh: float) -> float:
+            a = abs(hh)
+            return hy.alpha * hy.d - hy.beta * sig * a ** (hy.n - 1) * hh - hy.gamma * a ** hy.n
+
+        for _ in range(ns):
+            k1 = f(h)
+            k2 = f(h + 0.5 * st * k1)
+            k3 = f(h + 0.5 * st * k2)
+            k4 = f(h + st * k3)
+            h += st * (k1 + 2 * k2 + 2 * k3 + k4) / 6
+        return h
+    rest = abs(du)
+    for _ in range(3):
+        # on this side of zero: dh/du = alpha d - (beta sig + gamma sgn h) h ... in w = |du|
+        upper = h > 0 or (h == 0 and sig > 0)
+        c = hy.beta + (hy.gamma if upper else -hy.gamma) * sig
+        a = sig * hy.alpha * hy.d
+        if abs(c * rest) < 1e-12:
+            hn = h + (a - c * h) * rest
+        else:
+            hn = a / c + (h - a / c) * math.exp(-c * rest)
+        if h != 0 and hn != 0 and (hn > 0) != (h > 0):
+            w0 = (-h / a) if abs(c) < 1e-300 else math.log((a - c * h) / a) / c
+            if 0 < w0 < rest:
+                rest -= w0
+                h = 0.0
+                continue
+        return hn
+    return h
+
+
+def curve_inverse(c, x: float) -> float:
+    """Bisection on the monotonic curve, clamped to the drive range (V)."""
+    lo, hi = c.u_min, c.u_max
+    if not x > c(lo):
+        return lo
+    if x >= c(hi):
+        return hi
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if c(mid) > x:
+            hi = mid
+        else:
+            lo = mid
+        if hi - lo < 1e-13 * (1 + abs(mid)):
+            break
+    return 0.5 * (lo + hi)
+
+
+def _inverse_ext(c, x: float) -> float:
+    xlo, xhi = c(c.u_min), c(c.u_max)
+    if x > xhi:
+        return c.u_max + (x - xhi) / c.slope(c.u_max)
+    if x < xlo:
+        return c.u_min + (x - xlo) / c.slope(c.u_min)
+    return curve_inverse(c, x)
+
+
+class Svf:
+    """Third-order Butterworth state-variable filter; exact ZOH step from eigenvectors."""
+
+    def __init__(self, omega: float, T: float, y0: float) -> None:
+        w = omega
+        A = np.array([[0, 1, 0, 0], [0, 0, 1, 0], [-w**3, -2 * w * w, -2 * w, w**3],
+                      [0, 0, 0, 0]], dtype=float) * T
+        # diagonalisable (distinct poles 0, -w, -w(1 +- i sqrt 3)/2): expm = V e^D V^-1
+        vals, vecs = np.linalg.eig(A)
+        E = (vecs @ np.diag(np.exp(vals)) @ np.linalg.inv(vecs)).real
+        self.P = [[float(E[i, j]) for j in range(3)] for i in range(3)]
+        self.G = [float(E[i, 3]) for i in range(3)]
+        self.z = [y0, 0.0, 0.0]
+
+    def update(self, x: float) -> None:
+        z, P, G = self.z, self.P, self.G
+        self.z = [P[i][0] * z[0] + P[i][1] * z[1] + P[i][2] * z[2] + G[i] * x for i in range(3)]
+
+
+class PyController:
+    """The controller of csrc/piezod_ctrl.c, step for step."""
+
+    def __init__(self, cp: ControllerParams, model: ModelParams, rate: float, x0: float,
+                 u0: float) -> None:
+        self.cp, self.mod, self.T = cp, model, 1.0 / rate
+        self.u = min(max(u0, cp.u_min), cp.u_max)
+        self.h = 0.0
+        self.u_prev, self.h_prev, self.x_last = self.u, 0.0, x0
+        om = 2 * math.pi * cp.filter_hz
+        self.fx = Svf(om, self.T, x0)
+        self.fv = Svf(om, self.T, model.curve(self.u))
+        self.integ = self.u if cp.kind == "pi" else 0.0
+        self.e = self.s = self.p_est = 0.0
+
+    def _solve(self, w: float) -> float:
+        c, hy = self.mod.curve, self.mod.hysteresis
+        if not self.cp.hysteresis_compensation:
+            return _inverse_ext(c, w)
+        u0 = min(max(_inverse_ext(c, w + self.h), c.u_min), c.u_max)
+        return _inverse_ext(c, w + bw_advance(hy, self.h, u0 - self.u))
+
+    def step(self, x: float, xd: float, xd1: float, xd2: float) -> float:
+        cp, mod, T = self.cp, self.mod, self.T
+        self.fx.update(0.5 * (x + self.x_last))
+        self.x_last = x
+        hin = self.h if cp.hysteresis_compensation else 0.0
+        self.fv.update(mod.curve(self.u) - hin)
+        xf, xf1, xf2 = self.fx.z
+        e, e1 = x - xd, xf1 - xd1
+        self.e = e
+        self.p_est = mod.m * xf2 + mod.b * xf1 + mod.k * xf - mod.k * self.fv.z[0]
+        if cp.kind == "pi":
+            self.s = 0.0
+            u_raw = self.integ - cp.kp * e
+        elif cp.kind in ("smcpe", "smcpe-pid"):
+            if cp.kind == "smcpe":
+                s = e1 + cp.lambda1 * e
+                ad = xd2 - cp.lambda1 * e1
+            else:
+                s = e1 + cp.lambda1 * e + cp.lambda2 * self.integ
+                ad = xd2 - cp.lambda1 * e1 - cp.lambda2 * e
+            self.s = s
+            if cp.switching == "sgn":
+                sw = (s > 0) - (s < 0)
+            else:
+                sw = min(1.0, max(-1.0, s / cp.delta))
+            w = xf + mod.b / mod.k * xf1 - self.p_est / mod.k + mod.m / mod.k * ad
+            u_raw = self._solve(w) - cp.eta * sw
+        else:
+            self.s = 0.0
+            u_raw = self._solve(xd)
+        du = cp.slew * T
+        u = min(max(u_raw, self.u - du), self.u + du)
+        u = min(max(u, cp.u_min), cp.u_max)
+        clamped = u != u_raw
+        deepens = clamped and ((u_raw > u and e < 0) or (u_raw < u and e > 0))
+        if not deepens:
+            if cp.kind == "pi":
+                self.integ -= cp.ki * e * T
+            elif cp.kind == "smcpe-pid":
+                self.integ += e * T
+        self.u_prev, self.h_prev = self.u, self.h
+        if cp.hysteresis_compensation:
+            self.h = bw_advance(mod.hysteresis, self.h, u - self.u)
+        self.u = u
+        return u
+
+
+class PyPlant:
+    """The plant of csrc/piezod_model.c: RK4 substeps, the same seeded noise generator."""
+
+    def __init__(self, model: ModelParams, opts: PlantOptions, rate: float, u0: float,
+                 seed: int = 0) -> None:
+        self.mod, self.o, self.T = model, opts, 1.0 / rate
+        self.n = opts.substeps_for(model, rate)
+        self.u = self._quant(u0)
+        xc = model.curve(self.u)
+        self.h, self.creep = 0.0, xc
+        self.x = xc * (1 + opts.creep_gain) + opts.p_const / model.k
+        self.v, self.t = 0.0, 0.0
+        self.line = [self.u] * (opts.delay_ticks + 1)
+        self.rng = (seed ^ 0x9E3779B97F4A7C15) & _MASK
+        self.spare: float | None = None
+
+    def _quant(self, u: float) -> float:
+        c = self.mod.curve
+        u = min(max(u, c.u_min), c.u_max)
+        if self.o.dac_lsb > 0:
+            u = c.u_min + round((u - c.u_min) / self.o.dac_lsb) * self.o.dac_lsb
+        return min(max(u, c.u_min), c.u_max)
+
+    def _next(self) -> int:
+        self.rng = (self.rng + 0x9E3779B97F4A7C15) & _MASK
+        z = self.rng
+        z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & _MASK
+        z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & _MASK
+        return z ^ (z >> 31)
+
+    def _gauss(self) -> float:
+        if self.spare is not None:
+            g, self.spare = self.spare, None
+            return g
+        while True:
+            u1 = (self._next() >> 11) / 9007199254740992.0
+            if u1 > 0:
+                break
+        u2 = (self._next() >> 11) / 9007199254740992.0
+        r = math.sqrt(-2 * math.log(u1))
+        self.spare = r * math.sin(2 * math.pi * u2)
+        return r * math.cos(2 * math.pi * u2)
+
+    def measure(self) -> float:
+        y = self.x
+        if self.o.noise_rms > 0:
+            y += self.o.noise_rms * self._gauss()
+        if self.o.sensor_lsb > 0:
+            y = round(y / self.o.sensor_lsb) * self.o.sensor_lsb
+        return y
+
+    def step(self, u_cmd: float) -> None:
+        o, m = self.o, self.mod
+        self.line.append(u_cmd if math.isfinite(u_cmd) else self.u)
+        u = self._quant(self.line.pop(0))
+        self.h = bw_advance(m.hysteresis, self.h, u - self.u)
+        self.u = u
+        drive = m.curve(u)
+
+        def f(t: float, s: list[float]) -> list[float]:
+            force = o.p_const + m.k * o.creep_gain * s[2]
+            if o.p_amp:
+                force += o.p_amp * math.sin(2 * math.pi * o.p_freq * t)
+            acc = (m.k * (drive - self.h) + force - m.b * s[1] - m.k * s[0]) / m.m
+            return [s[1], acc, (drive - s[2]) / o.creep_tau if o.creep_gain > 0 else 0.0]
+
+        dt = self.T / self.n
+        s, t = [self.x, self.v, self.creep], self.t
+        for _ in range(self.n):
+            k1 = f(t, s)
+            k2 = f(t + dt / 2, [a + dt / 2 * b for a, b in zip(s, k1)])
+            k3 = f(t + dt / 2, [a + dt / 2 * b for a, b in zip(s, k2)])
+            k4 = f(t + dt, [a + dt * b for a, b in zip(s, k3)])
+            s = [a + dt / 6 * (b1 + 2 * b2 + 2 * b3 + b4)
+                 for a, b1, b2, b3, b4 in zip(s, k1, k2, k3, k4)]
+            t += dt
+        self.x, self.v, self.creep = s
+        self.t += self.T
+
+
+def run(plant: PyPlant, ctrl: PyController, xd, xd1, xd2) -> dict[str, np.ndarray]:
+    """The batch runner's loop in Python: returns x, x_true, e, s, u, h, p_est arrays."""
+    out: dict[str, list[float]] = {k: [] for k in ("x", "x_true", "e", "s", "u", "h", "p_est")}
+    for i in range(len(xd)):
+        y = plant.measure()
+        u = ctrl.step(y, float(xd[i]), float(xd1[i]), float(xd2[i]))
+        out["x"].append(y)
+        out["x_true"].append(plant.x)
+        out["e"].append(ctrl.e)
+        out["s"].append(ctrl.s)
+        out["u"].append(u)
+        out["h"].append(ctrl.h)
+        out["p_est"].append(ctrl.p_est)
+        plant.step(u)
+    return {k: np.array(v) for k, v in out.items()}
