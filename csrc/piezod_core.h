@@ -38,6 +38,8 @@ double pz_curve_slope(const pz_curve *c, double u);   /* m/V */
 /* Inverse on [u_min, u_max]; x outside the curve's image is clamped to the end voltage
  * and *status (if not NULL) is set to PZ_ERANGE, else PZ_OK. */
 double pz_curve_inverse(const pz_curve *c, double x, int *status);
+/* The same, starting Newton's iteration from a guess (V) such as the last answer. */
+double pz_curve_inverse_near(const pz_curve *c, double x, double guess, int *status);
 /* PZ_OK when the curve is strictly increasing on the drive range, else PZ_EINVAL. */
 int pz_curve_check(const pz_curve *c);
 
@@ -139,6 +141,8 @@ typedef struct {
     int flags;               /* PZ_FLAG_* of the last step */
 } pz_ctrl;
 
+/* The switching function of eq. (8) (PZ_SW_SGN) or (9) (PZ_SW_SAT, layer delta, m/s). */
+double pz_switching(int kind, double s, double delta);
 int pz_ctrl_check(const pz_ctrl_params *p, double T);
 /* At rest: position x0 (m) measured, voltage u0 (V) applied, model h = 0. */
 int pz_ctrl_init(pz_ctrl *c, const pz_ctrl_params *p, double T, double x0, double u0);

@@ -24,14 +24,14 @@ static int nonneg_finite(double v) { return isfinite(v) && v >= 0.0; }
 
 /* inverse curve, extended linearly past the drive range so a demand beyond it stays
  * visible (and is then clamped, with the saturation flag, by the output stage) */
-static double inverse_ext(const pz_curve *c, double x)
+static double inverse_ext(const pz_curve *c, double x, double guess)
 {
     double xlo = pz_curve_eval(c, c->u_min), xhi = pz_curve_eval(c, c->u_max);
     if (x > xhi)
         return c->u_max + (x - xhi) / pz_curve_slope(c, c->u_max);
     if (x < xlo)
         return c->u_min + (x - xlo) / pz_curve_slope(c, c->u_min);
-    return pz_curve_inverse(c, x, NULL);
+    return pz_curve_inverse_near(c, x, guess, NULL);
 }
 
 int pz_ctrl_check(const pz_ctrl_params *p, double T)
@@ -91,11 +91,11 @@ int pz_ctrl_init(pz_ctrl *c, const pz_ctrl_params *p, double T, double x0, doubl
     return PZ_OK;
 }
 
-static double switching(const pz_ctrl_params *p, double s)
+double pz_switching(int kind, double s, double delta)
 {
-    if (p->switching == PZ_SW_SGN)
+    if (kind == PZ_SW_SGN)
         return s > 0.0 ? 1.0 : (s < 0.0 ? -1.0 : 0.0);
-    return clampd(s / p->delta, -1.0, 1.0);
+    return clampd(s / delta, -1.0, 1.0);
 }
 
 /* the voltage whose curve value minus the model's h (after moving there) is w */
@@ -103,11 +103,11 @@ static double solve_with_h(const pz_ctrl *c, double w)
 {
     const pz_ctrl_params *p = &c->p;
     if (!p->hyst_comp)
-        return inverse_ext(&p->curve, w);
-    double u0 = inverse_ext(&p->curve, w + c->h);
+        return inverse_ext(&p->curve, w, c->u);
+    double u0 = inverse_ext(&p->curve, w + c->h, c->u);
     double u0c = clampd(u0, p->curve.u_min, p->curve.u_max);
     double hp = pz_bw_advance(&p->bw, c->h, u0c - c->u);
-    return inverse_ext(&p->curve, w + hp);
+    return inverse_ext(&p->curve, w + hp, u0c);
 }
 
 double pz_ctrl_step(pz_ctrl *c, double x, double xd, double xd1, double xd2)
@@ -155,7 +155,7 @@ double pz_ctrl_step(pz_ctrl *c, double x, double xd, double xd1, double xd2)
         c->s = s;
         /* (1/d)[(b/k) x' + x - p_est/k + (m/k) a_d] + h/d, with the curve for d */
         double w = xl + (p->b / p->k) * x1l - c->p_est / p->k + (p->m / p->k) * ad;
-        u_raw = solve_with_h(c, w) - p->eta * switching(p, s);
+        u_raw = solve_with_h(c, w) - p->eta * pz_switching(p->switching, s, p->delta);
         break;
     }
     default:                                     /* open loop: inverse curve feedforward */

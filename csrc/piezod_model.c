@@ -32,7 +32,30 @@ int pz_curve_check(const pz_curve *c)
     return PZ_OK;
 }
 
-double pz_curve_inverse(const pz_curve *c, double x, int *status)
+/* safeguarded Newton on [lo, hi] from the guess u: the curve is monotonic there */
+static double inverse_newton(const pz_curve *c, double x, double lo, double hi, double u)
+{
+    for (int i = 0; i < 60; i++) {
+        double f = pz_curve_eval(c, u) - x;
+        if (fabs(f) <= 1e-16)   /* 0.1 fm: ~1 nV on the flattest slope */
+            break;
+        if (f > 0.0)
+            hi = u;
+        else
+            lo = u;
+        double un = u - f / pz_curve_slope(c, u);
+        if (!(un >= lo && un <= hi))
+            un = 0.5 * (lo + hi);
+        if (fabs(un - u) <= 1e-13 * (1.0 + fabs(u))) {
+            u = un;
+            break;
+        }
+        u = un;
+    }
+    return u;
+}
+
+double pz_curve_inverse_near(const pz_curve *c, double x, double guess, int *status)
 {
     double lo = c->u_min, hi = c->u_max;
     double xlo = pz_curve_eval(c, lo), xhi = pz_curve_eval(c, hi);
@@ -48,25 +71,14 @@ double pz_curve_inverse(const pz_curve *c, double x, int *status)
             *status = PZ_ERANGE;
         return hi;
     }
-    /* safeguarded Newton on a bracket: monotonic curve, so the root is unique */
-    double u = lo + (hi - lo) * (x - xlo) / (xhi - xlo);
-    for (int i = 0; i < 60; i++) {
-        double f = pz_curve_eval(c, u) - x;
-        if (f > 0.0)
-            hi = u;
-        else
-            lo = u;
-        double step = f / pz_curve_slope(c, u);
-        double un = u - step;
-        if (!(un > lo && un < hi))
-            un = 0.5 * (lo + hi);
-        if (fabs(un - u) <= 1e-13 * (1.0 + fabs(u))) {
-            u = un;
-            break;
-        }
-        u = un;
-    }
-    return u;
+    if (!(guess > lo && guess < hi))
+        guess = lo + (hi - lo) * (x - xlo) / (xhi - xlo);
+    return inverse_newton(c, x, lo, hi, guess);
+}
+
+double pz_curve_inverse(const pz_curve *c, double x, int *status)
+{
+    return pz_curve_inverse_near(c, x, NAN, status);
 }
 
 /* ---------------------------------------------------------------- Bouc-Wen */
@@ -75,8 +87,8 @@ double pz_curve_inverse(const pz_curve *c, double x, int *status)
 static double one_minus_exp_over(double c, double w)
 {
     double cw = c * w;
-    if (fabs(cw) < 1e-12)
-        return w;
+    if (fabs(cw) < 1e-3) /* the series to cw^4 is exact to double precision here */
+        return w * (1.0 - cw * (0.5 - cw * (1.0 / 6.0 - cw * (1.0 / 24.0 - cw / 120.0))));
     return -expm1(-cw) / c;
 }
 
@@ -306,21 +318,23 @@ static unsigned long long splitmix(unsigned long long *s)
     return z ^ (z >> 31);
 }
 
+/* standard normal deviates by Marsaglia's polar method (no trigonometry), two per draw */
 static double gauss(pz_plant *pl)
 {
     if (pl->has_spare) {
         pl->has_spare = 0;
         return pl->spare;
     }
-    double u1, u2;
+    double a, b, r;
     do {
-        u1 = (splitmix(&pl->rng) >> 11) * (1.0 / 9007199254740992.0);
-    } while (u1 <= 0.0);
-    u2 = (splitmix(&pl->rng) >> 11) * (1.0 / 9007199254740992.0);
-    double r = sqrt(-2.0 * log(u1));
-    pl->spare = r * sin(6.283185307179586 * u2);
+        a = (splitmix(&pl->rng) >> 11) * (2.0 / 9007199254740992.0) - 1.0;
+        b = (splitmix(&pl->rng) >> 11) * (2.0 / 9007199254740992.0) - 1.0;
+        r = a * a + b * b;
+    } while (r >= 1.0 || r == 0.0);
+    double f = sqrt(-2.0 * log(r) / r);
+    pl->spare = b * f;
     pl->has_spare = 1;
-    return r * cos(6.283185307179586 * u2);
+    return a * f;
 }
 
 double pz_plant_measure(pz_plant *pl)

@@ -23,6 +23,7 @@ __all__ = [
     "curve_slope",
     "curve_inverse",
     "bw_advance",
+    "switching",
     "Plant",
     "Controller",
     "Trace",
@@ -95,6 +96,11 @@ def curve_inverse(c: Curve, x: float, strict: bool = True) -> float:
         lo, hi = curve_eval(c, c.u_min), curve_eval(c, c.u_max)
         raise ValueError(f"position {x:.6g} m is outside the curve's range [{lo:.6g}, {hi:.6g}] m")
     return u
+
+
+def switching(kind: str, s: float, delta: float) -> float:
+    """sgn(s), eq. (8), or sat(s/delta), eq. (9); s and delta in m/s."""
+    return lib.pz_switching(int(Switching.SGN if kind == "sgn" else Switching.SAT), s, delta)
 
 
 def bw_advance(hy: Hysteresis, h: float, du: float) -> float:

@@ -159,7 +159,7 @@ class PlantOptions:
     def substeps_for(self, model: ModelParams, rate: float) -> int:
         if self.substeps is not None:
             return self.substeps
-        return max(2, math.ceil(model.fastest_pole / (0.1 * rate)))
+        return max(1, math.ceil(model.fastest_pole / (0.1 * rate)))
 
     def validate(self) -> None:
         for key in ("noise_rms", "sensor_lsb", "dac_lsb", "creep_gain", "p_freq"):

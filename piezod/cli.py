@@ -1,0 +1,174 @@
+"""The `piezod` command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Sequence
+
+import numpy as np
+
+__all__ = ["main"]
+
+
+class CliError(Exception):
+    """A bad argument: printed as `piezod: error: ...`, exit status 2."""
+
+
+def _positive(kind: type, what: str):
+    def conv(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{what} must be a number, got {text!r}") from None
+        if not v > 0 or not np.isfinite(v):
+            raise argparse.ArgumentTypeError(f"{what} must be positive, got {text!r}")
+        return v
+    return conv
+
+
+def _nonneg_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected metres, got {text!r}") from None
+    if not (v >= 0 and np.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"must be >= 0 m, got {text!r}")
+    return v
+
+
+def _cmd_simulate(a: argparse.Namespace) -> int:
+    from piezod.gains import default_gains
+    from piezod.params import PlantOptions, load_preset
+    from piezod.simulate import simulate
+
+    preset = load_preset(a.plant)
+    cp = preset.gains.get(a.controller) or default_gains(a.controller)
+    if a.no_hysteresis:
+        cp = cp.with_(hysteresis_compensation=False)
+    if a.switching:
+        cp = cp.with_(switching=a.switching)
+    if a.eta is not None:
+        cp = cp.with_(eta=a.eta)
+    opts = PlantOptions(noise_rms=a.noise, delay_ticks=a.delay, dac_lsb=a.dac_lsb,
+                        sensor_lsb=a.sensor_lsb)
+    r = simulate(preset, cp, a.reference, a.rate, seed=a.seed, options=opts)
+    m = r.metrics
+    if a.out:
+        tr = r.trace
+        np.savez_compressed(a.out, t=tr.t, x=tr.x, x_true=tr.x_true, x_d=tr.x_d, e=tr.e, s=tr.s,
+                            u=tr.u, h=tr.h, p_est=tr.p_est, rate=tr.rate,
+                            units=json.dumps({"t": "s", "x": "m", "x_true": "m", "x_d": "m",
+                                              "e": "m", "s": "m/s", "u": "V", "h": "m",
+                                              "p_est": "N", "rate": "Hz"}))
+    if a.plot:
+        from piezod.plots import plot_run
+
+        tr = r.trace
+        plot_run(tr.t, tr.x, tr.x_d, tr.u, a.plot,
+                 title=f"{a.reference}: {a.controller} on {preset.name} at {a.rate:g} Hz")
+    if a.json:
+        print(json.dumps({**m, "plant": preset.name, "controller": a.controller,
+                          "reference": a.reference, "rate": a.rate, "noise": a.noise,
+                          "seed": a.seed}))
+    else:
+        print(f"{a.reference} | {a.controller} | {preset.name} | {a.rate:g} Hz | "
+              f"noise {a.noise:g} m RMS | seed {a.seed}")
+        print(f"  IAE            {m['iae']:.4e} m s")
+        print(f"  RMS error      {m['rms'] * 1e6:.4f} um")
+        print(f"  max |e|        {m['max_abs'] * 1e6:.4f} um  (after {m['settle']:g} s)")
+        print(f"  peak-to-peak   {m['p2p'] * 1e6:.4f} um")
+        print(f"  du RMS         {m['du_rms']:.4f} V per tick (chattering)")
+        print(f"  voltage range  {m['u_min']:.2f} .. {m['u_max']:.2f} V")
+    return 0
+
+
+def _cmd_experiments(a: argparse.Namespace) -> int:
+    from piezod.experiments import format_table, run_experiments
+
+    rows = run_experiments(plant=a.plant, rate=a.rate, noise=a.noise, seed=a.seed,
+                           plot_dir=a.plot_dir)
+    if a.json:
+        print(json.dumps(rows))
+    else:
+        print(f"Section 3 on {a.plant} at {a.rate:g} Hz, {a.noise:g} m RMS sensor noise")
+        print(format_table(rows))
+    return 0
+
+
+def _cmd_bench(a: argparse.Namespace) -> int:
+    from piezod.bench import bench_core
+
+    r = bench_core(repeats=a.repeats)
+    if a.json:
+        print(json.dumps(r))
+    else:
+        print(f"C controller step      {r['step_ns']:8.1f} ns   (target <= 500 ns)")
+        print(f"pure-Python step       {r['python_step_ns']:8.1f} ns")
+        print(f"speed-up C / Python    {r['speedup']:8.1f} x  (target >= 50 x)")
+        print(f"batch plant+controller {r['batch_ns_per_tick']:8.1f} ns/tick, "
+              f"{r['realtime_factor']:.0f} x real time at {r['rate_hz']:g} Hz (target >= 1000 x)")
+        print(f"medians of {r['repeats']} runs of {r['ticks']} ticks; {r['substeps']} RK4 substeps/tick")
+    return 0
+
+
+def _parser() -> argparse.ArgumentParser:
+    from piezod import references
+    from piezod.params import PRESETS
+
+    p = argparse.ArgumentParser(prog="piezod", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("simulate", help="closed-loop run on the simulated plant")
+    s.add_argument("--plant", default="pk4fyc2",
+                   help=f"preset ({', '.join(PRESETS)}) or a model TOML file")
+    s.add_argument("--controller", default="smcpe-pid", choices=["open", "pi", "smcpe", "smcpe-pid"])
+    s.add_argument("--reference", default="sine", choices=references.NAMES)
+    s.add_argument("--rate", type=_positive(float, "--rate"), default=10000.0, help="loop rate, Hz")
+    s.add_argument("--noise", type=_nonneg_float, default=0.0, help="sensor noise, m RMS")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--delay", type=int, default=0, help="transport delay, ticks (0-64)")
+    s.add_argument("--dac-lsb", type=_nonneg_float, default=0.0, help="DAC quantum, V")
+    s.add_argument("--sensor-lsb", type=_nonneg_float, default=0.0, help="sensor quantum, m")
+    s.add_argument("--switching", choices=["sat", "sgn"])
+    s.add_argument("--eta", type=float, help="switching gain, V")
+    s.add_argument("--no-hysteresis", action="store_true", help="leave h out of the law (3.1)")
+    s.add_argument("--json", action="store_true")
+    s.add_argument("--plot", metavar="FILE.png")
+    s.add_argument("--out", metavar="FILE.npz")
+    s.set_defaults(func=_cmd_simulate)
+
+    e = sub.add_parser("experiments", help="rerun the paper's Section 3")
+    e.add_argument("--plant", default="pk4fyc2")
+    e.add_argument("--rate", type=_positive(float, "--rate"), default=10000.0)
+    e.add_argument("--noise", type=_nonneg_float, default=2e-9)
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--json", action="store_true")
+    e.add_argument("--plot-dir", metavar="DIR")
+    e.set_defaults(func=_cmd_experiments)
+
+    b = sub.add_parser("bench", help="benchmarks that print figures")
+    b.add_argument("what", choices=["core"])
+    b.add_argument("--repeats", type=_positive(int, "--repeats"), default=7)
+    b.add_argument("--json", action="store_true")
+    b.set_defaults(func=_cmd_bench)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = _parser()
+    a = parser.parse_args(argv)
+    from piezod.params import ParamError
+
+    try:
+        return a.func(a)
+    except (ParamError, CliError, ValueError) as exc:
+        print(f"piezod: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
