@@ -130,12 +130,6 @@ double pz_ctrl_step(pz_ctrl *c, double x, double xd, double xd1, double xd2)
     c->e1 = e1;
     c->p_est = p->m * xf2 + p->b * xf1 + p->k * xf - p->k * c->fv.z[0];
 
-    /* the held output acts, on average, half a tick after the samples: evaluate the law there */
-    const double lead = 0.5 * T;
-    const double el = e + lead * e1;
-    const double e1l = e1 + lead * (xf2 - xd2);
-    const double xl = xf + lead * xf1, x1l = xf1 + lead * xf2;
-    const double xd2l = xd2;
     double u_raw;
     switch (p->kind) {
     case PZ_CTRL_PI:
@@ -146,15 +140,15 @@ double pz_ctrl_step(pz_ctrl *c, double x, double xd, double xd1, double xd2)
     case PZ_CTRL_SMCPE_PID: {
         double s, ad;
         if (p->kind == PZ_CTRL_SMCPE) {          /* eq. (6) and (7) */
-            s = e1l + p->lambda1 * el;
-            ad = xd2l - p->lambda1 * e1l;
+            s = e1 + p->lambda1 * e;
+            ad = xd2 - p->lambda1 * e1;
         } else {                                 /* eq. (10) and (11) */
-            s = e1l + p->lambda1 * el + p->lambda2 * c->integ;
-            ad = xd2l - p->lambda1 * e1l - p->lambda2 * el;
+            s = e1 + p->lambda1 * e + p->lambda2 * c->integ;
+            ad = xd2 - p->lambda1 * e1 - p->lambda2 * e;
         }
         c->s = s;
         /* (1/d)[(b/k) x' + x - p_est/k + (m/k) a_d] + h/d, with the curve for d */
-        double w = xl + (p->b / p->k) * x1l - c->p_est / p->k + (p->m / p->k) * ad;
+        double w = xf + (p->b / p->k) * xf1 - c->p_est / p->k + (p->m / p->k) * ad;
         u_raw = solve_with_h(c, w) - p->eta * pz_switching(p->switching, s, p->delta);
         break;
     }

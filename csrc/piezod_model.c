@@ -207,22 +207,24 @@ int pz_svf_init(pz_svf *f, double omega, double T, double y0)
     if (!(omega > 0.0 && isfinite(omega) && T > 0.0 && isfinite(T)))
         return PZ_EINVAL;
     /* y''' = w^3 (x - y) - 2 w^2 y' - 2 w y''  (Butterworth, third order), augmented with
-     * the held input so one matrix exponential gives the exact zero-order-hold step. */
-    double w = omega;
+     * the held input so one matrix exponential gives the exact zero-order-hold step.  The
+     * exponential is taken in the balanced states (y, y'/w, y''/w^2), whose matrix is w T
+     * times a constant one, and scaled back; the input column is then set from the first
+     * column so that a constant input is a fixed point to the last bit. */
+    double w = omega, wT = omega * T;
     double M[16] = {
-        0, 1, 0, 0,
-        0, 0, 1, 0,
-        -w * w * w, -2 * w * w, -2 * w, w * w * w,
+        0, wT, 0, 0,
+        0, 0, wT, 0,
+        -wT, -2 * wT, -2 * wT, wT,
         0, 0, 0, 0,
     };
-    for (int i = 0; i < 16; i++)
-        M[i] *= T;
     double E[16];
     expm4(M, E);
+    double sc[3] = {1.0, w, w * w};
     for (int i = 0; i < 3; i++) {
         for (int j = 0; j < 3; j++)
-            f->phi[3 * i + j] = E[4 * i + j];
-        f->gam[i] = E[4 * i + 3];
+            f->phi[3 * i + j] = E[4 * i + j] * sc[i] / sc[j];
+        f->gam[i] = (i == 0 ? 1.0 : 0.0) - f->phi[3 * i];
     }
     f->z[0] = y0;
     f->z[1] = 0.0;

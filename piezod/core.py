@@ -143,9 +143,11 @@ class Plant:
         self.struct = ffi.new("pz_plant *")
         _check(lib.pz_plant_init(self.struct, self._params, 1.0 / rate, u0, seed & (2**64 - 1)),
                "plant init")
+        self.u0 = float(self.struct.u)   # the rest voltage it started at, V
 
     @property
-    def u0(self) -> float:
+    def u(self) -> float:
+        """Voltage applied now, V."""
         return self.struct.u
 
     @property

@@ -91,13 +91,16 @@ class Svf:
 
     def __init__(self, omega: float, T: float, y0: float) -> None:
         w = omega
-        A = np.array([[0, 1, 0, 0], [0, 0, 1, 0], [-w**3, -2 * w * w, -2 * w, w**3],
-                      [0, 0, 0, 0]], dtype=float) * T
+        # balanced states (y, y'/w, y''/w^2): the matrix is w T times a constant one
+        A = np.array([[0, 1, 0, 0], [0, 0, 1, 0], [-1, -2, -2, 1], [0, 0, 0, 0]],
+                     dtype=float) * (w * T)
         # diagonalisable (distinct poles 0, -w, -w(1 +- i sqrt 3)/2): expm = V e^D V^-1
         vals, vecs = np.linalg.eig(A)
         E = (vecs @ np.diag(np.exp(vals)) @ np.linalg.inv(vecs)).real
-        self.P = [[float(E[i, j]) for j in range(3)] for i in range(3)]
-        self.G = [float(E[i, 3]) for i in range(3)]
+        sc = [1.0, w, w * w]
+        self.P = [[float(E[i, j]) * sc[i] / sc[j] for j in range(3)] for i in range(3)]
+        # a constant input is a fixed point: the input column follows from the first
+        self.G = [(1.0 if i == 0 else 0.0) - self.P[i][0] for i in range(3)]
         self.z = [y0, 0.0, 0.0]
 
     def update(self, x: float) -> None:
@@ -186,7 +189,7 @@ class PyPlant:
         self.h, self.creep = 0.0, xc
         self.x = xc * (1 + opts.creep_gain) + opts.p_const / model.k
         self.v, self.t = 0.0, 0.0
-        self.line = [self.u] * (opts.delay_ticks + 1)
+        self.line = [self.u] * opts.delay_ticks
         self.rng = (seed ^ 0x9E3779B97F4A7C15) & _MASK
         self.spare: float | None = None
 
@@ -205,17 +208,19 @@ class PyPlant:
         return z ^ (z >> 31)
 
     def _gauss(self) -> float:
+        # Marsaglia's polar method, as in the C plant
         if self.spare is not None:
             g, self.spare = self.spare, None
             return g
         while True:
-            u1 = (self._next() >> 11) / 9007199254740992.0
-            if u1 > 0:
+            a = (self._next() >> 11) * (2.0 / 9007199254740992.0) - 1.0
+            b = (self._next() >> 11) * (2.0 / 9007199254740992.0) - 1.0
+            r = a * a + b * b
+            if 0.0 < r < 1.0:
                 break
-        u2 = (self._next() >> 11) / 9007199254740992.0
-        r = math.sqrt(-2 * math.log(u1))
-        self.spare = r * math.sin(2 * math.pi * u2)
-        return r * math.cos(2 * math.pi * u2)
+        f = math.sqrt(-2.0 * math.log(r) / r)
+        self.spare = b * f
+        return a * f
 
     def measure(self) -> float:
         y = self.x

@@ -1,0 +1,68 @@
+"""Whole trajectories of the C core against the independent pure-Python implementation."""
+
+import numpy as np
+import pytest
+
+from piezod import core, pyref, references
+from piezod.gains import default_gains
+from piezod.params import PlantOptions
+
+
+@pytest.mark.parametrize("kind", ["open", "pi", "smcpe", "smcpe-pid"])
+@pytest.mark.parametrize("ref", ["ramp", "sine"])
+def test_closed_loop_trajectory_matches_python(pk4, kind, ref):
+    rate = 2000.0
+    r = references.make(ref)
+    t, xd, xd1, xd2 = r.sample(rate)
+    sl = slice(0, 3000)  # 1.5 s
+    xd, xd1, xd2 = xd[sl], xd1[sl], xd2[sl]
+    # no DAC quantum here: a 1e-12 V difference could flip a code and fork the runs
+    opts = PlantOptions(noise_rms=2e-9, delay_ticks=1)
+    cp = default_gains(kind)
+    pl = core.Plant(pk4.plant, opts, rate, x0=xd[0], seed=7)
+    ct = core.Controller(cp, pk4.model, rate, xd[0], pl.u0)
+    tr = core.run_closed_loop(pl, ct, xd, xd1, xd2)
+
+    ppl = pyref.PyPlant(pk4.plant, opts, rate, u0=pl.u0, seed=7)
+    pct = pyref.PyController(cp, pk4.model, rate, xd[0], ppl.u)
+    # the DAC quantisation is applied by the C batch runner through set_applied; mirror it
+    out = {k: [] for k in ("x", "u", "e", "s", "p_est", "h")}
+    for i in range(len(xd)):
+        y = ppl.measure()
+        u = pct.step(y, xd[i], xd1[i], xd2[i])
+        uq = ppl._quant(u)
+        if uq != u:
+            pct.u = uq
+            if pct.cp.hysteresis_compensation:
+                pct.h = pyref.bw_advance(pct.mod.hysteresis, pct.h_prev, uq - pct.u_prev)
+        for k, v in (("x", y), ("u", pct.u), ("e", pct.e), ("s", pct.s), ("p_est", pct.p_est),
+                     ("h", pct.h)):
+            out[k].append(v)
+        ppl.step(pct.u)
+    # positions to 1 pm, voltages to 1 uV over 3000 ticks of noisy closed loop
+    np.testing.assert_allclose(tr.x, out["x"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(tr.u, out["u"], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(tr.e, out["e"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(tr.h, out["h"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(tr.s, out["s"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(tr.p_est, out["p_est"], rtol=1e-6, atol=1e-9)
+
+
+def test_open_loop_plant_matches_python(paper):
+    rate = 1000.0
+    u = 75 + 65 * np.sin(2 * np.pi * 0.2 * np.arange(3000) / rate - np.pi / 2)
+    opts = PlantOptions(noise_rms=5e-9, sensor_lsb=1e-9, creep_gain=0.05, creep_tau=0.5,
+                        p_const=1e-4, p_amp=2e-4, p_freq=3.0)
+    x0 = paper.plant.curve(10.0) * 1.05 + 1e-4 / 262.78
+    pl = core.Plant(paper.plant, opts, rate, x0=x0, seed=3)
+    assert pl.u0 == pytest.approx(10.0, abs=1e-9)
+    xm, xt, h = core.run_open_loop(pl, u)
+    ppl = pyref.PyPlant(paper.plant, opts, rate, u0=pl.u0, seed=3)
+    got = []
+    for ui in u:
+        got.append((ppl.measure(), ppl.x, ppl.h))
+        ppl.step(ui)
+    got = np.array(got)
+    np.testing.assert_allclose(xm, got[:, 0], atol=1e-13, rtol=0)
+    np.testing.assert_allclose(xt, got[:, 1], atol=1e-13, rtol=0)
+    np.testing.assert_allclose(h, got[:, 2], atol=1e-15, rtol=0)
