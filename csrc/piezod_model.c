@@ -106,10 +106,12 @@ static double bw_advance_n1(const pz_bw *p, double h, double du)
         double hn = h + (A - C * h) * one_minus_exp_over(C, w);
         if (h != 0.0 && (hn > 0.0) != (h > 0.0) && hn != 0.0) {
             /* crossed h = 0: find the progress w0 at which it did, then go on */
-            double r = (A - C * h) / A;  /* exp(-C w0) = A / (A - C h0) */
-            double w0 = (fabs(C) < 1e-300) ? -h / A : log(r) / C;
-            if (!(w0 > 0.0) || w0 >= w)
+            /* exp(-C w0) = A / (A - C h0), i.e. w0 = log1p(-C h0 / A) / C */
+            double w0 = (fabs(C * h) < 1e-300) ? -h / A : log1p(-C * h / A) / C;
+            if (!(w0 < w))
                 return hn;
+            if (!(w0 > 0.0))
+                w0 = 0.0;   /* h0 was a rounding away from zero: cross at once */
             w -= w0;
             h = 0.0;
             continue;
@@ -133,9 +135,9 @@ double pz_bw_advance(const pz_bw *p, double h, double du)
         return h;
     if (p->n == 1.0)
         return bw_advance_n1(p, h, du);
-    /* general n: RK4 in u with substeps no larger than 0.25 V */
+    /* general n: RK4 in u with substeps no larger than 0.05 V */
     double sig = du > 0.0 ? 1.0 : -1.0;
-    int ns = (int)ceil(fabs(du) / 0.25);
+    int ns = (int)ceil(fabs(du) / 0.05);
     if (ns < 1)
         ns = 1;
     if (ns > 100000)

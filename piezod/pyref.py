@@ -20,12 +20,12 @@ _MASK = (1 << 64) - 1
 
 def bw_advance(hy: Hysteresis, h: float, du: float) -> float:
     """Eq. (2) over a monotonic input change du (V).  n = 1 solved in closed form, piece by
-    piece on each side of h = 0; other n by RK4 in u with steps of at most 0.25 V."""
+    piece on each side of h = 0; other n by RK4 in u with steps of at most 0.05 V."""
     if du == 0.0 or not math.isfinite(du):
         return h
     sig = 1.0 if du > 0 else -1.0
     if hy.n != 1.0:
-        ns = min(100000, max(1, math.ceil(abs(du) / 0.25)))
+        ns = min(100000, max(1, math.ceil(abs(du) / 0.05)))
         st = du / ns
 
         def f(hh: float) -> float:
@@ -50,9 +50,9 @@ def bw_advance(hy: Hysteresis, h: float, du: float) -> float:
         else:
             hn = a / c + (h - a / c) * math.exp(-c * rest)
         if h != 0 and hn != 0 and (hn > 0) != (h > 0):
-            w0 = (-h / a) if abs(c) < 1e-300 else math.log((a - c * h) / a) / c
-            if 0 < w0 < rest:
-                rest -= w0
+            w0 = (-h / a) if abs(c * h) < 1e-300 else math.log1p(-c * h / a) / c
+            if w0 < rest:
+                rest -= max(w0, 0.0)
                 h = 0.0
                 continue
         return hn

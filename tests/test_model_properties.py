@@ -1,0 +1,109 @@
+"""Hypothesis properties of the curve, the Bouc-Wen integrator and the switching function."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from piezod import core, pyref
+from piezod.params import Hysteresis, PlantOptions
+
+volts = st.floats(min_value=0.0, max_value=150.0, allow_nan=False)
+
+
+@given(volts)
+def test_curve_inverse_round_trips(pk4, u):
+    c = pk4.plant.curve
+    assert core.curve_inverse(c, core.curve_eval(c, u)) == pytest.approx(u, abs=1e-8)
+
+
+@given(st.floats(min_value=-1e-3, max_value=1e-3, allow_nan=False))
+def test_curve_inverse_outside_range_is_refused(paper, x):
+    c = paper.plant.curve
+    lo, hi = c(c.u_min), c(c.u_max)
+    if lo <= x <= hi:
+        assert c.u_min <= core.curve_inverse(c, x) <= c.u_max
+    else:
+        with pytest.raises(ValueError, match="outside the curve's range"):
+            core.curve_inverse(c, x)
+        # the clamped (non-strict) answer is the nearer end of the drive range
+        assert core.curve_inverse(c, x, strict=False) == (c.u_min if x < lo else c.u_max)
+
+
+passive = st.tuples(st.floats(0.05, 1.0), st.floats(0.005, 0.1), st.floats(-0.9, 1.0))
+
+
+@settings(max_examples=200)
+@given(passive, st.lists(st.floats(-150.0, 150.0, allow_nan=False), min_size=1, max_size=30))
+def test_h_stays_within_its_bound(params, steps):
+    alpha, beta, frac = params
+    hy = Hysteresis(alpha=alpha, beta=beta, gamma=frac * beta, n=1.0, d=2.5667e-7)
+    bound = hy.bound()
+    h = 0.0
+    for du in steps:
+        h = core.bw_advance(hy, h, du)
+        assert abs(h) <= bound * (1 + 1e-12)
+
+
+@given(passive, st.floats(-1e-7, 1e-7), st.floats(0.001, 50.0), st.integers(2, 20),
+       st.booleans())
+def test_bw_is_rate_independent(params, h0, du, pieces, down):
+    """A monotonic change taken in one step or in pieces gives the same h (eq. (2) has no time)."""
+    alpha, beta, frac = params
+    hy = Hysteresis(alpha=alpha, beta=beta, gamma=frac * beta, n=1.0, d=2.5667e-7)
+    du = -du if down else du
+    whole = core.bw_advance(hy, h0, du)
+    h = h0
+    for _ in range(pieces):
+        h = core.bw_advance(hy, h, du / pieces)
+    assert h == pytest.approx(whole, rel=1e-9, abs=1e-18)
+
+
+@settings(deadline=None)
+@given(st.floats(1e-9, 1e-7), st.floats(0.01, 60.0), st.booleans(), st.floats(1.5, 3.0))
+def test_bw_n1_and_general_n_against_fine_integration(h0, du, down, n):
+    """C's closed form (n = 1) and RK4 (n > 1) against scipy integrating eq. (2) in u."""
+    from scipy.integrate import solve_ivp
+
+    du = -du if down else du
+    for nn in (1.0, n):
+        scale = 1e-6 ** (nn - 1)   # keep beta |h|^(n-1) of the same order for every n
+        hy = Hysteresis(alpha=0.45, beta=0.0225 / scale, gamma=0.0215 / scale, n=nn, d=2.5667e-7)
+        sig = math.copysign(1.0, du)
+
+        def f(_u, h):
+            a = abs(h[0])
+            return [hy.alpha * hy.d - hy.beta * sig * a ** (nn - 1) * h[0] - hy.gamma * a ** nn]
+
+        sol = solve_ivp(f, (0.0, du), [h0], rtol=1e-11, atol=1e-20, method="DOP853")
+        # exact for n = 1; RK4 loses a little where |h|^(n-1) is not smooth (h = 0)
+        # (scipy itself is good to ~1e-8 across that kink)
+        rel = 1e-7 if nn == 1.0 else 1e-5
+        assert core.bw_advance(hy, h0, du) == pytest.approx(sol.y[0, -1], rel=rel, abs=1e-16)
+        assert pyref.bw_advance(hy, h0, du) == pytest.approx(sol.y[0, -1], rel=rel, abs=1e-16)
+
+
+@given(st.floats(-1e-3, 1e-3), st.floats(1e-7, 1e-3))
+def test_sat_is_continuous_and_bounded(s, delta):
+    y = core.switching("sat", s, delta)
+    assert -1.0 <= y <= 1.0
+    eps = delta * 1e-6
+    assert abs(core.switching("sat", s + eps, delta) - y) <= 1.0001e-6
+    assert core.switching("sgn", s, delta) == (s > 0) - (s < 0)
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.floats(60.0, 75.0), st.floats(0.1, 0.5))
+def test_periodic_input_gives_a_closed_loop_after_the_first_cycle(pk4, amp, freq):
+    """A full-range periodic voltage: cycles 2 and 3 trace the same loop (to 0.1 % of the
+    38.5 um travel), while cycle 1, from the virgin state, does not."""
+    rate = 1000.0
+    n = int(round(rate / freq))
+    t = np.arange(3 * n) / rate
+    u = 75.0 + amp * np.sin(2 * np.pi * freq * t - np.pi / 2)
+    pl = core.Plant(pk4.plant, PlantOptions(), rate, x0=pk4.plant.curve(75.0 - amp))
+    _, x, _ = core.run_open_loop(pl, u)
+    np.testing.assert_allclose(x[2 * n:3 * n], x[n:2 * n], atol=38.5e-9, rtol=0)
+    assert np.max(np.abs(x[:n] - x[n:2 * n])) > 10 * 38.5e-9
