@@ -273,6 +273,13 @@ def _quantities(where: str, table: dict[str, Any], keys: dict[str, str]) -> dict
     return out
 
 
+def parse_quantity_or_error(key: str, value: Any, kind: str) -> float:
+    try:
+        return parse_quantity(key, value, kind)
+    except UnitError as exc:
+        raise ParamError(str(exc)) from None
+
+
 def model_from_dict(d: dict[str, Any], name: str = "model", where: str = "") -> ModelParams:
     """A validated ModelParams from a TOML table (keys m, b, k, [curve], [hysteresis])."""
     _unknown(where, d, {"m", "b", "k", "curve", "hysteresis", "description", "name"})
@@ -285,8 +292,10 @@ def model_from_dict(d: dict[str, Any], name: str = "model", where: str = "") -> 
     _unknown(where + "hysteresis.", hd, set(_HYST_KEYS))
     curve = Curve(**_quantities(where + "curve.", cd, _CURVE_KEYS))
     hkeys = dict(_HYST_KEYS)
-    n = hd.get("n", 1)
-    if isinstance(n, (int, float)) and not isinstance(n, bool) and n != 1:
+    n = parse_quantity_or_error(where + "hysteresis.n", hd.get("n", 1), "1")
+    if not n >= 1.0:
+        raise ParamError(f"{where}hysteresis.n must be >= 1 (got {n:g})")
+    if n != 1:
         # beta and gamma carry 1/(V m^(n-1)) for n != 1: given as plain SI numbers then
         hkeys["beta"] = hkeys["gamma"] = "1"
     hyst = Hysteresis(**_quantities(where + "hysteresis.", hd, hkeys))

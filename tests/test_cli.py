@@ -1,0 +1,66 @@
+"""The command line, run as a real subprocess."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+
+def piezod(*args, check=True):
+    r = subprocess.run([sys.executable, "-m", "piezod.cli", *args], capture_output=True,
+                       text=True, timeout=300)
+    if check:
+        assert r.returncode == 0, r.stderr
+    return r
+
+
+def test_simulate_json_and_files(tmp_path):
+    out, png = tmp_path / "run.npz", tmp_path / "run.png"
+    r = piezod("simulate", "--plant", "pk4fyc2", "--controller", "smcpe-pid", "--reference",
+               "ramp", "--rate", "2000", "--noise", "2e-9", "--seed", "4", "--json",
+               "--out", str(out), "--plot", str(png))
+    m = json.loads(r.stdout)
+    assert {"iae", "rms", "max_abs", "duration"} <= set(m)
+    assert 0 < m["iae"] < 1e-6 and abs(m["duration"] - 15.103) < 1e-3
+    d = np.load(out)
+    assert len(d["e"]) == round(m["duration"] * 2000) and float(d["rate"]) == 2000.0
+    assert json.loads(str(d["units"]))["u"] == "V"
+    assert np.sum(np.abs(d["e"])) / 2000.0 == m["iae"]
+    assert png.stat().st_size > 10000
+
+
+def test_simulate_is_deterministic_for_a_seed():
+    a = piezod("simulate", "--rate", "1000", "--noise", "2e-9", "--seed", "9", "--json").stdout
+    b = piezod("simulate", "--rate", "1000", "--noise", "2e-9", "--seed", "9", "--json").stdout
+    c = piezod("simulate", "--rate", "1000", "--noise", "2e-9", "--seed", "8", "--json").stdout
+    assert a == b and json.loads(a)["iae"] != json.loads(c)["iae"]
+
+
+def test_bad_arguments_are_named():
+    r = piezod("simulate", "--rate", "-5", check=False)
+    assert r.returncode == 2 and "--rate must be positive" in r.stderr
+    r = piezod("simulate", "--noise", "lots", check=False)
+    assert r.returncode == 2 and "expected metres" in r.stderr
+    r = piezod("simulate", "--plant", "/no/such/model.toml", check=False)
+    assert r.returncode == 2 and "No such file" in r.stderr
+    r = piezod("simulate", "--rate", "100", check=False)  # 50 Hz filter needs > 111 Hz
+    assert r.returncode == 2 and "filter_hz" in r.stderr
+
+
+def test_experiments_json_rows():
+    rows = json.loads(piezod("experiments", "--rate", "2000", "--json").stdout)
+    exps = {r["experiment"] for r in rows}
+    assert exps == {"hysteresis", "switching", "ramp", "ramp-hold", "sine"}
+    ramp = {r["controller"]: r for r in rows if r["experiment"] == "ramp"}
+    assert ramp["pi"]["paper_iae"] == 1.9734e-6 and ramp["smcpe-pid"]["paper_iae"] == 5.4097e-7
+    assert all(r["iae"] > 0 for r in rows)
+    # chattering grows with eta under sgn (Section 3.2)
+    sgn = {r["variant"]: r["du_rms"] for r in rows if r["variant"].startswith("sgn")}
+    assert sgn["sgn eta=25 V"] > sgn["sgn eta=3 V"] > sgn["sgn eta=0.2 V"]
+
+
+def test_bench_core_json():
+    r = json.loads(piezod("bench", "core", "--repeats", "1", "--json").stdout)
+    assert {"step_ns", "python_step_ns", "speedup", "realtime_factor"} <= set(r)
+    assert r["step_ns"] > 0 and r["speedup"] > 1 and r["realtime_factor"] > 1
