@@ -50,15 +50,15 @@ def test_same_gains_at_both_rates(runs, ref, kind):
 
 def test_hysteresis_model_on_and_off():
     """Section 3.1's switch: with compensation the law carries the model's h (bounded by
-    alpha d / (beta + gamma)); without it, h is left out entirely."""
+    alpha d / (beta + gamma)); without it, h is left out entirely.  Noise-free: command
+    jitter from sensor noise dithers a rate-independent Bouc-Wen h towards zero."""
     from piezod.gains import default_gains
     from piezod.params import load_preset
 
     cp = default_gains("smcpe")
     bound = load_preset("pk4fyc2").model.hysteresis.bound()
-    on = simulate("pk4fyc2", cp, "ramp", 10000.0, noise=NOISE)
-    off = simulate("pk4fyc2", cp.with_(hysteresis_compensation=False), "ramp", 10000.0,
-                   noise=NOISE)
+    on = simulate("pk4fyc2", cp, "ramp", 10000.0)
+    off = simulate("pk4fyc2", cp.with_(hysteresis_compensation=False), "ramp", 10000.0)
     assert 0.8 * bound < on.trace.h.max() <= bound
     assert not off.trace.h.any()
     assert off.metrics["max_abs"] < 0.5e-6
