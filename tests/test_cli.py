@@ -3,20 +3,22 @@
 import json
 import subprocess
 import sys
+import tempfile
 
 import numpy as np
 
 
 def piezod(*args, check=True):
+    # run away from the checkout, so the installed package (with its compiled core) is used
     r = subprocess.run([sys.executable, "-m", "piezod.cli", *args], capture_output=True,
-                       text=True, timeout=300)
+                       text=True, timeout=300, cwd=tempfile.gettempdir())
     if check:
         assert r.returncode == 0, r.stderr
     return r
 
 
 def test_simulate_json_and_files(tmp_path):
-    out, png = tmp_path / "run.npz", tmp_path / "run.png"
+    out, png = tmp_path / "run.npz", tmp_path / "run.png"  # absolute paths
     r = piezod("simulate", "--plant", "pk4fyc2", "--controller", "smcpe-pid", "--reference",
                "ramp", "--rate", "2000", "--noise", "2e-9", "--seed", "4", "--json",
                "--out", str(out), "--plot", str(png))
