@@ -97,6 +97,8 @@ typedef struct {
     double spare;
 } pz_plant;
 
+/* PZ_OK for positive finite m, b, k, a monotonic curve and a Bouc-Wen model with n >= 1. */
+int pz_model_check(double m, double b, double k, const pz_curve *curve, const pz_bw *bw);
 int pz_plant_check(const pz_plant_params *p);
 /* At rest at voltage u0 (h = 0, creep settled); T the tick. */
 int pz_plant_init(pz_plant *pl, const pz_plant_params *p, double T, double u0,

@@ -42,12 +42,7 @@ int pz_ctrl_check(const pz_ctrl_params *p, double T)
         return PZ_EINVAL;
     if (p->switching != PZ_SW_SAT && p->switching != PZ_SW_SGN)
         return PZ_EINVAL;
-    if (!(pos_finite(p->m) && pos_finite(p->b) && pos_finite(p->k)))
-        return PZ_EINVAL;
-    if (pz_curve_check(&p->curve) != PZ_OK)
-        return PZ_EINVAL;
-    if (!(p->bw.n >= 1.0 && isfinite(p->bw.alpha) && isfinite(p->bw.beta) &&
-          isfinite(p->bw.gamma) && pos_finite(p->bw.d)))
+    if (pz_model_check(p->m, p->b, p->k, &p->curve, &p->bw) != PZ_OK)
         return PZ_EINVAL;
     if (p->kind == PZ_CTRL_SMCPE || p->kind == PZ_CTRL_SMCPE_PID) {
         if (!pos_finite(p->lambda1))

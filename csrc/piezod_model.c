@@ -248,14 +248,21 @@ void pz_svf_update(pz_svf *f, double input)
 static int pos_finite(double v) { return isfinite(v) && v > 0.0; }
 static int nonneg_finite(double v) { return isfinite(v) && v >= 0.0; }
 
+int pz_model_check(double m, double b, double k, const pz_curve *curve, const pz_bw *bw)
+{
+    if (!(pos_finite(m) && pos_finite(b) && pos_finite(k)))
+        return PZ_EINVAL;
+    if (pz_curve_check(curve) != PZ_OK)
+        return PZ_EINVAL;
+    if (!(bw->n >= 1.0 && isfinite(bw->alpha) && isfinite(bw->beta) && isfinite(bw->gamma) &&
+          pos_finite(bw->d)))
+        return PZ_EINVAL;
+    return PZ_OK;
+}
+
 int pz_plant_check(const pz_plant_params *p)
 {
-    if (!(pos_finite(p->m) && pos_finite(p->b) && pos_finite(p->k)))
-        return PZ_EINVAL;
-    if (pz_curve_check(&p->curve) != PZ_OK)
-        return PZ_EINVAL;
-    if (!(p->bw.n >= 1.0 && isfinite(p->bw.alpha) && isfinite(p->bw.beta) &&
-          isfinite(p->bw.gamma) && pos_finite(p->bw.d)))
+    if (pz_model_check(p->m, p->b, p->k, &p->curve, &p->bw) != PZ_OK)
         return PZ_EINVAL;
     if (p->substeps < 1 || p->substeps > 10000)
         return PZ_EINVAL;
