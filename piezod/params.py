@@ -266,14 +266,12 @@ def _quantities(where: str, table: dict[str, Any], keys: dict[str, str]) -> dict
     for key, kind in keys.items():
         if key not in table:
             raise ParamError(f"missing key {where}{key} ({kind})")
-        try:
-            out[key] = parse_quantity(where + key, table[key], kind)
-        except UnitError as exc:
-            raise ParamError(str(exc)) from None
+        out[key] = parse_quantity_or_error(where + key, table[key], kind)
     return out
 
 
 def parse_quantity_or_error(key: str, value: Any, kind: str) -> float:
+    """parse_quantity with its UnitError turned into a ParamError."""
     try:
         return parse_quantity(key, value, kind)
     except UnitError as exc:
@@ -320,10 +318,7 @@ def controller_from_dict(d: dict[str, Any], base: ControllerParams | None = None
     kw: dict[str, Any] = {}
     for key, kind in _CTRL_UNITS.items():
         if key in d:
-            try:
-                kw[key] = parse_quantity(where + key, d[key], kind)
-            except UnitError as exc:
-                raise ParamError(str(exc)) from None
+            kw[key] = parse_quantity_or_error(where + key, d[key], kind)
     for key in ("kind", "switching"):
         if key in d:
             if not isinstance(d[key], str):

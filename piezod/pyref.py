@@ -130,6 +130,14 @@ class PyController:
         u0 = min(max(_inverse_ext(c, w + self.h), c.u_min), c.u_max)
         return _inverse_ext(c, w + bw_advance(hy, self.h, u0 - self.u))
 
+    def set_applied(self, u: float) -> None:
+        """What was really applied (V): the model h is re-advanced from the last tick."""
+        c = self.mod.curve
+        u = min(max(u, c.u_min), c.u_max)
+        if self.cp.hysteresis_compensation:
+            self.h = bw_advance(self.mod.hysteresis, self.h_prev, u - self.u_prev)
+        self.u = u
+
     def step(self, x: float, xd: float, xd1: float, xd2: float) -> float:
         cp, mod, T = self.cp, self.mod, self.T
         self.fx.update(0.5 * (x + self.x_last))
@@ -184,7 +192,7 @@ class PyPlant:
                  seed: int = 0) -> None:
         self.mod, self.o, self.T = model, opts, 1.0 / rate
         self.n = opts.substeps_for(model, rate)
-        self.u = self._quant(u0)
+        self.u = self.quantize(u0)
         xc = model.curve(self.u)
         self.h, self.creep = 0.0, xc
         self.x = xc * (1 + opts.creep_gain) + opts.p_const / model.k
@@ -193,7 +201,8 @@ class PyPlant:
         self.rng = (seed ^ 0x9E3779B97F4A7C15) & _MASK
         self.spare: float | None = None
 
-    def _quant(self, u: float) -> float:
+    def quantize(self, u: float) -> float:
+        """What the DAC makes of u (V): clamped to the drive range, rounded to its quantum."""
         c = self.mod.curve
         u = min(max(u, c.u_min), c.u_max)
         if self.o.dac_lsb > 0:
@@ -233,7 +242,7 @@ class PyPlant:
     def step(self, u_cmd: float) -> None:
         o, m = self.o, self.mod
         self.line.append(u_cmd if math.isfinite(u_cmd) else self.u)
-        u = self._quant(self.line.pop(0))
+        u = self.quantize(self.line.pop(0))
         self.h = bw_advance(m.hysteresis, self.h, u - self.u)
         self.u = u
         drive = m.curve(u)
@@ -260,11 +269,15 @@ class PyPlant:
 
 
 def run(plant: PyPlant, ctrl: PyController, xd, xd1, xd2) -> dict[str, np.ndarray]:
-    """The batch runner's loop in Python: returns x, x_true, e, s, u, h, p_est arrays."""
+    """The batch runner's loop (pz_run) in Python: returns x, x_true, e, s, u, h, p_est."""
     out: dict[str, list[float]] = {k: [] for k in ("x", "x_true", "e", "s", "u", "h", "p_est")}
     for i in range(len(xd)):
         y = plant.measure()
         u = ctrl.step(y, float(xd[i]), float(xd1[i]), float(xd2[i]))
+        uq = plant.quantize(u)
+        if uq != u:
+            ctrl.set_applied(uq)
+            u = ctrl.u
         out["x"].append(y)
         out["x_true"].append(plant.x)
         out["e"].append(ctrl.e)

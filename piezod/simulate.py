@@ -43,9 +43,8 @@ def simulate(plant: str | Preset = "pk4fyc2", controller: str | ControllerParams
     opts.validate()
     t, xd, xd1, xd2 = ref.sample(rate)
     pl = core.Plant(preset.plant, opts, rate, x0=float(xd[0]), seed=seed)
-    # the controller starts from what it knows: its own model's rest voltage at x_d(0)
-    u0 = pl.u0
-    ctrl = core.Controller(cp, preset.model, rate, x0=float(xd[0]), u0=u0)
+    # the controller starts from what a real loop knows: the voltage being applied
+    ctrl = core.Controller(cp, preset.model, rate, x0=float(xd[0]), u0=pl.u0)
     tr = core.run_closed_loop(pl, ctrl, xd, xd1, xd2)
     m = metrics(tr.t, tr.e, tr.u, rate, settle=settle)
     name = reference if isinstance(reference, str) else type(reference).__name__.lower()

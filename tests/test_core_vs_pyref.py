@@ -25,22 +25,10 @@ def test_closed_loop_trajectory_matches_python(pk4, kind, ref):
 
     ppl = pyref.PyPlant(pk4.plant, opts, rate, u0=pl.u0, seed=7)
     pct = pyref.PyController(cp, pk4.model, rate, xd[0], ppl.u)
-    # the DAC quantisation is applied by the C batch runner through set_applied; mirror it
-    out = {k: [] for k in ("x", "u", "e", "s", "p_est", "h")}
-    for i in range(len(xd)):
-        y = ppl.measure()
-        u = pct.step(y, xd[i], xd1[i], xd2[i])
-        uq = ppl._quant(u)
-        if uq != u:
-            pct.u = uq
-            if pct.cp.hysteresis_compensation:
-                pct.h = pyref.bw_advance(pct.mod.hysteresis, pct.h_prev, uq - pct.u_prev)
-        for k, v in (("x", y), ("u", pct.u), ("e", pct.e), ("s", pct.s), ("p_est", pct.p_est),
-                     ("h", pct.h)):
-            out[k].append(v)
-        ppl.step(pct.u)
+    out = pyref.run(ppl, pct, xd, xd1, xd2)
     # positions to 1 pm, voltages to 1 uV over 3000 ticks of noisy closed loop
     np.testing.assert_allclose(tr.x, out["x"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(tr.x_true, out["x_true"], rtol=0, atol=1e-12)
     np.testing.assert_allclose(tr.u, out["u"], rtol=0, atol=1e-6)
     np.testing.assert_allclose(tr.e, out["e"], rtol=0, atol=1e-12)
     np.testing.assert_allclose(tr.h, out["h"], rtol=0, atol=1e-12)

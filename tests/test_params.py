@@ -35,9 +35,12 @@ def _write(tmp_path, text):
 
 def test_good_file_loads_in_si(tmp_path):
     pre = load_model_file(_write(tmp_path, GOOD))
-    assert pre.plant.curve.p4 == pytest.approx(6.765e-7)
+    paper = load_preset("paper").plant
+    assert pre.plant.curve.p4 == pytest.approx(6.765e-7, rel=1e-12)   # given in um
     assert pre.model is pre.plant
-    assert pre.plant == load_preset("paper").plant.__class__(**{**pre.plant.__dict__})
+    assert (pre.plant.m, pre.plant.b, pre.plant.k) == (paper.m, paper.b, paper.k)
+    assert pre.plant.hysteresis == paper.hysteresis
+    assert (pre.plant.curve.p1, pre.plant.curve.u_max) == (paper.curve.p1, paper.curve.u_max)
 
 
 @pytest.mark.parametrize("old,new,message", [
