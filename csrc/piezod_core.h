@@ -72,7 +72,7 @@ typedef struct {
     double m, b, k;          /* kg, N s/m, N/m */
     pz_curve curve;          /* replaces d*u in eq. (1) */
     pz_bw bw;
-    int substeps;            /* RK4 substeps per tick */
+    int substeps;            /* substeps per tick (exact steps, inputs held in each) */
     double noise_rms;        /* sensor noise, m (Gaussian, seeded) */
     double sensor_lsb;       /* sensor quantum, m; 0 = none */
     double dac_lsb;          /* output quantum, V; 0 = none */
@@ -92,6 +92,8 @@ typedef struct {
     double u;                 /* voltage applied now, V */
     double line[65];          /* delay line of commands, V (PZ_MAX_DELAY + 1) */
     int head;
+    double phi[9], gam[9];    /* exact step of one substep: states (x, v, creep), inputs
+                                 (curve(u), h, force), row-major */
     unsigned long long rng;
     int has_spare;
     double spare;

@@ -93,16 +93,18 @@ double pz_switching(int kind, double s, double delta)
     return clampd(s / delta, -1.0, 1.0);
 }
 
-/* the voltage whose curve value minus the model's h (after moving there) is w */
+/* the voltage whose curve value minus the model's h (after moving there) is w: the
+ * inverse with h as it is, then one Newton correction for the change of h on the way
+ * (second order in that change, i.e. far below a nanovolt per tick) */
 static double solve_with_h(const pz_ctrl *c, double w)
 {
     const pz_ctrl_params *p = &c->p;
+    double u0 = inverse_ext(&p->curve, w + (p->hyst_comp ? c->h : 0.0), c->u);
     if (!p->hyst_comp)
-        return inverse_ext(&p->curve, w, c->u);
-    double u0 = inverse_ext(&p->curve, w + c->h, c->u);
+        return u0;
     double u0c = clampd(u0, p->curve.u_min, p->curve.u_max);
     double hp = pz_bw_advance(&p->bw, c->h, u0c - c->u);
-    return inverse_ext(&p->curve, w + hp, u0c);
+    return u0 + (hp - c->h) / pz_curve_slope(&p->curve, u0c);
 }
 
 double pz_ctrl_step(pz_ctrl *c, double x, double xd, double xd1, double xd2)

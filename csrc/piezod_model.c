@@ -155,14 +155,15 @@ double pz_bw_advance(const pz_bw *p, double h, double du)
 
 /* ---------------------------------------------------------------- filter */
 
-/* E = expm(M) for a 4x4 M by scaling and squaring with a Taylor series. */
-static void expm4(const double M[16], double E[16])
+/* E = expm(M) for an n x n M (n <= 6, row-major) by scaling and squaring with a Taylor
+ * series; used at configuration time only. */
+static void expm_n(int n, const double *M, double *E)
 {
     double norm = 0.0;
-    for (int i = 0; i < 4; i++) {
+    for (int i = 0; i < n; i++) {
         double r = 0.0;
-        for (int j = 0; j < 4; j++)
-            r += fabs(M[4 * i + j]);
+        for (int j = 0; j < n; j++)
+            r += fabs(M[n * i + j]);
         if (r > norm)
             norm = r;
     }
@@ -172,34 +173,34 @@ static void expm4(const double M[16], double E[16])
         scale *= 0.5;
         sq++;
     }
-    double A[16], term[16], tmp[16];
-    for (int i = 0; i < 16; i++) {
+    double A[36], term[36], tmp[36];
+    for (int i = 0; i < n * n; i++) {
         A[i] = M[i] * scale;
-        E[i] = (i % 5 == 0) ? 1.0 : 0.0;
+        E[i] = (i % (n + 1) == 0) ? 1.0 : 0.0;
         term[i] = E[i];
     }
     for (int kterm = 1; kterm <= 14; kterm++) {
-        for (int i = 0; i < 4; i++)
-            for (int j = 0; j < 4; j++) {
+        for (int i = 0; i < n; i++)
+            for (int j = 0; j < n; j++) {
                 double s = 0.0;
-                for (int l = 0; l < 4; l++)
-                    s += term[4 * i + l] * A[4 * l + j];
-                tmp[4 * i + j] = s / kterm;
+                for (int l = 0; l < n; l++)
+                    s += term[n * i + l] * A[n * l + j];
+                tmp[n * i + j] = s / kterm;
             }
-        for (int i = 0; i < 16; i++) {
+        for (int i = 0; i < n * n; i++) {
             term[i] = tmp[i];
             E[i] += term[i];
         }
     }
     for (int q = 0; q < sq; q++) {
-        for (int i = 0; i < 4; i++)
-            for (int j = 0; j < 4; j++) {
+        for (int i = 0; i < n; i++)
+            for (int j = 0; j < n; j++) {
                 double s = 0.0;
-                for (int l = 0; l < 4; l++)
-                    s += E[4 * i + l] * E[4 * l + j];
-                tmp[4 * i + j] = s;
+                for (int l = 0; l < n; l++)
+                    s += E[n * i + l] * E[n * l + j];
+                tmp[n * i + j] = s;
             }
-        for (int i = 0; i < 16; i++)
+        for (int i = 0; i < n * n; i++)
             E[i] = tmp[i];
     }
 }
@@ -221,7 +222,7 @@ int pz_svf_init(pz_svf *f, double omega, double T, double y0)
         0, 0, 0, 0,
     };
     double E[16];
-    expm4(M, E);
+    expm_n(4, M, E);
     double sc[3] = {1.0, w, w * w};
     for (int i = 0; i < 3; i++) {
         for (int j = 0; j < 3; j++)
@@ -298,6 +299,35 @@ double pz_plant_quantize(const pz_plant *pl, double u)
     return clampd(u, pl->p.curve.u_min, pl->p.curve.u_max);
 }
 
+/* Exact zero-order-hold step of one substep for the linear states s = (x, v, creep) under
+ * held inputs q = (curve(u), h, force):
+ *   x' = v,  v' = (k (curve - h) + force + k c creep - b v - k x) / m,
+ *   creep' = (curve - creep) / tau  (0 without creep).                                  */
+static void plant_transition(pz_plant *pl)
+{
+    const pz_plant_params *p = &pl->p;
+    double dt = pl->T / p->substeps;
+    double it = p->creep_gain > 0.0 ? 1.0 / p->creep_tau : 0.0;
+    double M[36] = {
+        0, 1, 0, 0, 0, 0,
+        -p->k / p->m, -p->b / p->m, p->k * p->creep_gain / p->m, p->k / p->m, -p->k / p->m,
+        1.0 / p->m,
+        0, 0, -it, it, 0, 0,
+        0, 0, 0, 0, 0, 0,
+        0, 0, 0, 0, 0, 0,
+        0, 0, 0, 0, 0, 0,
+    };
+    for (int i = 0; i < 36; i++)
+        M[i] *= dt;
+    double E[36];
+    expm_n(6, M, E);
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) {
+            pl->phi[3 * i + j] = E[6 * i + j];
+            pl->gam[3 * i + j] = E[6 * i + 3 + j];
+        }
+}
+
 int pz_plant_init(pz_plant *pl, const pz_plant_params *p, double T, double u0,
                   unsigned long long seed)
 {
@@ -315,6 +345,7 @@ int pz_plant_init(pz_plant *pl, const pz_plant_params *p, double T, double u0,
     for (int i = 0; i <= PZ_MAX_DELAY; i++)
         pl->line[i] = pl->u;
     pl->head = 0;
+    plant_transition(pl);
     pl->rng = seed ^ 0x9E3779B97F4A7C15ULL;
     pl->has_spare = 0;
     pl->spare = 0.0;
@@ -358,19 +389,6 @@ double pz_plant_measure(pz_plant *pl)
     return y;
 }
 
-/* state derivative with the curve term and h held over the tick */
-static void plant_deriv(const pz_plant *pl, double drive, double t, const double s[3],
-                        double ds[3])
-{
-    const pz_plant_params *p = &pl->p;
-    double force = p->p_const + p->k * p->creep_gain * s[2];
-    if (p->p_amp != 0.0)
-        force += p->p_amp * sin(6.283185307179586 * p->p_freq * t);
-    ds[0] = s[1];
-    ds[1] = (p->k * (drive - pl->h) + force - p->b * s[1] - p->k * s[0]) / p->m;
-    ds[2] = p->creep_gain > 0.0 ? (drive - s[2]) / p->creep_tau : 0.0;
-}
-
 void pz_plant_step(pz_plant *pl, double u_cmd)
 {
     const pz_plant_params *p = &pl->p;
@@ -380,30 +398,28 @@ void pz_plant_step(pz_plant *pl, double u_cmd)
     if (out < 0)
         out += PZ_MAX_DELAY + 1;
     double u = pz_plant_quantize(pl, pl->line[out]);
-    pl->head = (pl->head + 1) % (PZ_MAX_DELAY + 1);
+    pl->head = (pl->head == PZ_MAX_DELAY) ? 0 : pl->head + 1;
     /* the held voltage jumps at the tick's start: eq. (2) integrated over the jump */
     pl->h = pz_bw_advance(&p->bw, pl->h, u - pl->u);
     pl->u = u;
-    double drive = pz_curve_eval(&p->curve, u);
-    double dt = pl->T / p->substeps;
-    double s[3] = {pl->x, pl->v, pl->creep};
-    double k1[3], k2[3], k3[3], k4[3], tmp[3];
-    double t = pl->t;
+    const double drive = pz_curve_eval(&p->curve, u), h = pl->h;
+    const double dt = pl->T / p->substeps;
+    const double *P = pl->phi, *G = pl->gam;
+    double x = pl->x, v = pl->v, z = pl->creep;
     for (int i = 0; i < p->substeps; i++) {
-        plant_deriv(pl, drive, t, s, k1);
-        for (int j = 0; j < 3; j++) tmp[j] = s[j] + 0.5 * dt * k1[j];
-        plant_deriv(pl, drive, t + 0.5 * dt, tmp, k2);
-        for (int j = 0; j < 3; j++) tmp[j] = s[j] + 0.5 * dt * k2[j];
-        plant_deriv(pl, drive, t + 0.5 * dt, tmp, k3);
-        for (int j = 0; j < 3; j++) tmp[j] = s[j] + dt * k3[j];
-        plant_deriv(pl, drive, t + dt, tmp, k4);
-        for (int j = 0; j < 3; j++)
-            s[j] += dt * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j]) / 6.0;
-        t += dt;
+        double force = p->p_const;
+        if (p->p_amp != 0.0)   /* held at the substep's midpoint */
+            force += p->p_amp * sin(6.283185307179586 * p->p_freq * (pl->t + (i + 0.5) * dt));
+        double xn = P[0] * x + P[1] * v + P[2] * z + G[0] * drive + G[1] * h + G[2] * force;
+        double vn = P[3] * x + P[4] * v + P[5] * z + G[3] * drive + G[4] * h + G[5] * force;
+        double zn = P[6] * x + P[7] * v + P[8] * z + G[6] * drive + G[7] * h + G[8] * force;
+        x = xn;
+        v = vn;
+        z = zn;
     }
-    pl->x = s[0];
-    pl->v = s[1];
-    pl->creep = s[2];
+    pl->x = x;
+    pl->v = v;
+    pl->creep = z;
     pl->t += pl->T;
 }
 

@@ -109,7 +109,7 @@ def _cmd_bench(a: argparse.Namespace) -> int:
         print(f"speed-up C / Python    {r['speedup']:8.1f} x  (target >= 50 x)")
         print(f"batch plant+controller {r['batch_ns_per_tick']:8.1f} ns/tick, "
               f"{r['realtime_factor']:.0f} x real time at {r['rate_hz']:g} Hz (target >= 1000 x)")
-        print(f"medians of {r['repeats']} runs of {r['ticks']} ticks; {r['substeps']} RK4 substeps/tick")
+        print(f"medians of {r['repeats']} runs of {r['ticks']} ticks; {r['substeps']} plant substeps/tick")
     return 0
 
 

@@ -142,7 +142,7 @@ class ModelParams:
 class PlantOptions:
     """What the simulated plant adds to the model: sensor noise (m RMS), quantisation of the
     sensor (m) and the DAC (V), a transport delay (ticks), creep (gain 1, time constant s),
-    and perturbation forces (constant N; sine N at Hz).  substeps=None picks RK4 substeps
+    and perturbation forces (constant N; sine N at Hz).  substeps=None picks substeps
     so that each is at most a tenth of the fastest time constant."""
 
     noise_rms: float = 0.0

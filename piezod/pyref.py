@@ -127,8 +127,10 @@ class PyController:
         c, hy = self.mod.curve, self.mod.hysteresis
         if not self.cp.hysteresis_compensation:
             return _inverse_ext(c, w)
-        u0 = min(max(_inverse_ext(c, w + self.h), c.u_min), c.u_max)
-        return _inverse_ext(c, w + bw_advance(hy, self.h, u0 - self.u))
+        u0 = _inverse_ext(c, w + self.h)
+        u0c = min(max(u0, c.u_min), c.u_max)
+        # one Newton correction for how h moves on the way to u0
+        return u0 + (bw_advance(hy, self.h, u0c - self.u) - self.h) / c.slope(u0c)
 
     def set_applied(self, u: float) -> None:
         """What was really applied (V): the model h is re-advanced from the last tick."""
@@ -186,7 +188,8 @@ class PyController:
 
 
 class PyPlant:
-    """The plant of csrc/piezod_model.c: RK4 substeps, the same seeded noise generator."""
+    """The plant of csrc/piezod_model.c: exact substeps with held inputs, the same seeded
+    noise generator.  Needs scipy (tests only)."""
 
     def __init__(self, model: ModelParams, opts: PlantOptions, rate: float, u0: float,
                  seed: int = 0) -> None:
@@ -198,8 +201,23 @@ class PyPlant:
         self.x = xc * (1 + opts.creep_gain) + opts.p_const / model.k
         self.v, self.t = 0.0, 0.0
         self.line = [self.u] * opts.delay_ticks
+        self._transition(model, opts)
         self.rng = (seed ^ 0x9E3779B97F4A7C15) & _MASK
         self.spare: float | None = None
+
+    def _transition(self, m: ModelParams, o: PlantOptions) -> None:
+        """Exact step of one substep (scipy's Pade expm, not the C core's Taylor series)."""
+        from scipy.linalg import expm
+
+        it = 1.0 / o.creep_tau if o.creep_gain > 0 else 0.0
+        A = np.zeros((6, 6))
+        A[0, 1] = 1.0
+        A[1, :] = [-m.k / m.m, -m.b / m.m, m.k * o.creep_gain / m.m, m.k / m.m, -m.k / m.m,
+                   1.0 / m.m]
+        A[2, 2], A[2, 3] = -it, it
+        E = expm(A * (self.T / self.n))
+        self.P = E[:3, :3].tolist()
+        self.G = E[:3, 3:].tolist()
 
     def quantize(self, u: float) -> float:
         """What the DAC makes of u (V): clamped to the drive range, rounded to its quantum."""
@@ -246,24 +264,15 @@ class PyPlant:
         self.h = bw_advance(m.hysteresis, self.h, u - self.u)
         self.u = u
         drive = m.curve(u)
-
-        def f(t: float, s: list[float]) -> list[float]:
-            force = o.p_const + m.k * o.creep_gain * s[2]
-            if o.p_amp:
-                force += o.p_amp * math.sin(2 * math.pi * o.p_freq * t)
-            acc = (m.k * (drive - self.h) + force - m.b * s[1] - m.k * s[0]) / m.m
-            return [s[1], acc, (drive - s[2]) / o.creep_tau if o.creep_gain > 0 else 0.0]
-
         dt = self.T / self.n
-        s, t = [self.x, self.v, self.creep], self.t
-        for _ in range(self.n):
-            k1 = f(t, s)
-            k2 = f(t + dt / 2, [a + dt / 2 * b for a, b in zip(s, k1)])
-            k3 = f(t + dt / 2, [a + dt / 2 * b for a, b in zip(s, k2)])
-            k4 = f(t + dt, [a + dt * b for a, b in zip(s, k3)])
-            s = [a + dt / 6 * (b1 + 2 * b2 + 2 * b3 + b4)
-                 for a, b1, b2, b3, b4 in zip(s, k1, k2, k3, k4)]
-            t += dt
+        s = [self.x, self.v, self.creep]
+        for i in range(self.n):
+            force = o.p_const
+            if o.p_amp:
+                force += o.p_amp * math.sin(2 * math.pi * o.p_freq * (self.t + (i + 0.5) * dt))
+            q = (drive, self.h, force)
+            s = [sum(pr[j] * s[j] + gr[j] * q[j] for j in range(3))
+                 for pr, gr in zip(self.P, self.G)]
         self.x, self.v, self.creep = s
         self.t += self.T
 
