@@ -176,3 +176,97 @@ int pz_ctrl_run(pz_ctrl *c, const double *x, const double *xd, const double *xd1
 /* Open loop: voltages u[i] (V) applied tick by tick; x_meas, x_true, h may be NULL. */
 int pz_run_open(pz_plant *pl, const double *u, long n, double *x_meas, double *x_true,
                 double *h);
+
+/* ---- the real-time loop (piezod_loop.c) ----
+ * pz_loop_run() is called once from a thread of the owner's and returns when shut down.
+ * It sleeps to absolute deadlines on CLOCK_MONOTONIC; per tick: backend read -> controller
+ * step -> backend write -> one record into the telemetry ring.  The owner talks to it only
+ * through the request/trajectory calls below (lock-free, one owner thread). */
+
+#define PZ_STATE_IDLE 0       /* output held at (or ramping to) the safe voltage */
+#define PZ_STATE_RUNNING 1    /* closed loop */
+#define PZ_STATE_FAULT 2      /* ramping to the safe voltage until the fault is cleared */
+#define PZ_STATE_SHUTDOWN 3   /* ramping to the safe voltage, then the loop returns */
+#define PZ_STATE_DONE 4
+
+#define PZ_FAULT_NONE 0
+#define PZ_FAULT_SENSOR_NAN 1
+#define PZ_FAULT_SENSOR_RANGE 2
+#define PZ_FAULT_OVERRUN 3
+#define PZ_FAULT_BACKEND 4
+#define PZ_FAULT_STALL 5
+
+#define PZ_REQ_ENABLE 1
+#define PZ_REQ_DISABLE 2
+#define PZ_REQ_CLEAR_FAULT 4
+#define PZ_REQ_SHUTDOWN 8
+#define PZ_REQ_HOLD 16        /* abort: hold the present setpoint */
+#define PZ_REQ_STALL 32       /* test hook: the next tick sleeps 20 periods */
+
+#define PZ_REC_FIELDS 12      /* t, x, x_d, e, s, u, h, p_est, late, compute, flags, traj */
+#define PZ_HIST_BINS 4096     /* lateness histogram, 1 us bins */
+
+#define PZ_RT_FIFO_OK 1
+#define PZ_RT_FIFO_REFUSED 2
+#define PZ_RT_MLOCK_OK 4
+#define PZ_RT_MLOCK_REFUSED 8
+#define PZ_RT_AFFINITY_OK 16
+#define PZ_RT_AFFINITY_REFUSED 32
+#define PZ_RT_SLACK_OK 64
+
+typedef struct {
+    int (*read)(void *ctx, double *x);   /* position, m; 0 = ok */
+    int (*write)(void *ctx, double u);   /* voltage, V; 0 = ok */
+    void *ctx;
+} pz_backend;
+
+typedef struct {
+    const double *x, *x1, *x2;   /* m, m/s, m/s^2, one sample per tick (owner-owned) */
+    long n;
+    long long start_tick;        /* the tick it takes over at (the present one plays on) */
+    long long id;
+} pz_traj;
+
+typedef struct {
+    /* configuration, set before pz_loop_run */
+    long long period_ns;
+    int overrun_limit;           /* consecutive late ticks that fault */
+    double x_min, x_max;         /* plausible sensor range, m */
+    double safe_u;               /* safe voltage, V */
+    double ramp_rate;            /* V/s towards the safe voltage */
+    int rt_priority;             /* SCHED_FIFO priority, 0 = do not ask */
+    int rt_mlock, rt_cpu;        /* mlockall if 1; CPU to pin to, -1 = none */
+    pz_backend backend;
+    pz_ctrl *ctrl;
+    double *ring;                /* cap x PZ_REC_FIELDS doubles, owner-owned */
+    long cap;
+    /* loop -> owner (read with pz_loop_get) */
+    long long seq;               /* records written */
+    long long tick;
+    int state, fault, rt_status;
+    long long misses, late_max_ns, compute_max_ns, streak;
+    long long hist[4096];
+    long long traj_id, traj_index, traj_done_id, active_start;
+    double x_hold, u;
+    /* owner -> loop */
+    int requests;
+    pz_traj pending;
+    long long pending_seq, applied_seq;
+    /* the loop's own */
+    pz_traj active;
+    long long t0_ns;
+} pz_loop;
+
+int pz_loop_init(pz_loop *L);
+long long pz_loop_run(pz_loop *L);      /* returns the ticks run */
+void pz_loop_request(pz_loop *L, int bits);
+/* Queue a trajectory (arrays must live until traj_done_id or a newer one is active);
+ * PZ_EINVAL if the previous one has not been taken yet. */
+int pz_loop_set_traj(pz_loop *L, const pz_traj *t);
+long long pz_loop_seq(const pz_loop *L);
+long long pz_now_ns(void);
+/* the simulated backend over a pz_plant */
+int pz_sim_read(void *plant, double *x);
+int pz_sim_write(void *plant, double u);
+/* C reference loop for the benchmark: n absolute-deadline waits, lateness (ns) out */
+int pz_ref_loop(long long period_ns, long n, long long *late_ns);

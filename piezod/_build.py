@@ -23,7 +23,7 @@ ffibuilder.set_source(
     sources=SOURCES,
     include_dirs=[str(CSRC.relative_to(CSRC.parent))],
     extra_compile_args=["-O2", "-std=c11", "-Wall", "-Wextra", "-fno-math-errno"],
-    libraries=["m"],
+    libraries=["m", "pthread"],
 )
 
 if __name__ == "__main__":

@@ -1,0 +1,254 @@
+/* The real-time loop: absolute deadlines, backend read -> controller -> write, records.
+ * Runs without the Python GIL (cffi releases it), so client traffic cannot delay a tick. */
+#define _GNU_SOURCE
+#include <errno.h>
+#include <math.h>
+#include <pthread.h>
+#include <sched.h>
+#include <stddef.h>
+#include <string.h>
+#include <sys/mman.h>
+#include <sys/prctl.h>
+#include <time.h>
+#include "piezod_core.h"
+
+long long pz_now_ns(void)
+{
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (long long)ts.tv_sec * 1000000000LL + ts.tv_nsec;
+}
+
+static void sleep_until(long long t_ns)
+{
+    struct timespec ts = {(time_t)(t_ns / 1000000000LL), (long)(t_ns % 1000000000LL)};
+    while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &ts, NULL) == EINTR) {
+    }
+}
+
+int pz_sim_read(void *plant, double *x)
+{
+    *x = pz_plant_measure((pz_plant *)plant);
+    return 0;
+}
+
+int pz_sim_write(void *plant, double u)
+{
+    pz_plant_step((pz_plant *)plant, u);   /* the plant advances one tick under u */
+    return 0;
+}
+
+int pz_loop_init(pz_loop *L)
+{
+    if (L->period_ns <= 0 || !L->ctrl || !L->ring || L->cap < 2 || !L->backend.read ||
+        !L->backend.write || L->overrun_limit < 1 || !(L->ramp_rate > 0.0))
+        return PZ_EINVAL;
+    L->seq = L->tick = 0;
+    L->state = PZ_STATE_IDLE;
+    L->fault = PZ_FAULT_NONE;
+    L->misses = L->late_max_ns = L->compute_max_ns = L->streak = 0;
+    memset(L->hist, 0, sizeof L->hist);
+    L->traj_id = L->traj_done_id = 0;
+    L->traj_index = 0;
+    L->active_start = 0;
+    L->requests = 0;
+    L->pending_seq = L->applied_seq = 0;
+    memset(&L->active, 0, sizeof L->active);
+    L->u = L->ctrl->u;
+    L->x_hold = L->ctrl->fx.z[0];
+    return PZ_OK;
+}
+
+void pz_loop_request(pz_loop *L, int bits)
+{
+    __atomic_fetch_or(&L->requests, bits, __ATOMIC_RELEASE);
+}
+
+int pz_loop_set_traj(pz_loop *L, const pz_traj *t)
+{
+    if (__atomic_load_n(&L->applied_seq, __ATOMIC_ACQUIRE) != L->pending_seq)
+        return PZ_EINVAL;
+    L->pending = *t;
+    __atomic_store_n(&L->pending_seq, L->pending_seq + 1, __ATOMIC_RELEASE);
+    return PZ_OK;
+}
+
+long long pz_loop_seq(const pz_loop *L)
+{
+    return __atomic_load_n(&L->seq, __ATOMIC_ACQUIRE);
+}
+
+static int rt_setup(pz_loop *L)
+{
+    int st = 0;
+    if (L->rt_cpu >= 0) {
+        cpu_set_t set;
+        CPU_ZERO(&set);
+        CPU_SET(L->rt_cpu, &set);
+        st |= pthread_setaffinity_np(pthread_self(), sizeof set, &set) == 0
+                  ? PZ_RT_AFFINITY_OK : PZ_RT_AFFINITY_REFUSED;
+    }
+    if (L->rt_mlock)
+        st |= mlockall(MCL_CURRENT | MCL_FUTURE) == 0 ? PZ_RT_MLOCK_OK : PZ_RT_MLOCK_REFUSED;
+    if (prctl(PR_SET_TIMERSLACK, 1UL, 0, 0, 0) == 0)
+        st |= PZ_RT_SLACK_OK;
+    if (L->rt_priority > 0) {
+        struct sched_param sp = {.sched_priority = L->rt_priority};
+        st |= pthread_setschedparam(pthread_self(), SCHED_FIFO, &sp) == 0
+                  ? PZ_RT_FIFO_OK : PZ_RT_FIFO_REFUSED;
+    }
+    return st;
+}
+
+static void fault(pz_loop *L, int why)
+{
+    if (L->state == PZ_STATE_RUNNING || L->state == PZ_STATE_IDLE) {
+        L->state = PZ_STATE_FAULT;
+        L->fault = why;
+    }
+}
+
+/* toward the safe voltage at ramp_rate */
+static double ramp_to_safe(const pz_loop *L, double T)
+{
+    double step = L->ramp_rate * T, d = L->safe_u - L->u;
+    return fabs(d) <= step ? L->safe_u : L->u + (d > 0 ? step : -step);
+}
+
+static void take_requests(pz_loop *L, double x)
+{
+    int req = __atomic_exchange_n(&L->requests, 0, __ATOMIC_ACQUIRE);
+    if (req & PZ_REQ_SHUTDOWN) {
+        L->state = PZ_STATE_SHUTDOWN;
+        return;
+    }
+    if ((req & PZ_REQ_CLEAR_FAULT) && L->state == PZ_STATE_FAULT) {
+        L->state = PZ_STATE_IDLE;
+        L->fault = PZ_FAULT_NONE;
+        L->streak = 0;
+    }
+    if ((req & PZ_REQ_DISABLE) && L->state == PZ_STATE_RUNNING)
+        L->state = PZ_STATE_IDLE;
+    if ((req & PZ_REQ_ENABLE) && L->state == PZ_STATE_IDLE && isfinite(x)) {
+        /* bumpless: the controller restarts at rest where the actuator is */
+        pz_ctrl_init(L->ctrl, &L->ctrl->p, L->ctrl->T, x, L->u);
+        L->x_hold = x;
+        L->active.n = 0;
+        L->state = PZ_STATE_RUNNING;
+    }
+    if (req & PZ_REQ_HOLD) {
+        if (L->active.n > 0 && L->traj_index < L->active.n)
+            L->x_hold = L->active.x[L->traj_index];
+        if (L->active.n > 0)
+            L->traj_done_id = L->active.id;
+        L->active.n = 0;
+    }
+    if (req & PZ_REQ_STALL)
+        sleep_until(pz_now_ns() + 20 * L->period_ns);
+    /* a queued trajectory takes over at its start tick; the present one plays until then */
+    if (__atomic_load_n(&L->pending_seq, __ATOMIC_ACQUIRE) != L->applied_seq &&
+        L->tick >= L->pending.start_tick) {
+        if (L->active.n > 0)
+            L->traj_done_id = L->active.id;   /* replaced */
+        L->active = L->pending;
+        L->active_start = L->tick;
+        L->traj_index = 0;
+        L->traj_id = L->active.id;
+        __atomic_store_n(&L->applied_seq, L->applied_seq + 1, __ATOMIC_RELEASE);
+    }
+}
+
+long long pz_loop_run(pz_loop *L)
+{
+    const double T = L->period_ns * 1e-9;
+    L->rt_status = rt_setup(L);
+    long long next = pz_now_ns() + L->period_ns;
+    L->t0_ns = next;
+    while (L->state != PZ_STATE_DONE) {
+        sleep_until(next);
+        long long wake = pz_now_ns();
+        long long late = wake - next;
+        if (late < 0)
+            late = 0;
+        /* overruns are counted, never absorbed: the schedule stays absolute */
+        if (late > L->period_ns) {
+            L->misses++;
+            if (++L->streak >= L->overrun_limit)
+                fault(L, PZ_FAULT_OVERRUN);
+        } else {
+            L->streak = 0;
+        }
+        if (late > L->late_max_ns)
+            L->late_max_ns = late;
+        L->hist[late / 1000 < PZ_HIST_BINS ? late / 1000 : PZ_HIST_BINS - 1]++;
+
+        double x = NAN;
+        if (L->backend.read(L->backend.ctx, &x) != 0)
+            fault(L, PZ_FAULT_BACKEND);
+        else if (!isfinite(x))
+            fault(L, PZ_FAULT_SENSOR_NAN);
+        else if (x < L->x_min || x > L->x_max)
+            fault(L, PZ_FAULT_SENSOR_RANGE);
+        take_requests(L, x);
+
+        double xd = L->x_hold, xd1 = 0.0, xd2 = 0.0;
+        if (L->active.n > 0) {
+            long i = (long)L->traj_index;
+            xd = L->active.x[i];
+            xd1 = L->active.x1[i];
+            xd2 = L->active.x2[i];
+            if (++L->traj_index >= L->active.n) {
+                L->x_hold = xd;
+                L->traj_done_id = L->active.id;
+                L->active.n = 0;
+            }
+        }
+        double u;
+        if (L->state == PZ_STATE_RUNNING) {
+            u = pz_ctrl_step(L->ctrl, x, xd, xd1, xd2);
+        } else {
+            u = ramp_to_safe(L, T);
+            pz_ctrl_set_applied(L->ctrl, u);
+            if (L->state == PZ_STATE_SHUTDOWN && u == L->safe_u)
+                L->state = PZ_STATE_DONE;
+        }
+        if (L->backend.write(L->backend.ctx, u) != 0)
+            fault(L, PZ_FAULT_BACKEND);
+        L->u = u;
+        long long done = pz_now_ns();
+        if (done - wake > L->compute_max_ns)
+            L->compute_max_ns = done - wake;
+
+        double *r = L->ring + (L->seq % L->cap) * PZ_REC_FIELDS;
+        r[0] = (next - L->t0_ns) * 1e-9;
+        r[1] = x;
+        r[2] = xd;
+        r[3] = x - xd;
+        r[4] = L->ctrl->s;
+        r[5] = u;
+        r[6] = L->ctrl->h;
+        r[7] = L->ctrl->p_est;
+        r[8] = late * 1e-9;
+        r[9] = (done - wake) * 1e-9;
+        r[10] = (double)(L->ctrl->flags | (L->state << 8) | (L->fault << 12));
+        r[11] = (double)(L->active.n > 0 ? L->active.id : 0);
+        __atomic_store_n(&L->seq, L->seq + 1, __ATOMIC_RELEASE);
+        L->tick++;
+        next += L->period_ns;
+    }
+    return L->tick;
+}
+
+int pz_ref_loop(long long period_ns, long n, long long *late_ns)
+{
+    if (period_ns <= 0 || n < 0 || !late_ns)
+        return PZ_EINVAL;
+    long long next = pz_now_ns() + period_ns;
+    for (long i = 0; i < n; i++) {
+        sleep_until(next);
+        long long l = pz_now_ns() - next;
+        late_ns[i] = l > 0 ? l : 0;
+        next += period_ns;
+    }
+    return PZ_OK;
+}

@@ -1,0 +1,174 @@
+"""The owner of the C real-time loop: a thread inside which the loop runs without the GIL.
+
+Python talks to the loop only through lock-free requests and a trajectory mailbox; it reads
+per-tick records from a preallocated ring (`PZ_REC_FIELDS` doubles a tick).
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from piezod._core import ffi, lib
+from piezod.core import Controller, Plant
+
+__all__ = ["LoopConfig", "RtLoop", "STATES", "FAULTS", "RECORD_FIELDS", "rt_settings"]
+
+STATES = {lib.PZ_STATE_IDLE: "idle", lib.PZ_STATE_RUNNING: "running",
+          lib.PZ_STATE_FAULT: "fault", lib.PZ_STATE_SHUTDOWN: "shutdown",
+          lib.PZ_STATE_DONE: "done"}
+FAULTS = {lib.PZ_FAULT_NONE: None, lib.PZ_FAULT_SENSOR_NAN: "sensor reading is not a number",
+          lib.PZ_FAULT_SENSOR_RANGE: "sensor reading outside the plausible range",
+          lib.PZ_FAULT_OVERRUN: "overrun streak", lib.PZ_FAULT_BACKEND: "backend error",
+          lib.PZ_FAULT_STALL: "loop stalled"}
+# the ring's columns, with units
+RECORD_FIELDS = (("t", "s"), ("x", "m"), ("x_d", "m"), ("e", "m"), ("s", "m/s"), ("u", "V"),
+                 ("h", "m"), ("p_est", "N"), ("late", "s"), ("compute", "s"), ("flags", "1"),
+                 ("traj", "1"))
+
+
+def rt_settings(bits: int) -> dict[str, str]:
+    """Which real-time settings were asked for and what the kernel said."""
+    out = {}
+    for name, ok, no in (("sched_fifo", lib.PZ_RT_FIFO_OK, lib.PZ_RT_FIFO_REFUSED),
+                         ("mlockall", lib.PZ_RT_MLOCK_OK, lib.PZ_RT_MLOCK_REFUSED),
+                         ("affinity", lib.PZ_RT_AFFINITY_OK, lib.PZ_RT_AFFINITY_REFUSED)):
+        out[name] = "in force" if bits & ok else ("refused" if bits & no else "not asked")
+    out["timer_slack"] = "1 ns" if bits & lib.PZ_RT_SLACK_OK else "default"
+    return out
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    rate: float = 1000.0            # Hz
+    overrun_limit: int = 50         # consecutive late ticks that fault
+    x_min: float = -5e-6            # plausible sensor range, m
+    x_max: float = 45e-6
+    safe_u: float = 0.0             # V
+    ramp_rate: float = 300.0        # V/s towards the safe voltage
+    ring_seconds: float = 10.0      # telemetry ring length, s
+    rt_priority: int = 0            # SCHED_FIFO priority, 0 = do not ask
+    rt_mlock: bool = False
+    rt_cpu: int = -1
+
+
+class RtLoop:
+    """The loop over the simulated plant (the APT backend will plug into `backend`)."""
+
+    def __init__(self, cfg: LoopConfig, plant: Plant, ctrl: Controller) -> None:
+        if not 100.0 <= cfg.rate <= 20000.0:
+            raise ValueError(f"rate {cfg.rate:g} Hz is outside 100-20000 Hz")
+        self.cfg, self.plant, self.ctrl = cfg, plant, ctrl
+        cap = max(1024, int(cfg.ring_seconds * cfg.rate))
+        self.ring = np.zeros((cap, lib.PZ_REC_FIELDS))
+        L = ffi.new("pz_loop *")
+        L.period_ns = int(round(1e9 / cfg.rate))
+        L.overrun_limit = cfg.overrun_limit
+        L.x_min, L.x_max = cfg.x_min, cfg.x_max
+        L.safe_u, L.ramp_rate = cfg.safe_u, cfg.ramp_rate
+        L.rt_priority, L.rt_mlock, L.rt_cpu = cfg.rt_priority, int(cfg.rt_mlock), cfg.rt_cpu
+        L.backend.read = ffi.addressof(lib, "pz_sim_read")
+        L.backend.write = ffi.addressof(lib, "pz_sim_write")
+        L.backend.ctx = plant.struct
+        L.ctrl = ctrl.struct
+        L.ring = ffi.cast("double *", ffi.from_buffer(self.ring))
+        L.cap = cap
+        if lib.pz_loop_init(L) != lib.PZ_OK:
+            raise ValueError("loop configuration refused by the C core")
+        self.L = L
+        self._keep: list[Any] = []     # trajectory arrays the loop may still read
+        self._thread: threading.Thread | None = None
+        self.ticks_run = 0
+
+    # -- life cycle
+    def start(self) -> None:
+        def run() -> None:
+            self.ticks_run = lib.pz_loop_run(self.L)   # cffi releases the GIL here
+
+        self._thread = threading.Thread(target=run, name="piezod-loop", daemon=True)
+        self._thread.start()
+
+    def join(self, timeout: float | None = None) -> bool:
+        if self._thread is None:
+            return True
+        self._thread.join(timeout)
+        return not self._thread.is_alive()
+
+    @property
+    def alive(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    # -- requests
+    def request(self, bits: int) -> None:
+        lib.pz_loop_request(self.L, bits)
+
+    def queue(self, x: np.ndarray, v: np.ndarray, a: np.ndarray, start_tick: int,
+              traj_id: int) -> bool:
+        """Hand a trajectory to the loop; False while the previous one is still queued."""
+        arrs = [np.ascontiguousarray(q, dtype=np.float64) for q in (x, v, a)]
+        t = ffi.new("pz_traj *")
+        t.x, t.x1, t.x2 = (ffi.cast("double *", ffi.from_buffer(q)) for q in arrs)
+        t.n, t.start_tick, t.id = len(arrs[0]), start_tick, traj_id
+        if lib.pz_loop_set_traj(self.L, t) != lib.PZ_OK:
+            return False
+        self._keep.append((traj_id, arrs))
+        # arrays of trajectories that finished, or were replaced, are no longer read
+        done = self.L.traj_done_id
+        self._keep = [k for k in self._keep if k[0] > done or k[0] == self.L.traj_id]
+        return True
+
+    @property
+    def queued(self) -> bool:
+        return self.L.pending_seq != self.L.applied_seq
+
+    # -- reading
+    @property
+    def seq(self) -> int:
+        return lib.pz_loop_seq(self.L)
+
+    def records(self, start: int, stop: int) -> np.ndarray:
+        """Rows start..stop-1 of the ring (copied); start must still be in the ring."""
+        cap = len(self.ring)
+        if stop - start > cap:
+            raise ValueError("records overwritten")
+        idx = np.arange(start, stop) % cap
+        return self.ring[idx].copy()
+
+    def setpoint_state(self, at_tick: int) -> tuple[float, float, float]:
+        """The setpoint (m, m/s, m/s^2) the loop will have at `at_tick` if nothing changes."""
+        L = self.L
+        for tid, (x, v, a) in reversed(self._keep):
+            if tid == L.traj_id and L.traj_done_id != tid:
+                i = at_tick - L.active_start
+                if 0 <= i < len(x):
+                    return float(x[i]), float(v[i]), float(a[i])
+                if i >= len(x):
+                    return float(x[-1]), 0.0, 0.0
+        return float(L.x_hold), 0.0, 0.0
+
+    def timing(self) -> dict[str, Any]:
+        """Lateness of the wake-ups (period error) p50/p99/max in us, misses, compute max."""
+        hist = np.frombuffer(ffi.buffer(self.L.hist), dtype=np.int64).copy()
+        n = int(hist.sum())
+        out: dict[str, Any] = {"ticks": n, "misses": int(self.L.misses),
+                               "max_us": self.L.late_max_ns / 1e3,
+                               "compute_max_us": self.L.compute_max_ns / 1e3,
+                               "rt": rt_settings(self.L.rt_status)}
+        if n:
+            c = np.cumsum(hist)
+            out["p50_us"] = float(np.searchsorted(c, 0.5 * n) + 0.5)
+            out["p99_us"] = float(np.searchsorted(c, 0.99 * n) + 0.5)
+        else:
+            out["p50_us"] = out["p99_us"] = 0.0
+        return out
+
+    @property
+    def state(self) -> str:
+        return STATES[self.L.state]
+
+    @property
+    def fault(self) -> str | None:
+        return FAULTS.get(self.L.fault, f"fault {self.L.fault}")

@@ -1,0 +1,134 @@
+"""Setpoint trajectories for the loop: smooth moves and validation of uploaded samples.
+
+A trajectory is three float64 arrays x, x', x'' (m, m/s, m/s^2), one sample per tick.
+Moves are quintic polynomials between two states (position, velocity, acceleration), so
+x'' is continuous and the jerk bounded; their duration is the shortest that respects the
+velocity, acceleration and jerk limits.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Limits", "TrajectoryError", "quintic", "move_profile", "stop_profile",
+           "validate", "derivatives"]
+
+
+class TrajectoryError(ValueError):
+    """A trajectory breaks a limit; the message names the first offending sample."""
+
+    def __init__(self, message: str, index: int | None = None) -> None:
+        super().__init__(message)
+        self.index = index
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Position range (m), speed (m/s), acceleration (m/s^2), jerk (m/s^3), length (samples)."""
+
+    x_min: float = 0.5e-6
+    x_max: float = 37.5e-6
+    v_max: float = 1e-4
+    a_max: float = 1e-3
+    j_max: float = 0.05
+    max_samples: int = 2_000_000
+
+
+def quintic(s0: tuple[float, float, float], s1: tuple[float, float, float], duration: float,
+            rate: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Samples at `rate` Hz of the quintic from state s0 to s1 (m, m/s, m/s^2) in
+    `duration` s; the last sample is s1."""
+    T = duration
+    x0, v0, a0 = s0
+    x1, v1, a1 = s1
+    # coefficients of x(t) = sum c_i t^i with the six boundary conditions
+    c0, c1, c2 = x0, v0, a0 / 2
+    A = np.array([[T**3, T**4, T**5], [3 * T**2, 4 * T**3, 5 * T**4], [6 * T, 12 * T**2, 20 * T**3]])
+    b = np.array([x1 - (c0 + c1 * T + c2 * T * T), v1 - (c1 + 2 * c2 * T), a1 - 2 * c2])
+    c3, c4, c5 = np.linalg.solve(A, b)
+    n = max(1, int(math.ceil(T * rate)))
+    t = np.arange(1, n + 1) / rate
+    t[-1] = T
+    x = c0 + t * (c1 + t * (c2 + t * (c3 + t * (c4 + t * c5))))
+    v = c1 + t * (2 * c2 + t * (3 * c3 + t * (4 * c4 + t * 5 * c5)))
+    a = 2 * c2 + t * (6 * c3 + t * (12 * c4 + t * 20 * c5))
+    return x, v, a
+
+
+def move_profile(s0: tuple[float, float, float], target: float, lim: Limits,
+                 rate: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """From state s0 to rest at `target` (m) within the limits."""
+    d = abs(target - s0[0])
+    # rest-to-rest quintic peaks: v 1.875 d/T, a 5.774 d/T^2, jerk 60 d/T^3; add margin for
+    # a moving start
+    T = max(1.875 * d / lim.v_max, math.sqrt(5.774 * d / lim.a_max),
+            (60 * d / lim.j_max) ** (1 / 3), 4.0 / rate, 2 * abs(s0[1]) / lim.a_max)
+    for _ in range(20):
+        prof = quintic(s0, (target, 0.0, 0.0), T, rate)
+        if _within(prof, lim, rate):
+            return prof
+        T *= 1.25
+    return prof
+
+
+def stop_profile(s0: tuple[float, float, float], lim: Limits,
+                 rate: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Decelerate from state s0 to rest (m) as a constant deceleration would, smoothly."""
+    v = s0[1]
+    T = max(2 * abs(v) / lim.a_max, 4.0 / rate, math.sqrt(abs(s0[2]) / lim.j_max) * 4)
+    for _ in range(20):
+        target = min(max(s0[0] + v * T / 2, lim.x_min), lim.x_max)
+        prof = quintic(s0, (target, 0.0, 0.0), T, rate)
+        if _within(prof, lim, rate):
+            return prof
+        T *= 1.25
+    return prof
+
+
+def _within(prof, lim: Limits, rate: float) -> bool:
+    try:
+        validate(*prof, lim, rate)
+        return True
+    except TrajectoryError:
+        return False
+
+
+def validate(x: np.ndarray, v: np.ndarray, a: np.ndarray, lim: Limits, rate: float) -> None:
+    """Raise TrajectoryError naming the first sample that is not finite or breaks a limit."""
+    if not (x.shape == v.shape == a.shape and x.ndim == 1):
+        raise TrajectoryError("x, x' and x'' must be one-dimensional and of equal length")
+    if len(x) == 0:
+        raise TrajectoryError("the trajectory is empty")
+    if len(x) > lim.max_samples:
+        raise TrajectoryError(f"{len(x)} samples is over the cap of {lim.max_samples}")
+    checks = [
+        (~np.isfinite(x) | ~np.isfinite(v) | ~np.isfinite(a), "is not finite", None),
+        ((x < lim.x_min) | (x > lim.x_max), "is outside the position limits",
+         f"[{lim.x_min:g}, {lim.x_max:g}] m"),
+        (np.abs(v) > lim.v_max * (1 + 1e-9), "exceeds the velocity limit", f"{lim.v_max:g} m/s"),
+        (np.abs(a) > lim.a_max * (1 + 1e-9), "exceeds the acceleration limit",
+         f"{lim.a_max:g} m/s^2"),
+    ]
+    if len(a) > 1:
+        jerk = np.abs(np.diff(a)) * rate
+        checks.append((np.concatenate([[False], jerk > lim.j_max * (1 + 1e-6)]),
+                       "exceeds the jerk limit", f"{lim.j_max:g} m/s^3"))
+    for bad, what, limit in checks:
+        if bad.any():
+            i = int(np.argmax(bad))
+            lim_txt = f" {limit}" if limit else ""
+            raise TrajectoryError(
+                f"sample {i} (x = {x[i]:.6g} m, x' = {v[i]:.6g} m/s, x'' = {a[i]:.6g} m/s^2) "
+                f"{what}{lim_txt}", index=i)
+
+
+def derivatives(x: np.ndarray, rate: float) -> tuple[np.ndarray, np.ndarray]:
+    """x' and x'' of sampled positions (central differences), for uploads without them."""
+    if len(x) < 3:
+        return np.zeros_like(x), np.zeros_like(x)
+    v = np.gradient(x) * rate
+    a = np.gradient(v) * rate
+    return v, a
