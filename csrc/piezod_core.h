@@ -250,6 +250,8 @@ typedef struct {
     double x_hold, u;
     /* owner -> loop */
     int requests;
+    pz_ctrl_params pending_params;   /* bumpless retune, taken at a tick's start */
+    long long params_seq, params_applied;
     pz_traj pending;
     long long pending_seq, applied_seq;
     /* the loop's own */
@@ -264,6 +266,8 @@ void pz_loop_request(pz_loop *L, int bits);
  * PZ_EINVAL if the previous one has not been taken yet. */
 int pz_loop_set_traj(pz_loop *L, const pz_traj *t);
 long long pz_loop_seq(const pz_loop *L);
+/* Queue new controller parameters; PZ_EINVAL if the previous set is not taken yet. */
+int pz_loop_set_params(pz_loop *L, const pz_ctrl_params *p);
 long long pz_now_ns(void);
 /* the simulated backend over a pz_plant */
 int pz_sim_read(void *plant, double *x);

@@ -185,6 +185,12 @@ double pz_ctrl_step(pz_ctrl *c, double x, double xd, double xd1, double xd2)
         else if (p->kind == PZ_CTRL_SMCPE_PID)
             c->integ += e * T;
     }
+    /* beyond |lambda2 integ| = delta the switching term is saturated whatever the integral
+     * does: more would only wind up (after a large transient) and overshoot */
+    if (p->kind == PZ_CTRL_SMCPE_PID && p->switching == PZ_SW_SAT) {
+        double lim = p->delta / p->lambda2;
+        c->integ = clampd(c->integ, -lim, lim);
+    }
 
     /* the model h follows the voltage actually applied */
     c->u_prev = c->u;

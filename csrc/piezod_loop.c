@@ -53,6 +53,7 @@ int pz_loop_init(pz_loop *L)
     L->active_start = 0;
     L->requests = 0;
     L->pending_seq = L->applied_seq = 0;
+    L->params_seq = L->params_applied = 0;
     memset(&L->active, 0, sizeof L->active);
     L->u = L->ctrl->u;
     L->x_hold = L->ctrl->fx.z[0];
@@ -70,6 +71,15 @@ int pz_loop_set_traj(pz_loop *L, const pz_traj *t)
         return PZ_EINVAL;
     L->pending = *t;
     __atomic_store_n(&L->pending_seq, L->pending_seq + 1, __ATOMIC_RELEASE);
+    return PZ_OK;
+}
+
+int pz_loop_set_params(pz_loop *L, const pz_ctrl_params *p)
+{
+    if (__atomic_load_n(&L->params_applied, __ATOMIC_ACQUIRE) != L->params_seq)
+        return PZ_EINVAL;
+    L->pending_params = *p;
+    __atomic_store_n(&L->params_seq, L->params_seq + 1, __ATOMIC_RELEASE);
     return PZ_OK;
 }
 
@@ -143,6 +153,11 @@ static void take_requests(pz_loop *L, double x)
             L->traj_done_id = L->active.id;
         L->active.n = 0;
     }
+    if (__atomic_load_n(&L->params_seq, __ATOMIC_ACQUIRE) != L->params_applied) {
+        double xr = isfinite(x) ? x : L->x_hold;
+        pz_ctrl_retune(L->ctrl, &L->pending_params, xr, L->x_hold);
+        __atomic_store_n(&L->params_applied, L->params_applied + 1, __ATOMIC_RELEASE);
+    }
     if (req & PZ_REQ_STALL)
         sleep_until(pz_now_ns() + 20 * L->period_ns);
     /* a queued trajectory takes over at its start tick; the present one plays until then */
@@ -192,7 +207,9 @@ long long pz_loop_run(pz_loop *L)
         take_requests(L, x);
 
         double xd = L->x_hold, xd1 = 0.0, xd2 = 0.0;
+        long long tid = 0;   /* the trajectory this tick's setpoint came from */
         if (L->active.n > 0) {
+            tid = L->active.id;
             long i = (long)L->traj_index;
             xd = L->active.x[i];
             xd1 = L->active.x1[i];
@@ -231,7 +248,7 @@ long long pz_loop_run(pz_loop *L)
         r[8] = late * 1e-9;
         r[9] = (done - wake) * 1e-9;
         r[10] = (double)(L->ctrl->flags | (L->state << 8) | (L->fault << 12));
-        r[11] = (double)(L->active.n > 0 ? L->active.id : 0);
+        r[11] = (double)tid;
         __atomic_store_n(&L->seq, L->seq + 1, __ATOMIC_RELEASE);
         L->tick++;
         next += L->period_ns;

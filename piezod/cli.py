@@ -113,6 +113,106 @@ def _cmd_bench(a: argparse.Namespace) -> int:
     return 0
 
 
+def _runtime_dir(a: argparse.Namespace):
+    from pathlib import Path
+
+    from piezod.server import default_runtime_dir
+
+    return Path(a.runtime_dir) if a.runtime_dir else default_runtime_dir()
+
+
+def _cmd_run(a: argparse.Namespace) -> int:
+    import logging
+
+    from piezod.server import Daemon, DaemonConfig
+
+    logging.basicConfig(level=logging.INFO, format="piezod: %(message)s")
+    if not a.sim:
+        raise CliError("only the simulated plant is available yet: use --sim")
+    d = Daemon(DaemonConfig(runtime_dir=_runtime_dir(a), rate=a.rate, plant=a.plant,
+                            controller=a.controller, noise=a.noise, seed=a.seed))
+    try:
+        return d.serve(on_ready=lambda: print(
+            f"piezod: serving {a.plant} (simulated) at {a.rate:g} Hz in {d.cfg.runtime_dir}",
+            flush=True))
+    except RuntimeError as exc:
+        raise CliError(str(exc)) from None
+
+
+def _client(a: argparse.Namespace):
+    from piezod.client import Client
+
+    return Client(runtime_dir=_runtime_dir(a), timeout=a.timeout)
+
+
+def _cmd_status(a: argparse.Namespace) -> int:
+    with _client(a) as c:
+        st = c.status()
+    if a.json:
+        print(json.dumps(st))
+    else:
+        tm = st["timing"]
+        print(f"{st['state']} | {st['controller']} at {st['rate_hz']:g} Hz | "
+              f"position {st['position'] * 1e6:.4f} um, setpoint {st['setpoint'] * 1e6:.4f} um, "
+              f"{st['voltage']:.2f} V | jitter p99 {tm['p99_us']:.0f} us, misses {tm['misses']}"
+              + (f" | FAULT: {st['fault']}" if st["fault"] else ""))
+    return 0
+
+
+def _metres(text: str) -> float:
+    from piezod.units import UnitError, parse_quantity
+
+    try:
+        return float(text)
+    except ValueError:
+        pass
+    try:
+        return parse_quantity("position", text, "m")
+    except UnitError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _cmd_move(a: argparse.Namespace) -> int:
+    from piezod.client import DaemonError
+
+    with _client(a) as c:
+        try:
+            if c.status()["state"] == "idle":
+                c.enable()
+            r = c.move_to(a.x, wait=not a.no_wait)
+        except DaemonError as exc:
+            raise CliError(str(exc)) from None
+    print(f"moved to {a.x * 1e6:.4f} um in {r['duration']:.3f} s")
+    return 0
+
+
+def _cmd_trajectory(a: argparse.Namespace) -> int:
+    from piezod.client import DaemonError
+
+    with _client(a) as c:
+        try:
+            if c.status()["state"] == "idle":
+                c.enable()
+            if a.wait:
+                r = c.run_trajectory(a.name)
+                print(json.dumps({"id": r.id, "state": r.state, "iae": r.iae,
+                                  "max_abs": r.max_abs}) if a.json else
+                      f"trajectory {r.id} {r.state}: IAE {r.iae:.4e} m s, max |e| {r.max_abs * 1e6:.4f} um")
+            else:
+                info = c.load_trajectory(a.name)
+                s = c.call("start_trajectory", {"id": info["id"], "approach": True})
+                print(f"trajectory {s['id']} starts at {s['start_time']:.3f} s, lasts {s['duration']:.3f} s")
+        except DaemonError as exc:
+            raise CliError(str(exc)) from None
+    return 0
+
+
+def _cmd_shutdown(a: argparse.Namespace) -> int:
+    with _client(a) as c:
+        c.call("shutdown")
+    return 0
+
+
 def _parser() -> argparse.ArgumentParser:
     from piezod import references
     from piezod.params import PRESETS
@@ -148,6 +248,44 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--plot-dir", metavar="DIR")
     e.set_defaults(func=_cmd_experiments)
 
+    def client_opts(q: argparse.ArgumentParser) -> None:
+        q.add_argument("--runtime-dir", help="the daemon's runtime directory "
+                       "(default $RUNTIME_DIRECTORY, $XDG_RUNTIME_DIR/piezod, /run/piezod)")
+        q.add_argument("--timeout", type=_positive(float, "--timeout"), default=5.0,
+                       help="seconds to wait for an answer")
+
+    r = sub.add_parser("run", help="run the daemon")
+    r.add_argument("--sim", action="store_true", help="on the simulated plant")
+    r.add_argument("--rate", type=_positive(float, "--rate"), default=1000.0, help="loop rate, Hz")
+    r.add_argument("--plant", default="pk4fyc2")
+    r.add_argument("--controller", default="smcpe-pid", choices=["open", "pi", "smcpe", "smcpe-pid"])
+    r.add_argument("--noise", type=_nonneg_float, default=2e-9, help="sensor noise, m RMS")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--runtime-dir")
+    r.set_defaults(func=_cmd_run)
+
+    st = sub.add_parser("status", help="the daemon's state")
+    client_opts(st)
+    st.add_argument("--json", action="store_true")
+    st.set_defaults(func=_cmd_status)
+
+    mv = sub.add_parser("move", help="move to a position (metres, or e.g. '20 um')")
+    client_opts(mv)
+    mv.add_argument("x", type=_metres)
+    mv.add_argument("--no-wait", action="store_true")
+    mv.set_defaults(func=_cmd_move)
+
+    tj = sub.add_parser("trajectory", help="run a named reference")
+    client_opts(tj)
+    tj.add_argument("name", choices=references.NAMES)
+    tj.add_argument("--wait", action="store_true")
+    tj.add_argument("--json", action="store_true")
+    tj.set_defaults(func=_cmd_trajectory)
+
+    sd = sub.add_parser("shutdown", help="ramp the output down and stop the daemon")
+    client_opts(sd)
+    sd.set_defaults(func=_cmd_shutdown)
+
     b = sub.add_parser("bench", help="benchmarks that print figures")
     b.add_argument("what", choices=["core"])
     b.add_argument("--repeats", type=_positive(int, "--repeats"), default=7)
@@ -163,7 +301,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         return a.func(a)
-    except (ParamError, CliError, ValueError) as exc:
+    except (ParamError, CliError, ValueError, TimeoutError) as exc:
         print(f"piezod: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

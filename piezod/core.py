@@ -202,6 +202,13 @@ class Controller:
     def set_applied(self, u: float) -> None:
         lib.pz_ctrl_set_applied(self.struct, u)
 
+    def params_struct(self, cp: ControllerParams):
+        """The C parameter struct for `cp` on this controller's model, checked at its rate."""
+        cp.check_rate(self.rate)
+        p = _ctrl_params(cp, self.model)
+        _check(lib.pz_ctrl_check(p, 1.0 / self.rate), "controller parameters")
+        return p
+
     def retune(self, cp: ControllerParams, x: float, xd: float) -> None:
         cp.check_rate(self.rate)
         p = _ctrl_params(cp, self.model)

@@ -120,6 +120,11 @@ class RtLoop:
         self._keep = [k for k in self._keep if k[0] > done or k[0] == self.L.traj_id]
         return True
 
+    def set_params(self, params) -> bool:
+        """Queue controller parameters (a `pz_ctrl_params *`); applied bumplessly at the next
+        tick.  False while a previous set is still queued."""
+        return lib.pz_loop_set_params(self.L, params) == lib.PZ_OK
+
     @property
     def queued(self) -> bool:
         return self.L.pending_seq != self.L.applied_seq

@@ -180,6 +180,9 @@ class PyController:
                 self.integ -= cp.ki * e * T
             elif cp.kind == "smcpe-pid":
                 self.integ += e * T
+        if cp.kind == "smcpe-pid" and cp.switching == "sat":
+            lim = cp.delta / cp.lambda2     # no windup past the boundary layer
+            self.integ = min(max(self.integ, -lim), lim)
         self.u_prev, self.h_prev = self.u, self.h
         if cp.hysteresis_compensation:
             self.h = bw_advance(mod.hysteresis, self.h, u - self.u)

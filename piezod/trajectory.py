@@ -9,7 +9,7 @@ velocity, acceleration and jerk limits.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -27,14 +27,25 @@ class TrajectoryError(ValueError):
 
 @dataclass(frozen=True)
 class Limits:
-    """Position range (m), speed (m/s), acceleration (m/s^2), jerk (m/s^3), length (samples)."""
+    """What a trajectory may do: position range (m), speed (m/s), acceleration (m/s^2),
+    jerk (m/s^3), length (samples); and the gentler speed, acceleration and jerk that the
+    daemon's own moves (move_to, stop, approach) are planned with.
+
+    The move defaults suit the PK4FYC2 model: its slow pole (~5 rad/s) bounds how fast the
+    stack falls at 0 V, so faster moves downwards saturate the drive (and then overshoot)."""
 
     x_min: float = 0.5e-6
     x_max: float = 37.5e-6
-    v_max: float = 1e-4
-    a_max: float = 1e-3
-    j_max: float = 0.05
+    v_max: float = 1e-3
+    a_max: float = 0.1
+    j_max: float = 1e3
     max_samples: int = 2_000_000
+    move_v: float = 2e-5
+    move_a: float = 1e-4
+    move_j: float = 1e-2
+
+    def for_moves(self) -> "Limits":
+        return replace(self, v_max=self.move_v, a_max=self.move_a, j_max=self.move_j)
 
 
 def quintic(s0: tuple[float, float, float], s1: tuple[float, float, float], duration: float,
@@ -61,6 +72,7 @@ def quintic(s0: tuple[float, float, float], s1: tuple[float, float, float], dura
 def move_profile(s0: tuple[float, float, float], target: float, lim: Limits,
                  rate: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """From state s0 to rest at `target` (m) within the limits."""
+    lim = lim.for_moves()
     d = abs(target - s0[0])
     # rest-to-rest quintic peaks: v 1.875 d/T, a 5.774 d/T^2, jerk 60 d/T^3; add margin for
     # a moving start
@@ -77,10 +89,11 @@ def move_profile(s0: tuple[float, float, float], target: float, lim: Limits,
 def stop_profile(s0: tuple[float, float, float], lim: Limits,
                  rate: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Decelerate from state s0 to rest (m) as a constant deceleration would, smoothly."""
+    lim_all, lim = lim, lim.for_moves()
     v = s0[1]
     T = max(2 * abs(v) / lim.a_max, 4.0 / rate, math.sqrt(abs(s0[2]) / lim.j_max) * 4)
     for _ in range(20):
-        target = min(max(s0[0] + v * T / 2, lim.x_min), lim.x_max)
+        target = min(max(s0[0] + v * T / 2, lim_all.x_min), lim_all.x_max)
         prof = quintic(s0, (target, 0.0, 0.0), T, rate)
         if _within(prof, lim, rate):
             return prof
@@ -89,15 +102,19 @@ def stop_profile(s0: tuple[float, float, float], lim: Limits,
 
 
 def _within(prof, lim: Limits, rate: float) -> bool:
+    # dynamic limits only: a move may start outside the position limits (e.g. from rest at
+    # 0 V before the first move); its target is checked by the caller
     try:
-        validate(*prof, lim, rate)
+        validate(*prof, lim, rate, positions=False)
         return True
     except TrajectoryError:
         return False
 
 
-def validate(x: np.ndarray, v: np.ndarray, a: np.ndarray, lim: Limits, rate: float) -> None:
-    """Raise TrajectoryError naming the first sample that is not finite or breaks a limit."""
+def validate(x: np.ndarray, v: np.ndarray, a: np.ndarray, lim: Limits, rate: float,
+             positions: bool = True) -> None:
+    """Raise TrajectoryError naming the first sample that is not finite or breaks a limit
+    (the position limits too unless positions=False)."""
     if not (x.shape == v.shape == a.shape and x.ndim == 1):
         raise TrajectoryError("x, x' and x'' must be one-dimensional and of equal length")
     if len(x) == 0:
@@ -105,8 +122,9 @@ def validate(x: np.ndarray, v: np.ndarray, a: np.ndarray, lim: Limits, rate: flo
     if len(x) > lim.max_samples:
         raise TrajectoryError(f"{len(x)} samples is over the cap of {lim.max_samples}")
     checks = [
-        (~np.isfinite(x) | ~np.isfinite(v) | ~np.isfinite(a), "is not finite", None),
-        ((x < lim.x_min) | (x > lim.x_max), "is outside the position limits",
+        (~np.isfinite(x), "is not finite", None),   # before x' and x'' derived from it
+        (~np.isfinite(v) | ~np.isfinite(a), "is not finite", None),
+        (((x < lim.x_min) | (x > lim.x_max)) & positions, "is outside the position limits",
          f"[{lim.x_min:g}, {lim.x_max:g}] m"),
         (np.abs(v) > lim.v_max * (1 + 1e-9), "exceeds the velocity limit", f"{lim.v_max:g} m/s"),
         (np.abs(a) > lim.a_max * (1 + 1e-9), "exceeds the acceleration limit",

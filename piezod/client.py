@@ -1,0 +1,255 @@
+"""Python client of the daemon: `with Client() as c: c.move_to(20e-6)`.
+
+All quantities SI (metres, seconds, volts).  Requests go over a DEALER socket with a
+timeout; after a timeout the socket is reopened (a daemon that restarted is reconnected to)
+and the request is retried with the same id, which the daemon does not execute twice.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator
+
+import msgpack
+import numpy as np
+import zmq
+
+from piezod.protocol import array_frame, decode_reply, encode_request
+from piezod.server import default_runtime_dir, endpoints
+
+__all__ = ["Client", "DaemonError", "DaemonTimeout", "TelemetryBlock", "TrajectoryResult"]
+
+
+class DaemonError(RuntimeError):
+    """The daemon answered with an error {code, name, message}."""
+
+    def __init__(self, code: int, name: str, message: str) -> None:
+        super().__init__(f"{name} ({code}): {message}")
+        self.code, self.name, self.message = code, name, message
+
+
+class DaemonTimeout(TimeoutError):
+    """No answer from the daemon in time."""
+
+
+@dataclass
+class TelemetryBlock:
+    seq: int              # sequence number of the first row
+    t0: float             # daemon time of the first row, s
+    data: np.ndarray      # rows x fields
+    fields: list[str]
+    gap: int              # rows missed before this block (0 when none)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.data[:, self.fields.index(name)]
+
+
+@dataclass
+class TrajectoryResult:
+    id: int
+    state: str
+    t: np.ndarray         # s
+    x: np.ndarray         # m
+    x_d: np.ndarray       # m
+    u: np.ndarray         # V
+
+    @property
+    def e(self) -> np.ndarray:
+        return self.x - self.x_d
+
+    @property
+    def iae(self) -> float:
+        """Integral of |e| over the run, m s."""
+        dt = float(np.median(np.diff(self.t))) if len(self.t) > 1 else 0.0
+        return float(np.sum(np.abs(self.e)) * dt)
+
+    @property
+    def max_abs(self) -> float:
+        return float(np.max(np.abs(self.e))) if len(self.e) else 0.0
+
+
+class Client:
+    def __init__(self, endpoint: str | None = None, runtime_dir: str | os.PathLike | None = None,
+                 timeout: float = 5.0, retries: int = 2) -> None:
+        rd = Path(runtime_dir) if runtime_dir else default_runtime_dir()
+        cmd, tel = endpoints(rd)
+        self.endpoint = endpoint or cmd
+        self.telemetry_endpoint = tel
+        self.timeout, self.retries = timeout, retries
+        self.ctx = zmq.Context.instance()
+        self._ids = itertools.count(1)
+        self._prefix = f"{os.getpid()}-{id(self):x}-"
+        self.sock: zmq.Socket | None = None
+        self._open()
+
+    def _open(self) -> None:
+        if self.sock is not None:
+            self.sock.close(0)
+        self.sock = self.ctx.socket(zmq.DEALER)
+        self.sock.setsockopt(zmq.LINGER, 0)
+        self.sock.connect(self.endpoint)
+
+    def close(self) -> None:
+        if self.sock is not None:
+            self.sock.close(0)
+            self.sock = None
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ requests
+    def call(self, cmd: str, params: dict[str, Any] | None = None,
+             frames: list[bytes] | None = None, timeout: float | None = None) -> Any:
+        """Send one command, return its result or raise DaemonError / DaemonTimeout."""
+        rid = self._prefix + str(next(self._ids))
+        msg = [encode_request(rid, cmd, params), *(frames or [])]
+        wait = self.timeout if timeout is None else timeout
+        for attempt in range(self.retries + 1):
+            assert self.sock is not None
+            self.sock.send_multipart(msg, copy=False)
+            deadline = time.monotonic() + wait
+            while True:
+                left = deadline - time.monotonic()
+                if left <= 0 or not self.sock.poll(int(left * 1000) + 1):
+                    break
+                rep = decode_reply(self.sock.recv_multipart()[0])
+                if rep.get("id") != rid:
+                    continue              # a late answer to an earlier, timed-out request
+                if rep.get("ok"):
+                    return rep.get("result")
+                err = rep.get("error", {})
+                raise DaemonError(err.get("code", 0), err.get("name", "?"), err.get("message", ""))
+            self._open()                  # Lazy Pirate: a fresh socket, then retry
+        raise DaemonTimeout(f"no answer to {cmd!r} from {self.endpoint} in {wait:g} s "
+                            f"({self.retries + 1} tries)")
+
+    def hello(self) -> dict[str, Any]:
+        return self.call("hello")
+
+    def status(self) -> dict[str, Any]:
+        return self.call("status")
+
+    def enable(self) -> dict[str, Any]:
+        return self.call("enable_output")
+
+    def disable(self) -> dict[str, Any]:
+        return self.call("disable_output")
+
+    def wait_trajectory(self, tid: int, timeout: float, poll: float = 0.02) -> dict[str, Any]:
+        deadline = time.monotonic() + timeout
+        while True:
+            st = self.call("trajectory_status", {"id": tid})
+            if st["state"] in ("done", "cancelled"):
+                return st
+            if time.monotonic() > deadline:
+                raise DaemonTimeout(f"trajectory {tid} still {st['state']} after {timeout:g} s")
+            time.sleep(poll)
+
+    def move_to(self, x: float, wait: bool = True, timeout: float = 30.0) -> dict[str, Any]:
+        """Move the setpoint to x (m) along a smooth profile; with wait, until it is there."""
+        r = self.call("move_to", {"x": float(x)})
+        if wait:
+            self.wait_trajectory(r["id"], timeout=r["duration"] + timeout)
+        return r
+
+    def stop(self) -> dict[str, Any]:
+        return self.call("stop")
+
+    def abort(self) -> dict[str, Any]:
+        return self.call("abort")
+
+    def load_trajectory(self, name: str | None = None, x: np.ndarray | None = None,
+                        v: np.ndarray | None = None, a: np.ndarray | None = None,
+                        **params: Any) -> dict[str, Any]:
+        """A named reference (with its parameters) or sampled positions x (m) at the loop
+        rate, optionally with x' (m/s) and x'' (m/s^2)."""
+        if name is not None:
+            return self.call("load_trajectory", {"name": name, "params": params})
+        if x is None:
+            raise ValueError("give a name or x")
+        frames, p = [], {}
+        for key, arr in (("x", x), ("v", v), ("a", a)):
+            if arr is not None:
+                head, buf = array_frame(np.asarray(arr, dtype="<f8"))
+                frames.append(buf)
+                p[key] = {"frame": len(frames), **head}
+        return self.call("load_trajectory", p, frames=frames, timeout=max(self.timeout, 30.0))
+
+    def run_trajectory(self, name: str | None = None, x: np.ndarray | None = None,
+                       approach: bool = True, timeout: float = 60.0,
+                       **params: Any) -> TrajectoryResult:
+        """Upload, start, wait, and return the recorded tracking of the run."""
+        info = self.load_trajectory(name, x=x, **params)
+        sub = self.subscribe(timeout=max(2.0, self.timeout))
+        started = self.call("start_trajectory", {"id": info["id"], "approach": approach})
+        deadline = time.monotonic() + started["duration"] + timeout
+        rows, fields, state, check = [], None, "queued", 0.0
+        # the daemon's own telemetry, filtered by trajectory id, is the record of the run
+        for block in sub:
+            fields = block.fields
+            rows.append(block.data[block["traj"] == info["id"]])
+            if time.monotonic() >= check:
+                state = self.call("trajectory_status", {"id": info["id"]})["state"]
+                check = time.monotonic() + 0.2
+            if state in ("done", "cancelled") and not len(rows[-1]):
+                break
+            if time.monotonic() > deadline:
+                sub.close()
+                raise DaemonTimeout(f"trajectory {info['id']} still {state} after its deadline")
+        sub.close()
+        data = np.concatenate(rows)[int(started.get("approach", 0) or 0):]
+        f = fields or []
+        return TrajectoryResult(id=info["id"], state=state, t=data[:, f.index("t")],
+                                x=data[:, f.index("x")], x_d=data[:, f.index("x_d")],
+                                u=data[:, f.index("u")])
+
+    # ------------------------------------------------------------------ telemetry
+    def subscribe(self, topic: bytes = b"telemetry/", timeout: float | None = None
+                  ) -> Iterator[TelemetryBlock]:
+        """Telemetry blocks as they arrive; `gap` says how many rows were missed before each."""
+        sub = self.ctx.socket(zmq.SUB)
+        sub.setsockopt(zmq.LINGER, 0)
+        sub.setsockopt(zmq.RCVHWM, 100000)
+        sub.setsockopt(zmq.SUBSCRIBE, topic)
+        sub.connect(self.telemetry_endpoint)
+        expect: int | None = None
+        try:
+            while True:
+                if timeout is not None and not sub.poll(int(timeout * 1000)):
+                    raise DaemonTimeout(f"no telemetry in {timeout:g} s")
+                parts = sub.recv_multipart()
+                if parts[0] != b"telemetry/":
+                    continue
+                hdr = msgpack.unpackb(parts[1], raw=False)
+                data = np.frombuffer(parts[2], dtype=hdr["dtype"]).reshape(hdr["shape"])
+                gap = 0 if expect is None else hdr["seq"] - expect
+                expect = hdr["seq"] + hdr["n"]
+                yield TelemetryBlock(seq=hdr["seq"], t0=hdr["t0"], data=data,
+                                     fields=hdr["fields"], gap=gap)
+        finally:
+            sub.close(0)
+
+    def record(self, seconds: float, path: str | os.PathLike) -> Path:
+        """Record `seconds` of telemetry to an npz file (with units and gap count)."""
+        from piezod.loop import RECORD_FIELDS
+
+        blocks, gaps, t_end = [], 0, None
+        for b in self.subscribe(timeout=max(2.0, self.timeout)):
+            if blocks:
+                gaps += max(0, b.gap)
+            blocks.append(b.data)
+            t_end = t_end if t_end is not None else b.t0 + seconds
+            if b.t0 + len(b.data) / max(1, self.hello()["rate_hz"]) >= t_end:
+                break
+        data = np.concatenate(blocks)
+        path = Path(path)
+        np.savez_compressed(path, data=data, fields=np.array([f for f, _ in RECORD_FIELDS]),
+                            units=np.array([u for _, u in RECORD_FIELDS]), gaps=gaps)
+        return path

@@ -1,0 +1,512 @@
+"""The daemon: the C loop in its own thread, ZeroMQ commands (ROUTER) and telemetry (PUB).
+
+The main thread serves sockets with bounded work per poll; the loop thread runs in C
+without the GIL, so nothing here can delay a tick.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import fcntl
+import logging
+import os
+import signal
+import stat
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import msgpack
+import numpy as np
+import zmq
+
+from piezod import __version__, core, references
+from piezod._core import lib
+from piezod.gains import default_gains
+from piezod.loop import RECORD_FIELDS, LoopConfig, RtLoop
+from piezod.params import CONTROLLER_KINDS, ControllerParams, ParamError, PlantOptions, load_preset
+from piezod.protocol import (PROTOCOL_VERSION, MAX_MESSAGE, Code, ProtocolError, array_frame,
+                             decode_request, encode_reply, frame_array)
+from piezod.trajectory import Limits, TrajectoryError, move_profile, stop_profile, validate
+
+__all__ = ["DaemonConfig", "Daemon", "default_runtime_dir", "endpoints"]
+
+log = logging.getLogger("piezod")
+
+
+def default_runtime_dir() -> Path:
+    """$RUNTIME_DIRECTORY (systemd), else $XDG_RUNTIME_DIR/piezod, else /run/piezod."""
+    if os.environ.get("RUNTIME_DIRECTORY"):
+        return Path(os.environ["RUNTIME_DIRECTORY"].split(":")[0])
+    if os.environ.get("XDG_RUNTIME_DIR"):
+        return Path(os.environ["XDG_RUNTIME_DIR"]) / "piezod"
+    return Path("/run/piezod")
+
+
+def endpoints(runtime_dir: Path) -> tuple[str, str]:
+    """The command and telemetry endpoints of the daemon that owns `runtime_dir`."""
+    return f"ipc://{runtime_dir}/command.sock", f"ipc://{runtime_dir}/telemetry.sock"
+
+
+@dataclass
+class DaemonConfig:
+    runtime_dir: Path
+    rate: float = 1000.0                 # Hz
+    plant: str = "pk4fyc2"
+    controller: str = "smcpe-pid"
+    noise: float = 2e-9                  # sensor noise of the simulated plant, m RMS
+    seed: int = 0
+    safe_u: float = 0.0                  # V
+    ramp_rate: float = 300.0             # V/s
+    telemetry_hz: float = 20.0           # batches per second
+    status_hz: float = 2.0
+    start_lead: float = 0.02             # s between a command and the tick a move starts at
+    limits: Limits = dataclasses.field(default_factory=Limits)
+    loop: LoopConfig | None = None
+
+
+class Daemon:
+    def __init__(self, cfg: DaemonConfig) -> None:
+        self.cfg = cfg
+        self.rate = cfg.rate
+        preset = load_preset(cfg.plant)
+        self.preset = preset
+        if cfg.controller not in CONTROLLER_KINDS:
+            raise ParamError(f"controller must be one of {', '.join(CONTROLLER_KINDS)}")
+        self.cp = preset.gains.get(cfg.controller) or default_gains(cfg.controller)
+        self.cp.check_rate(cfg.rate)
+        # the simulated actuator starts at rest at the safe voltage, output disabled
+        x0 = core.curve_eval(preset.plant.curve, cfg.safe_u)
+        self.plant = core.Plant(preset.plant, PlantOptions(noise_rms=cfg.noise), cfg.rate,
+                                x0=x0, seed=cfg.seed)
+        self.ctrl = core.Controller(self.cp, preset.model, cfg.rate, x0, self.plant.u0)
+        lc = cfg.loop or LoopConfig(rate=cfg.rate, safe_u=cfg.safe_u, ramp_rate=cfg.ramp_rate)
+        self.loop = RtLoop(lc, self.plant, self.ctrl)
+        self.trajs: dict[int, dict[str, Any]] = {}
+        self.next_id = 1
+        self.replies: collections.OrderedDict[tuple[bytes, Any], list[bytes]] = collections.OrderedDict()
+        self.stats = {"requests": 0, "errors": 0, "dropped": 0, "published": 0, "deduplicated": 0}
+        self.clients: dict[bytes, float] = {}
+        self._stop = False
+        self._lock_fd: int | None = None
+        self.handlers: dict[str, Callable[[dict[str, Any], list[bytes]], Any]] = {
+            "hello": self.c_hello, "describe": self.c_hello, "status": self.c_status,
+            "get_controller": self.c_get_controller, "set_controller": self.c_set_controller,
+            "move_to": self.c_move_to, "stop": self.c_stop, "abort": self.c_abort,
+            "load_trajectory": self.c_load_trajectory, "start_trajectory": self.c_start_trajectory,
+            "cancel_trajectory": self.c_cancel_trajectory,
+            "trajectory_status": self.c_trajectory_status,
+            "enable_output": self.c_enable, "disable_output": self.c_disable,
+            "clear_fault": self.c_clear_fault, "snapshot": self.c_snapshot,
+            "shutdown": self.c_shutdown,
+        }
+
+    # ------------------------------------------------------------------ set-up
+    def _take_runtime_dir(self) -> None:
+        d = self.cfg.runtime_dir
+        d.mkdir(parents=True, exist_ok=True)
+        fd = os.open(d / "piezod.lock", os.O_RDWR | os.O_CREAT, 0o660)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise RuntimeError(f"another piezod holds {d} (lock {d / 'piezod.lock'})") from None
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        self._lock_fd = fd
+
+    def bind(self) -> None:
+        self._take_runtime_dir()
+        self.ctx = zmq.Context()
+        cmd_ep, tel_ep = endpoints(self.cfg.runtime_dir)
+        self.router = self.ctx.socket(zmq.ROUTER)
+        self.router.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE)
+        self.router.setsockopt(zmq.LINGER, 0)
+        self.router.setsockopt(zmq.ROUTER_HANDOVER, 1)
+        self.router.bind(cmd_ep)
+        self.pub = self.ctx.socket(zmq.PUB)
+        self.pub.setsockopt(zmq.SNDHWM, 1000)
+        self.pub.setsockopt(zmq.LINGER, 0)
+        self.pub.bind(tel_ep)
+        for ep in (cmd_ep, tel_ep):
+            os.chmod(ep[len("ipc://"):], stat.S_IRUSR | stat.S_IWUSR | stat.S_IRGRP | stat.S_IWGRP)
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def tick(self) -> int:
+        return int(self.loop.L.tick)
+
+    def _need_running(self) -> None:
+        st = self.loop.state
+        if st == "fault":
+            raise ProtocolError(Code.FAULT, f"the loop is in fault ({self.loop.fault}): clear_fault first")
+        if st != "running":
+            raise ProtocolError(Code.NOT_ENABLED, f"the output is {st}: enable_output first")
+
+    def _new_traj(self, x, v, a, kind: str) -> int:
+        tid = self.next_id
+        self.next_id += 1
+        self.trajs[tid] = {"x": x, "v": v, "a": a, "kind": kind, "state": "loaded",
+                           "start_tick": None, "n": len(x)}
+        # keep the registry bounded: forget finished ones beyond the last 100
+        done = [k for k, t in self.trajs.items() if t["state"] in ("done", "cancelled", "loaded")]
+        for k in done[:-100]:
+            del self.trajs[k]
+        return tid
+
+    def _refresh_trajs(self) -> None:
+        """queued -> running when the loop has switched to it; running -> done when the loop
+        finished it or went on to a newer one (ids only grow)."""
+        L = self.loop.L
+        for tid, t in self.trajs.items():
+            if t["state"] == "queued" and L.traj_id >= tid:
+                t["state"] = "running"
+            if t["state"] == "running" and (L.traj_done_id >= tid or L.traj_id > tid):
+                t["state"] = "done"
+
+    def _cancel_running(self) -> None:
+        for t in self.trajs.values():
+            if t["state"] in ("queued", "running"):
+                t["state"] = "cancelled"
+
+    def _queue(self, tid: int, start_tick: int) -> dict[str, Any]:
+        t = self.trajs[tid]
+        deadline = time.monotonic() + 1.0
+        while not self.loop.queue(t["x"], t["v"], t["a"], start_tick, tid):
+            if time.monotonic() > deadline:
+                raise ProtocolError(Code.BUSY, "the loop has not taken the previous trajectory yet")
+            time.sleep(0.001)
+        self._cancel_running()
+        t["state"], t["start_tick"] = "queued", start_tick
+        t["end_tick"] = start_tick + t["n"]
+        return {"id": tid, "start_time": start_tick / self.rate, "duration": t["n"] / self.rate,
+                "samples": t["n"]}
+
+    def _start_tick(self, at: float | None = None) -> int:
+        lead = self.tick + max(2, int(self.cfg.start_lead * self.rate))
+        return lead if at is None else max(lead, int(round(at * self.rate)))
+
+    def _float(self, params: dict[str, Any], key: str, default: float | None = None) -> float:
+        v = params.get(key, default)
+        if v is None:
+            raise ProtocolError(Code.BAD_PARAMS, f"missing parameter {key!r}")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+            raise ProtocolError(Code.BAD_PARAMS, f"{key} must be a finite number")
+        return float(v)
+
+    # ------------------------------------------------------------------ commands
+    def c_hello(self, p, frames):
+        lim = self.cfg.limits
+        return {"protocol": PROTOCOL_VERSION, "version": __version__, "rate_hz": self.rate,
+                "backend": "sim", "plant": self.preset.name,
+                "commands": sorted(self.handlers), "controllers": list(CONTROLLER_KINDS),
+                "references": list(references.NAMES),
+                "units": {"position": "m", "velocity": "m/s", "acceleration": "m/s^2",
+                          "voltage": "V", "time": "s"},
+                "limits": {"x_min": lim.x_min, "x_max": lim.x_max, "v_max": lim.v_max,
+                           "a_max": lim.a_max, "j_max": lim.j_max, "max_samples": lim.max_samples,
+                           "u_min": self.cp.u_min, "u_max": self.cp.u_max, "slew": self.cp.slew},
+                "telemetry": {"fields": [f for f, _ in RECORD_FIELDS],
+                              "units": [u for _, u in RECORD_FIELDS]}}
+
+    def status(self) -> dict[str, Any]:
+        self._refresh_trajs()
+        L = self.loop.L
+        seq = self.loop.seq
+        last = self.loop.records(seq - 1, seq)[0] if seq else np.full(len(RECORD_FIELDS), np.nan)
+        active = {k: v["state"] for k, v in self.trajs.items() if v["state"] in ("queued", "running")}
+        run = next((k for k, s in active.items() if s == "running"), None)
+        traj = None
+        if run is not None:
+            t = self.trajs[run]
+            traj = {"id": run, "state": "running", "progress": min(1.0, L.traj_index / t["n"])}
+        now = time.monotonic()
+        return {"state": self.loop.state, "fault": self.loop.fault,
+                "output_enabled": self.loop.state == "running",
+                "time": float(self.tick / self.rate), "seq": int(seq), "rate_hz": self.rate,
+                "controller": self.cp.kind, "position": float(last[1]), "setpoint": float(last[2]),
+                "error": float(last[3]), "voltage": float(last[5]), "trajectory": traj,
+                "queued": [k for k, s in active.items() if s == "queued"],
+                "timing": self.loop.timing(),
+                "clients": sum(1 for t in self.clients.values() if now - t < 10.0),
+                "server": dict(self.stats)}
+
+    def c_status(self, p, frames):
+        return self.status()
+
+    def c_get_controller(self, p, frames):
+        return self.cp.to_dict()
+
+    def c_set_controller(self, p, frames):
+        self._refresh_trajs()
+        if any(t["state"] in ("queued", "running") for t in self.trajs.values()):
+            busy = [k for k, t in self.trajs.items() if t["state"] in ("queued", "running")]
+            raise ProtocolError(Code.BUSY, f"trajectory {busy[0]} is {self.trajs[busy[0]]['state']}: "
+                                f"change the controller while holding")
+        allowed = set(self.cp.to_dict())
+        extra = sorted(set(p) - allowed)
+        if extra:
+            raise ProtocolError(Code.BAD_PARAMS, f"unknown parameter {extra[0]!r}")
+        kw = {}
+        for k, v in p.items():
+            want = type(getattr(self.cp, k))
+            if want is float and isinstance(v, int) and not isinstance(v, bool):
+                v = float(v)
+            if not isinstance(v, want) or (want is float and not np.isfinite(v)):
+                raise ProtocolError(Code.BAD_PARAMS, f"{k} must be {want.__name__}")
+            kw[k] = v
+        base = self.cp if kw.get("kind", self.cp.kind) == self.cp.kind else default_gains(kw["kind"])
+        new = dataclasses.replace(base, **kw)
+        try:
+            struct = self.ctrl.params_struct(new)
+        except (ParamError, core.CoreError) as exc:
+            raise ProtocolError(Code.BAD_PARAMS, str(exc)) from None
+        if not self.loop.set_params(struct):
+            raise ProtocolError(Code.BUSY, "the previous controller change is not applied yet")
+        self._keep_params = struct
+        self.cp = new
+        return new.to_dict()
+
+    def c_move_to(self, p, frames):
+        self._need_running()
+        x = self._float(p, "x")
+        lim = self.cfg.limits
+        if not lim.x_min <= x <= lim.x_max:
+            raise ProtocolError(Code.LIMIT, f"x = {x:.6g} m is outside the position limits [{lim.x_min:g}, {lim.x_max:g}] m")
+        start = self._start_tick()
+        prof = move_profile(self.loop.setpoint_state(start), x, lim, self.rate)
+        tid = self._new_traj(*prof, kind="move")
+        return self._queue(tid, start)
+
+    def c_stop(self, p, frames):
+        self._need_running()
+        start = self._start_tick()
+        prof = stop_profile(self.loop.setpoint_state(start), self.cfg.limits, self.rate)
+        tid = self._new_traj(*prof, kind="stop")
+        return self._queue(tid, start)
+
+    def c_abort(self, p, frames):
+        self.loop.request(lib.PZ_REQ_HOLD)
+        self._cancel_running()
+        return {"held": True}
+
+    def c_load_trajectory(self, p, frames):
+        lim = self.cfg.limits
+        if "name" in p:
+            name, args = p["name"], p.get("params", {})
+            if not isinstance(name, str) or name not in references.NAMES:
+                raise ProtocolError(Code.BAD_PARAMS, f"name must be one of {', '.join(references.NAMES)}")
+            if not isinstance(args, dict):
+                raise ProtocolError(Code.BAD_PARAMS, "params must be a map")
+            ref = references.make(name)
+            try:
+                ref = dataclasses.replace(ref, **{k: (tuple(v) if isinstance(v, list) else v)
+                                                  for k, v in args.items()})
+            except (TypeError, ValueError) as exc:
+                raise ProtocolError(Code.BAD_PARAMS, f"{name}: {exc}") from None
+            _, x, v, a = ref.sample(self.rate)
+        elif "x" in p:
+            x = frame_array(p["x"], frames, "x")
+            if "v" in p and "a" in p:
+                v, a = frame_array(p["v"], frames, "v"), frame_array(p["a"], frames, "a")
+            else:
+                from piezod.trajectory import derivatives
+
+                v, a = derivatives(x, self.rate)
+        else:
+            raise ProtocolError(Code.BAD_PARAMS, "give either name (a named reference) or x (samples)")
+        try:
+            validate(x, v, a, lim, self.rate)
+        except TrajectoryError as exc:
+            raise ProtocolError(Code.LIMIT, str(exc)) from None
+        tid = self._new_traj(np.array(x), np.array(v), np.array(a), kind="upload")
+        return {"id": tid, "samples": len(x), "duration": len(x) / self.rate}
+
+    def _traj(self, p) -> tuple[int, dict[str, Any]]:
+        tid = p.get("id")
+        if not isinstance(tid, int) or tid not in self.trajs:
+            raise ProtocolError(Code.NOT_FOUND, f"no trajectory with id {tid!r}")
+        return tid, self.trajs[tid]
+
+    def c_start_trajectory(self, p, frames):
+        self._need_running()
+        tid, t = self._traj(p)
+        if t["state"] != "loaded":
+            raise ProtocolError(Code.BUSY, f"trajectory {tid} is {t['state']}")
+        at = p.get("at")
+        if at is not None:
+            at = self._float(p, "at")
+        start = self._start_tick(at)
+        s0 = self.loop.setpoint_state(start)
+        dx, dv = abs(t["x"][0] - s0[0]), abs(t["v"][0] - s0[1])
+        if dx > 5e-9 or dv > 1e-6:
+            if not p.get("approach", False):
+                raise ProtocolError(Code.LIMIT, (
+                    f"the trajectory starts at {t['x'][0]:.6g} m, {t['v'][0]:.3g} m/s; the setpoint "
+                    f"at its start will be {s0[0]:.6g} m, {s0[1]:.3g} m/s: pass approach=true "
+                    f"for an approach move"))
+            ax, av, aa = move_profile(s0, float(t["x"][0]), self.cfg.limits, self.rate)
+            if abs(t["v"][0]) > 1e-6:
+                raise ProtocolError(Code.LIMIT, "an approach move needs a trajectory that starts at rest")
+            t["approach"] = len(ax)
+            t["x"], t["v"], t["a"] = (np.concatenate([ax, t["x"]]), np.concatenate([av, t["v"]]),
+                                      np.concatenate([aa, t["a"]]))
+            t["n"] = len(t["x"])
+        out = self._queue(tid, start)
+        out["approach"] = t.get("approach", 0)
+        return out
+
+    def c_cancel_trajectory(self, p, frames):
+        tid, t = self._traj(p)
+        if t["state"] in ("queued", "running"):
+            return self.c_stop({}, frames)
+        raise ProtocolError(Code.BUSY, f"trajectory {tid} is {t['state']}")
+
+    def c_trajectory_status(self, p, frames):
+        self._refresh_trajs()
+        tid, t = self._traj(p)
+        L = self.loop.L
+        progress = 0.0
+        if t["state"] == "running":
+            progress = min(1.0, L.traj_index / t["n"])
+        elif t["state"] == "done":
+            progress = 1.0
+        return {"id": tid, "state": t["state"], "progress": progress, "samples": t["n"],
+                "start_time": None if t["start_tick"] is None else t["start_tick"] / self.rate}
+
+    def c_enable(self, p, frames):
+        if self.loop.state == "fault":
+            raise ProtocolError(Code.FAULT, f"the loop is in fault ({self.loop.fault}): clear_fault first")
+        self.loop.request(lib.PZ_REQ_ENABLE)
+        return self._await_state("running")
+
+    def c_disable(self, p, frames):
+        self.loop.request(lib.PZ_REQ_HOLD | lib.PZ_REQ_DISABLE)
+        self._cancel_running()
+        return self._await_state("idle")
+
+    def c_clear_fault(self, p, frames):
+        if self.loop.state != "fault":
+            return {"state": self.loop.state}
+        self.loop.request(lib.PZ_REQ_CLEAR_FAULT)
+        return self._await_state("idle")
+
+    def _await_state(self, want: str) -> dict[str, Any]:
+        deadline = time.monotonic() + 0.5
+        while self.loop.state != want and time.monotonic() < deadline:
+            time.sleep(0.0005)
+        return {"state": self.loop.state}
+
+    def c_snapshot(self, p, frames):
+        secs = self._float(p, "seconds", 1.0)
+        n = int(min(max(secs, 0.0) * self.rate, len(self.loop.ring) - 1, self.loop.seq))
+        seq = self.loop.seq
+        rows = self.loop.records(seq - n, seq)
+        head, buf = array_frame(rows)
+        return {"seq": seq - n, "fields": [f for f, _ in RECORD_FIELDS],
+                "units": [u for _, u in RECORD_FIELDS], **head, "data": buf}
+
+    def c_shutdown(self, p, frames):
+        self._stop = True
+        return {"shutting_down": True}
+
+    # ------------------------------------------------------------------ serving
+    def _handle(self, frames: list[bytes]) -> None:
+        ident = frames[0]
+        rest = frames[1:]
+        delim = []
+        if rest and rest[0] == b"":        # a REQ client: keep its delimiter
+            delim, rest = [b""], rest[1:]
+        self.stats["requests"] += 1
+        self.clients[ident] = time.monotonic()
+        rid: Any = None
+        try:
+            rid, cmd, params, extra = decode_request(rest)
+            key = (ident, rid)
+            if key in self.replies:           # a retry: answer again, do not execute twice
+                self.stats["deduplicated"] += 1
+                self.router.send_multipart([ident, *delim, *self.replies[key]])
+                return
+            h = self.handlers.get(cmd)
+            if h is None:
+                raise ProtocolError(Code.UNKNOWN_COMMAND, f"unknown command {cmd!r}")
+            reply = [encode_reply(rid, h(params, extra))]
+        except ProtocolError as exc:
+            self.stats["errors"] += 1
+            reply = [encode_reply(rid, error=exc)]
+            key = None
+        except Exception as exc:   # a bug in a handler: report it, keep serving
+            log.exception("command failed")
+            self.stats["errors"] += 1
+            reply = [encode_reply(rid, error=ProtocolError(Code.INTERNAL, f"{type(exc).__name__}: {exc}"))]
+            key = None
+        if key is not None:
+            self.replies[key] = reply
+            while len(self.replies) > 1000:
+                self.replies.popitem(last=False)
+        self.router.send_multipart([ident, *delim, *reply])
+
+    def _publish(self) -> None:
+        seq = self.loop.seq
+        start = self._pub_seq
+        if seq - start > len(self.loop.ring) - 1:       # fell behind the ring: count the loss
+            lost = seq - start - (len(self.loop.ring) - 1)
+            self.stats["dropped"] += lost
+            start += lost
+        if seq > start:
+            rows = self.loop.records(start, seq)
+            head, buf = array_frame(rows)
+            hdr = {"seq": int(start), "n": int(seq - start), "t0": float(rows[0, 0]),
+                   "rate": self.rate, "fields": [f for f, _ in RECORD_FIELDS], **head}
+            self.pub.send_multipart([b"telemetry/", msgpack.packb(hdr), buf], copy=False)
+            self.stats["published"] += 1
+            self._pub_seq = seq
+
+    def serve(self, on_ready: Callable[[], None] | None = None) -> int:
+        """Run until SIGTERM/SIGINT or `shutdown`; ramps the output down, returns 0."""
+        self.bind()
+        self._pub_seq = 0
+        self.loop.start()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda *_: setattr(self, "_stop", True))
+        poller = zmq.Poller()
+        poller.register(self.router, zmq.POLLIN)
+        next_tel = next_status = time.monotonic()
+        if on_ready:
+            on_ready()
+        try:
+            while not self._stop and self.loop.alive:
+                events = dict(poller.poll(timeout=5))
+                if self.router in events:
+                    for _ in range(50):       # bounded work per pass
+                        try:
+                            frames = self.router.recv_multipart(zmq.NOBLOCK)
+                        except zmq.Again:
+                            break
+                        self._handle(frames)
+                now = time.monotonic()
+                if now >= next_tel:
+                    self._publish()
+                    next_tel = now + 1.0 / self.cfg.telemetry_hz
+                if now >= next_status:
+                    self.pub.send_multipart([b"status/", msgpack.packb(self.status())])
+                    next_status = now + 1.0 / self.cfg.status_hz
+        finally:
+            self.loop.request(lib.PZ_REQ_HOLD | lib.PZ_REQ_SHUTDOWN)
+            deadline = time.monotonic() + 150.0 / self.cfg.ramp_rate + 2.0
+            while self.loop.alive and time.monotonic() < deadline:
+                self._publish()
+                time.sleep(0.02)
+            self.loop.join(1.0)
+            self._publish()
+            try:
+                self.pub.send_multipart([b"status/", msgpack.packb(self.status())])
+            except zmq.ZMQError:
+                pass
+            time.sleep(0.05)            # let the last telemetry leave
+            self.router.close(0)
+            self.pub.close(0)
+            self.ctx.term()
+        return 0 if not self.loop.alive else 1

@@ -1,0 +1,252 @@
+"""End to end: a real daemon subprocess on the simulated plant, real ZeroMQ sockets."""
+
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+
+import msgpack
+import numpy as np
+import pytest
+import zmq
+
+from piezod.client import Client, DaemonError
+from piezod.protocol import Code, encode_request
+
+RATE = 1000.0
+
+
+def start_daemon(runtime_dir, *extra):
+    proc = subprocess.Popen([sys.executable, "-m", "piezod.cli", "run", "--sim", "--rate",
+                             str(RATE), "--runtime-dir", str(runtime_dir), *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=tempfile.gettempdir())
+    # ready when it answers hello (bounded by a deadline, not a fixed sleep)
+    deadline = time.monotonic() + 20
+    with Client(runtime_dir=runtime_dir, timeout=0.5, retries=0) as c:
+        while True:
+            try:
+                c.hello()
+                return proc
+            except TimeoutError:
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    out, err = proc.communicate(timeout=5)
+                    raise RuntimeError(f"daemon did not come up: {err}")
+
+
+def stop_daemon(proc):
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+@pytest.fixture(scope="module")
+def daemon(tmp_path_factory):
+    rd = tmp_path_factory.mktemp("rt")
+    proc = start_daemon(rd)
+    yield rd
+    stop_daemon(proc)
+
+
+@pytest.fixture
+def client(daemon):
+    with Client(runtime_dir=daemon, timeout=5.0) as c:
+        if c.status()["state"] != "running":
+            c.enable()
+        yield c
+
+
+def test_hello_describes_protocol_units_limits(client):
+    h = client.hello()
+    assert h["protocol"] == 1 and h["backend"] == "sim" and h["rate_hz"] == RATE
+    assert h["units"]["position"] == "m" and h["limits"]["u_max"] == 150.0
+    assert "move_to" in h["commands"] and "smcpe-pid" in h["controllers"]
+
+
+def test_move_to_arrives(client):
+    r = client.move_to(20e-6, wait=True)
+    assert r["duration"] < 4.0
+    st = client.status()
+    assert st["state"] == "running"
+    assert abs(st["setpoint"] - 20e-6) < 1e-12
+    assert abs(st["position"] - 20e-6) < 0.1e-6
+
+
+@pytest.mark.parametrize("name,bound", [("sine", 5e-7), ("ramp", 3e-7)])
+def test_paper_references_track(client, name, bound):
+    r = client.run_trajectory(name)
+    assert r.state == "done"
+    assert len(r.x) == pytest.approx(15.0 * RATE, rel=0.02)
+    # simulated at 1 kHz the daemon tracks like `piezod simulate` (~1e-7 m s); loose bound
+    assert r.iae < bound
+    assert r.max_abs < 0.2e-6
+
+
+def test_telemetry_is_gap_free_and_ordered(client):
+    blocks = []
+    client.move_to(10e-6, wait=False)
+    for b in client.subscribe(timeout=2.0):
+        blocks.append(b)
+        if len(blocks) >= 15:
+            break
+    assert all(b.gap == 0 for b in blocks[1:])
+    seqs = [b.seq for b in blocks]
+    assert seqs == sorted(seqs)
+    t = np.concatenate([b["t"] for b in blocks])
+    np.testing.assert_allclose(np.diff(t), 1.0 / RATE, rtol=1e-6)
+
+
+def raw(daemon, frames):
+    ctx = zmq.Context.instance()
+    s = ctx.socket(zmq.DEALER)
+    s.setsockopt(zmq.LINGER, 0)
+    s.connect(f"ipc://{daemon}/command.sock")
+    s.send_multipart(frames)
+    assert s.poll(5000), "no reply"
+    rep = msgpack.unpackb(s.recv_multipart()[0], raw=False)
+    s.close()
+    return rep
+
+
+@pytest.mark.parametrize("frames,code", [
+    ([b"\xc1\xc1garbage"], Code.BAD_MESSAGE),
+    ([msgpack.packb([1, 2, 3])], Code.BAD_MESSAGE),
+    ([msgpack.packb({"v": 9, "id": 1, "cmd": "status"})], Code.BAD_VERSION),
+    ([msgpack.packb({"v": 1, "id": 1.5, "cmd": "status"})], Code.BAD_MESSAGE),
+    ([encode_request(7, "teleport")], Code.UNKNOWN_COMMAND),
+    ([encode_request(8, "move_to", {})], Code.BAD_PARAMS),
+    ([encode_request(9, "move_to", {"x": "far"})], Code.BAD_PARAMS),
+    ([encode_request(10, "move_to", {"x": 1.0})], Code.LIMIT),
+    ([encode_request(11, "load_trajectory", {"name": "zigzag"})], Code.BAD_PARAMS),
+    ([encode_request(12, "load_trajectory", {"x": {"frame": 1, "dtype": "<f8", "shape": [4]}}),
+      b"\x00" * 31], Code.BAD_PARAMS),
+    ([encode_request(13, "start_trajectory", {"id": 99999})], Code.NOT_FOUND),
+    ([encode_request(14, "set_controller", {"lambda2": -1.0})], Code.BAD_PARAMS),
+    ([encode_request(15, "set_controller", {"warp": 9})], Code.BAD_PARAMS),
+])
+def test_bad_input_gets_its_error_and_the_daemon_stays_healthy(daemon, client, frames, code):
+    before = client.status()
+    rep = raw(daemon, frames)
+    assert rep["ok"] is False and rep["error"]["code"] == int(code), rep
+    after = client.status()
+    assert after["state"] == before["state"] == "running"
+    deadline = time.monotonic() + 2.0            # the loop keeps ticking
+    while client.status()["seq"] <= before["seq"]:
+        assert time.monotonic() < deadline
+
+
+def test_rejected_trajectory_names_the_first_bad_sample_and_changes_nothing(client):
+    x = np.full(500, 15e-6)
+    x[123] = np.nan
+    with pytest.raises(DaemonError) as ei:
+        client.load_trajectory(x=x)
+    assert ei.value.code == Code.LIMIT and "sample 123" in ei.value.message
+    x[123] = 99e-6
+    with pytest.raises(DaemonError, match="sample 123 .* outside the position limits"):
+        client.load_trajectory(x=x)
+    st = client.status()
+    assert st["trajectory"] is None and st["queued"] == []
+
+
+def test_uploaded_samples_run_with_an_approach(client):
+    client.move_to(12e-6, wait=True)
+    t = np.arange(2000) / RATE
+    x = 15e-6 + 2e-6 * (1 - np.cos(2 * np.pi * 0.5 * t))
+    with pytest.raises(DaemonError, match="approach=true"):
+        info = client.load_trajectory(x=x)
+        client.call("start_trajectory", {"id": info["id"]})
+    r = client.run_trajectory(x=x, approach=True)
+    assert r.state == "done" and len(r.x) == 2000 and r.max_abs < 0.2e-6
+
+
+def test_retried_request_is_not_executed_twice(daemon, client):
+    req = encode_request("same-id-1", "load_trajectory", {"name": "sine"})
+    a, b = raw(daemon, [req]), raw(daemon, [req])
+    # one DEALER per call has a new identity, so use one socket for the retry
+    ctx = zmq.Context.instance()
+    s = ctx.socket(zmq.DEALER)
+    s.setsockopt(zmq.LINGER, 0)
+    s.connect(f"ipc://{daemon}/command.sock")
+    ids = []
+    for _ in range(2):
+        s.send_multipart([encode_request("same-id-2", "load_trajectory", {"name": "sine"})])
+        assert s.poll(5000)
+        ids.append(msgpack.unpackb(s.recv(), raw=False)["result"]["id"])
+    s.close()
+    assert ids[0] == ids[1]
+    assert a["result"]["id"] != b["result"]["id"]   # different clients: two uploads
+
+
+def test_req_clients_work_too(daemon):
+    ctx = zmq.Context.instance()
+    s = ctx.socket(zmq.REQ)
+    s.setsockopt(zmq.LINGER, 0)
+    s.connect(f"ipc://{daemon}/command.sock")
+    s.send(encode_request(1, "hello"))
+    assert s.poll(5000)
+    assert msgpack.unpackb(s.recv(), raw=False)["result"]["protocol"] == 1
+    s.close()
+
+
+def test_controller_changes_only_while_holding(client):
+    info = client.load_trajectory("sine")
+    client.call("start_trajectory", {"id": info["id"], "approach": True})
+    with pytest.raises(DaemonError) as ei:
+        client.call("set_controller", {"eta": 3.0})
+    assert ei.value.code == Code.BUSY
+    client.call("cancel_trajectory", {"id": info["id"]})
+    deadline = time.monotonic() + 5
+    while True:
+        st = client.status()
+        if st["trajectory"] is None and not st["queued"]:
+            break
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    r = client.call("set_controller", {"kind": "smcpe"})
+    assert r["kind"] == "smcpe" and client.call("get_controller")["kind"] == "smcpe"
+    client.move_to(18e-6, wait=True)
+    assert abs(client.status()["position"] - 18e-6) < 0.1e-6
+    client.call("set_controller", {"kind": "smcpe-pid"})
+
+
+def test_second_daemon_on_the_same_runtime_dir_fails_clearly(daemon):
+    r = subprocess.run([sys.executable, "-m", "piezod.cli", "run", "--sim", "--runtime-dir",
+                        str(daemon)], capture_output=True, text=True, timeout=30,
+                       cwd=tempfile.gettempdir())
+    assert r.returncode == 2 and "another piezod holds" in r.stderr
+
+
+def test_sigterm_ramps_the_output_down_and_exits_0(tmp_path):
+    proc = start_daemon(tmp_path)
+    try:
+        with Client(runtime_dir=tmp_path) as c:
+            c.enable()
+            c.move_to(30e-6, wait=True)
+            assert c.status()["voltage"] > 60.0
+            sub = c.subscribe(timeout=3.0)
+            next(sub)
+            proc.send_signal(signal.SIGTERM)
+            u, state = [], []
+            try:
+                for b in sub:
+                    u.extend(b["u"])
+                    state.extend((b["flags"].astype(int) >> 8) & 0xF)
+                    if u and u[-1] == 0.0:
+                        break
+            except TimeoutError:
+                pass
+        assert proc.wait(timeout=10) == 0
+        u, state = np.array(u), np.array(state)
+        down = u[state == 3]                     # PZ_STATE_SHUTDOWN
+        assert u[-1] == 0.0 and down[0] > 60.0
+        # ramped at the configured 300 V/s, not dropped in one tick
+        assert np.max(np.abs(np.diff(down))) <= 300.0 / RATE + 1e-9
+        assert len(down) >= 0.2 * RATE
+    finally:
+        stop_daemon(proc)
