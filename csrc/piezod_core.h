@@ -272,5 +272,7 @@ long long pz_now_ns(void);
 /* the simulated backend over a pz_plant */
 int pz_sim_read(void *plant, double *x);
 int pz_sim_write(void *plant, double u);
-/* C reference loop for the benchmark: n absolute-deadline waits, lateness (ns) out */
-int pz_ref_loop(long long period_ns, long n, long long *late_ns);
+/* C reference loop for the benchmark: n absolute-deadline waits with the loop's timer
+ * slack (and SCHED_FIFO at rt_priority if > 0) on the calling thread; lateness (ns) out.
+ * Returns the PZ_RT_* bits in force. */
+int pz_ref_loop(long long period_ns, long n, long long *late_ns, int rt_priority);

@@ -256,10 +256,15 @@ long long pz_loop_run(pz_loop *L)
     return L->tick;
 }
 
-int pz_ref_loop(long long period_ns, long n, long long *late_ns)
+int pz_ref_loop(long long period_ns, long n, long long *late_ns, int rt_priority)
 {
     if (period_ns <= 0 || n < 0 || !late_ns)
         return PZ_EINVAL;
+    pz_loop cfg;
+    memset(&cfg, 0, sizeof cfg);
+    cfg.rt_priority = rt_priority;
+    cfg.rt_cpu = -1;
+    int st = rt_setup(&cfg);
     long long next = pz_now_ns() + period_ns;
     for (long i = 0; i < n; i++) {
         sleep_until(next);
@@ -267,5 +272,5 @@ int pz_ref_loop(long long period_ns, long n, long long *late_ns)
         late_ns[i] = l > 0 ? l : 0;
         next += period_ns;
     }
-    return PZ_OK;
+    return st;
 }

@@ -75,3 +75,67 @@ def bench_core(repeats: int = 7, plant: str = "pk4fyc2", rate: float = 10000.0,
         "plant": plant,
         "substeps": opts.substeps_for(preset.plant, rate),
     }
+
+
+def _period_stats(wake_s: np.ndarray, period: float) -> dict[str, Any]:
+    """Period error = |interval between consecutive wake-ups - period|, in us; a miss is a
+    wake-up more than one period after its deadline (or an interval over two periods)."""
+    err = np.abs(np.diff(wake_s) - period) * 1e6
+    return {"p50_us": float(np.percentile(err, 50)), "p99_us": float(np.percentile(err, 99)),
+            "max_us": float(err.max()), "ticks": int(len(wake_s))}
+
+
+def bench_loop(rate: float = 1000.0, seconds: float = 5.0, rt_priority: int = 0) -> dict[str, Any]:
+    """Period error (lateness of each wake-up past its deadline) of the daemon's loop on the
+    simulated plant, beside a C loop doing only the same absolute-deadline waits and a naive
+    Python `time.sleep(period)` loop, run one after the other in this process."""
+    import threading
+    import time as _time
+
+    from piezod._core import ffi, lib
+    from piezod.loop import LoopConfig, RtLoop, rt_settings
+
+    n = int(rate * seconds)
+    period = 1.0 / rate
+    ideal = np.arange(n) * period
+    # (a) the C reference, on a thread of its own like the daemon's loop
+    late = np.zeros(n, dtype=np.int64)
+    out: dict[str, Any] = {}
+
+    def ref() -> None:
+        out["rt"] = lib.pz_ref_loop(int(round(1e9 / rate)), n,
+                                    ffi.cast("long long *", ffi.from_buffer(late)), rt_priority)
+
+    th = threading.Thread(target=ref)
+    th.start()
+    th.join()
+    c_ref = _period_stats(ideal + late * 1e-9, period)
+    c_ref["misses"] = int(np.sum(late * 1e-9 > period))
+    # (b) the daemon's loop: C loop thread + simulated plant + SMCPE-PID, closed loop
+    preset = load_preset("pk4fyc2")
+    x0 = 10e-6
+    pl = core.Plant(preset.plant, PlantOptions(noise_rms=2e-9), rate, x0=x0)
+    ct = core.Controller(default_gains("smcpe-pid"), preset.model, rate, x0, pl.u0)
+    loop = RtLoop(LoopConfig(rate=rate, ring_seconds=seconds + 1, rt_priority=rt_priority,
+                             safe_u=pl.u0), pl, ct)
+    loop.start()
+    loop.request(lib.PZ_REQ_ENABLE)
+    while loop.seq < n:
+        _time.sleep(0.05)
+    loop.request(lib.PZ_REQ_SHUTDOWN)
+    loop.join(5.0)
+    rows = loop.records(0, n)
+    daemon = _period_stats(ideal + rows[:, 8], period)
+    daemon["misses"] = int(np.sum(rows[:, 8] > period))
+    tm = loop.timing()
+    daemon["rt"], daemon["compute_max_us"] = tm["rt"], tm["compute_max_us"]
+    # (c) naive Python: sleep one period each time
+    wake = np.empty(n)
+    for i in range(n):
+        _time.sleep(period)
+        wake[i] = _time.monotonic()
+    naive = _period_stats(wake, period)
+    naive["misses"] = int(np.sum(np.diff(wake) > 2 * period))
+    return {"rate_hz": rate, "seconds": seconds, "daemon": daemon, "c_reference": c_ref,
+            "naive": naive, "c_reference_rt": rt_settings(out.get("rt", 0)),
+            "p99_ratio": daemon["p99_us"] / max(c_ref["p99_us"], 1e-3)}

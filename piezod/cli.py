@@ -98,8 +98,22 @@ def _cmd_experiments(a: argparse.Namespace) -> int:
 
 
 def _cmd_bench(a: argparse.Namespace) -> int:
-    from piezod.bench import bench_core
+    from piezod.bench import bench_core, bench_loop
 
+    if a.what == "loop":
+        r = bench_loop(rate=a.rate, seconds=a.seconds, rt_priority=a.rt_priority)
+        if a.json:
+            print(json.dumps(r))
+            return 0
+        print(f"period error at {r['rate_hz']:g} Hz over {r['seconds']:g} s "
+              f"(|interval between wake-ups - period|):")
+        for k in ("daemon", "c_reference", "naive"):
+            v = r[k]
+            print(f"  {k:12s} p50 {v['p50_us']:8.1f} us  p99 {v['p99_us']:8.1f} us  "
+                  f"max {v['max_us']:9.1f} us  misses {v['misses']:6d} / {v['ticks']}")
+        print(f"  daemon p99 / C p99 = {r['p99_ratio']:.2f}")
+        print(f"  real-time settings: {r['daemon']['rt']}")
+        return 0
     r = bench_core(repeats=a.repeats)
     if a.json:
         print(json.dumps(r))
@@ -287,7 +301,10 @@ def _parser() -> argparse.ArgumentParser:
     sd.set_defaults(func=_cmd_shutdown)
 
     b = sub.add_parser("bench", help="benchmarks that print figures")
-    b.add_argument("what", choices=["core"])
+    b.add_argument("what", choices=["core", "loop"])
+    b.add_argument("--rate", type=_positive(float, "--rate"), default=1000.0, help="loop, Hz")
+    b.add_argument("--seconds", type=_positive(float, "--seconds"), default=5.0, help="loop, s")
+    b.add_argument("--rt-priority", type=int, default=0, help="loop: SCHED_FIFO priority to ask for")
     b.add_argument("--repeats", type=_positive(int, "--repeats"), default=7)
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=_cmd_bench)
