@@ -151,6 +151,16 @@ def _cmd_run(a: argparse.Namespace) -> int:
             flush=True))
     except RuntimeError as exc:
         raise CliError(str(exc)) from None
+    except OSError as exc:
+        raise CliError(f"{exc.filename or d.cfg.runtime_dir}: {exc.strerror} "
+                       f"(choose another place with --runtime-dir)") from None
+
+
+def _cmd_record(a: argparse.Namespace) -> int:
+    with _client(a) as c:
+        path = c.record(a.seconds, a.file)
+    print(f"recorded {a.seconds:g} s to {path}")
+    return 0
 
 
 def _client(a: argparse.Namespace):
@@ -295,6 +305,12 @@ def _parser() -> argparse.ArgumentParser:
     tj.add_argument("--wait", action="store_true")
     tj.add_argument("--json", action="store_true")
     tj.set_defaults(func=_cmd_trajectory)
+
+    rc = sub.add_parser("record", help="record telemetry to an npz file")
+    client_opts(rc)
+    rc.add_argument("--seconds", type=_positive(float, "--seconds"), required=True)
+    rc.add_argument("file")
+    rc.set_defaults(func=_cmd_record)
 
     sd = sub.add_parser("shutdown", help="ramp the output down and stop the daemon")
     client_opts(sd)

@@ -237,19 +237,22 @@ class Client:
             sub.close(0)
 
     def record(self, seconds: float, path: str | os.PathLike) -> Path:
-        """Record `seconds` of telemetry to an npz file (with units and gap count)."""
+        """Record `seconds` of every tick's telemetry to an npz file: `data` (rows x
+        fields), `fields`, `units`, `rate` (Hz) and `gaps` (rows missed, 0 when complete)."""
         from piezod.loop import RECORD_FIELDS
 
-        blocks, gaps, t_end = [], 0, None
+        rate = float(self.hello()["rate_hz"])
+        want = int(round(seconds * rate))
+        blocks, gaps, have = [], 0, 0
         for b in self.subscribe(timeout=max(2.0, self.timeout)):
             if blocks:
                 gaps += max(0, b.gap)
             blocks.append(b.data)
-            t_end = t_end if t_end is not None else b.t0 + seconds
-            if b.t0 + len(b.data) / max(1, self.hello()["rate_hz"]) >= t_end:
+            have += len(b.data)
+            if have >= want:
                 break
-        data = np.concatenate(blocks)
+        data = np.concatenate(blocks)[:want]
         path = Path(path)
         np.savez_compressed(path, data=data, fields=np.array([f for f, _ in RECORD_FIELDS]),
-                            units=np.array([u for _, u in RECORD_FIELDS]), gaps=gaps)
+                            units=np.array([u for _, u in RECORD_FIELDS]), rate=rate, gaps=gaps)
         return path

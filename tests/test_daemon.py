@@ -250,3 +250,23 @@ def test_sigterm_ramps_the_output_down_and_exits_0(tmp_path):
         assert len(down) >= 0.2 * RATE
     finally:
         stop_daemon(proc)
+
+
+def test_record_cli_writes_every_tick(daemon, tmp_path):
+    out = tmp_path / "rec.npz"
+    r = subprocess.run([sys.executable, "-m", "piezod.cli", "record", "--seconds", "0.5",
+                        "--runtime-dir", str(daemon), str(out)], capture_output=True, text=True,
+                       timeout=30, cwd=tempfile.gettempdir())
+    assert r.returncode == 0, r.stderr
+    d = np.load(out)
+    assert d["data"].shape == (500, 12) and int(d["gaps"]) == 0 and float(d["rate"]) == RATE
+    t = d["data"][:, list(d["fields"]).index("t")]
+    np.testing.assert_allclose(np.diff(t), 1 / RATE, rtol=1e-6)
+    assert list(d["units"])[list(d["fields"]).index("u")] == "V"
+
+
+def test_client_commands_without_a_daemon_time_out_clearly(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "piezod.cli", "status", "--runtime-dir",
+                        str(tmp_path), "--timeout", "0.3"], capture_output=True, text=True,
+                       timeout=30, cwd=tempfile.gettempdir())
+    assert r.returncode == 2 and "no answer to 'status'" in r.stderr
