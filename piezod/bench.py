@@ -139,3 +139,100 @@ def bench_loop(rate: float = 1000.0, seconds: float = 5.0, rt_priority: int = 0)
     return {"rate_hz": rate, "seconds": seconds, "daemon": daemon, "c_reference": c_ref,
             "naive": naive, "c_reference_rt": rt_settings(out.get("rt", 0)),
             "p99_ratio": daemon["p99_us"] / max(c_ref["p99_us"], 1e-3)}
+
+
+def bench_loop_load(rate: float = 1000.0, seconds: float = 10.0,
+                    rt_priority: int = 0) -> dict[str, Any]:
+    """The daemon (a subprocess) unloaded, then while 4 subscribers read its telemetry and a
+    client uploads a 1,000,000-sample trajectory and polls status at 100 Hz.  Period error
+    from the daemon's own per-tick lateness record; also the status round trip."""
+    import subprocess
+    import sys
+    import tempfile
+    import threading
+    import time as _time
+
+    from piezod.client import Client
+
+    rd = tempfile.mkdtemp(prefix="piezod-bench-")
+    proc = subprocess.Popen([sys.executable, "-m", "piezod.cli", "run", "--sim", "--rate",
+                             str(rate), "--runtime-dir", rd, "--rt-priority", str(rt_priority)],
+                            stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, cwd=tempfile.gettempdir())
+    try:
+        with Client(runtime_dir=rd, timeout=0.5, retries=0) as c:
+            deadline = _time.monotonic() + 20
+            while True:
+                try:
+                    c.hello()
+                    break
+                except TimeoutError:
+                    if _time.monotonic() > deadline:
+                        raise
+        main = Client(runtime_dir=rd, timeout=10.0)
+        main.enable()
+        main.move_to(15e-6)
+
+        def late_over(secs: float) -> np.ndarray:
+            rows, have, want = [], 0, int(secs * rate)
+            for b in main.subscribe(timeout=5.0):
+                rows.append(b["late"])
+                have += len(b["late"])
+                if have >= want:
+                    break
+            return np.concatenate(rows)[:want]
+
+        def stats(late: np.ndarray) -> dict[str, Any]:
+            err = np.abs(np.diff(late)) * 1e6
+            return {"p50_us": float(np.percentile(err, 50)), "p99_us": float(np.percentile(err, 99)),
+                    "max_us": float(err.max()), "misses": int(np.sum(late > 1.0 / rate)),
+                    "ticks": int(len(late))}
+
+        rt = main.status()["timing"]["rt"]
+        unloaded = stats(late_over(seconds))
+        stop = threading.Event()
+        got = [0] * 4
+        rtt: list[float] = []
+
+        def subscriber(k: int) -> None:
+            with Client(runtime_dir=rd) as s:
+                for b in s.subscribe(timeout=5.0):
+                    got[k] += len(b.data)
+                    if stop.is_set():
+                        break
+
+        def uploader() -> None:
+            with Client(runtime_dir=rd, timeout=60.0) as u:
+                x = 15e-6 + 1e-6 * np.sin(np.arange(1_000_000) / rate * 2 * np.pi * 0.5)
+                while not stop.is_set():
+                    u.load_trajectory(x=x)
+
+        def poller() -> None:
+            with Client(runtime_dir=rd) as p:
+                while not stop.is_set():
+                    t0 = _time.perf_counter()
+                    p.status()
+                    rtt.append(_time.perf_counter() - t0)
+                    _time.sleep(0.01)
+
+        threads = [threading.Thread(target=subscriber, args=(k,)) for k in range(4)]
+        threads += [threading.Thread(target=uploader), threading.Thread(target=poller)]
+        for t in threads:
+            t.start()
+        _time.sleep(0.5)
+        loaded = stats(late_over(seconds))
+        stop.set()
+        for t in threads:
+            t.join(30)
+        main.call("shutdown")
+        main.close()
+        proc.wait(timeout=20)
+        r = np.array(rtt) * 1e3
+        return {"rate_hz": rate, "seconds": seconds, "unloaded": unloaded, "loaded": loaded, "rt": rt,
+                "p99_ratio": loaded["p99_us"] / max(unloaded["p99_us"], 1e-3),
+                "status_rtt_ms": {"p50": float(np.median(r)), "p99": float(np.percentile(r, 99)),
+                                  "n": int(len(r))},
+                "subscriber_rows": got}
+    finally:
+        if proc.poll() is None:
+            proc.kill()

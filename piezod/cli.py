@@ -100,6 +100,24 @@ def _cmd_experiments(a: argparse.Namespace) -> int:
 def _cmd_bench(a: argparse.Namespace) -> int:
     from piezod.bench import bench_core, bench_loop
 
+    if a.what == "loop" and a.load:
+        from piezod.bench import bench_loop_load
+
+        r = bench_loop_load(rate=a.rate, seconds=a.seconds, rt_priority=a.rt_priority)
+        if a.json:
+            print(json.dumps(r))
+            return 0
+        print(f"daemon at {r['rate_hz']:g} Hz, {r['seconds']:g} s each, period error:")
+        for k in ("unloaded", "loaded"):
+            v = r[k]
+            print(f"  {k:9s} p50 {v['p50_us']:8.1f} us  p99 {v['p99_us']:8.1f} us  "
+                  f"max {v['max_us']:9.1f} us  misses {v['misses']:6d} / {v['ticks']}")
+        print(f"  loaded p99 / unloaded p99 = {r['p99_ratio']:.2f}  (4 subscribers, "
+              f"1e6-sample uploads, status at 100 Hz)")
+        q = r["status_rtt_ms"]
+        print(f"  status round trip: median {q['p50']:.2f} ms, p99 {q['p99']:.2f} ms ({q['n']} calls)")
+        print(f"  real-time settings: {r['rt']}")
+        return 0
     if a.what == "loop":
         r = bench_loop(rate=a.rate, seconds=a.seconds, rt_priority=a.rt_priority)
         if a.json:
@@ -143,17 +161,33 @@ def _cmd_run(a: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="piezod: %(message)s")
     if not a.sim:
         raise CliError("only the simulated plant is available yet: use --sim")
+    from piezod.loop import LoopConfig
+
+    lc = LoopConfig(rate=a.rate, rt_priority=a.rt_priority, rt_mlock=a.mlock, rt_cpu=a.cpu)
     d = Daemon(DaemonConfig(runtime_dir=_runtime_dir(a), rate=a.rate, plant=a.plant,
-                            controller=a.controller, noise=a.noise, seed=a.seed))
+                            controller=a.controller, noise=a.noise, seed=a.seed, loop=lc))
     try:
-        return d.serve(on_ready=lambda: print(
-            f"piezod: serving {a.plant} (simulated) at {a.rate:g} Hz in {d.cfg.runtime_dir}",
-            flush=True))
+        return d.serve(on_ready=lambda: _ready(d, a))
     except RuntimeError as exc:
         raise CliError(str(exc)) from None
     except OSError as exc:
         raise CliError(f"{exc.filename or d.cfg.runtime_dir}: {exc.strerror} "
                        f"(choose another place with --runtime-dir)") from None
+
+
+def _ready(d, a: argparse.Namespace) -> None:
+    import time
+
+    from piezod.loop import rt_settings
+
+    time.sleep(0.05)   # the loop thread reports its real-time settings on its first tick
+    rt = rt_settings(d.loop.L.rt_status)
+    print(f"piezod: serving {a.plant} (simulated) at {a.rate:g} Hz in {d.cfg.runtime_dir}",
+          flush=True)
+    for k, v in rt.items():
+        if v == "refused":
+            print(f"piezod: warning: {k} was refused; running without it", file=sys.stderr,
+                  flush=True)
 
 
 def _cmd_record(a: argparse.Namespace) -> int:
@@ -286,6 +320,10 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--noise", type=_nonneg_float, default=2e-9, help="sensor noise, m RMS")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--runtime-dir")
+    r.add_argument("--rt-priority", type=int, default=0,
+                   help="SCHED_FIFO priority for the loop thread (0: do not ask); refused -> warning")
+    r.add_argument("--mlock", action="store_true", help="mlockall (refused -> warning)")
+    r.add_argument("--cpu", type=int, default=-1, help="pin the loop thread to this CPU")
     r.set_defaults(func=_cmd_run)
 
     st = sub.add_parser("status", help="the daemon's state")
@@ -321,6 +359,8 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--rate", type=_positive(float, "--rate"), default=1000.0, help="loop, Hz")
     b.add_argument("--seconds", type=_positive(float, "--seconds"), default=5.0, help="loop, s")
     b.add_argument("--rt-priority", type=int, default=0, help="loop: SCHED_FIFO priority to ask for")
+    b.add_argument("--load", action="store_true",
+                   help="loop: a daemon subprocess, unloaded and under client load")
     b.add_argument("--repeats", type=_positive(int, "--repeats"), default=7)
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=_cmd_bench)
