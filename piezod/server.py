@@ -265,7 +265,6 @@ class Daemon:
             raise ProtocolError(Code.BAD_PARAMS, str(exc)) from None
         if not self.loop.set_params(struct):
             raise ProtocolError(Code.BUSY, "the previous controller change is not applied yet")
-        self._keep_params = struct
         self.cp = new
         return new.to_dict()
 
