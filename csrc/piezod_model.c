@@ -83,13 +83,16 @@ double pz_curve_inverse(const pz_curve *c, double x, int *status)
 
 /* ---------------------------------------------------------------- Bouc-Wen */
 
-/* (1 - exp(-c w)) / c, with its limit w at c = 0 */
+/* (1 - exp(-c w)) / c, with its limit w at c = 0.  Below |c w| = 0.05 the Taylor series to
+ * (c w)^8 is used: its remainder (c w)^9 / 10! is under 1e-17 relative there, and it spares
+ * the expm1 call on almost every tick (per-tick voltage steps are millivolts). */
 static double one_minus_exp_over(double c, double w)
 {
-    double cw = c * w;
-    if (fabs(cw) < 1e-3) /* the series to cw^4 is exact to double precision here */
-        return w * (1.0 - cw * (0.5 - cw * (1.0 / 6.0 - cw * (1.0 / 24.0 - cw / 120.0))));
-    return -expm1(-cw) / c;
+    double x = c * w;
+    if (fabs(x) < 0.05)
+        return w * (1.0 - x * (1.0 / 2 - x * (1.0 / 6 - x * (1.0 / 24 - x * (1.0 / 120 -
+                    x * (1.0 / 720 - x * (1.0 / 5040 - x * (1.0 / 40320 - x / 362880))))))));
+    return -expm1(-x) / c;
 }
 
 /* n = 1: dh/du = a d - c h on each side of h = 0, with c = beta*sgn(du) +/- gamma */

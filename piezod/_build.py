@@ -22,7 +22,9 @@ ffibuilder.set_source(
     '#include "piezod_core.h"',
     sources=SOURCES,
     include_dirs=[str(CSRC.relative_to(CSRC.parent))],
-    extra_compile_args=["-O2", "-std=c11", "-Wall", "-Wextra", "-fno-math-errno"],
+    extra_compile_args=["-O2", "-std=c11", "-Wall", "-Wextra", "-fno-math-errno",
+                        "-fno-semantic-interposition", "-flto"],
+    extra_link_args=["-flto", "-O2"],
     libraries=["m", "pthread"],
 )
 
