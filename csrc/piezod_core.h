@@ -201,7 +201,7 @@ int pz_run_open(pz_plant *pl, const double *u, long n, double *x_meas, double *x
 #define PZ_REQ_CLEAR_FAULT 4
 #define PZ_REQ_SHUTDOWN 8
 #define PZ_REQ_HOLD 16        /* abort: hold the present setpoint */
-#define PZ_REQ_STALL 32       /* test hook: the next tick sleeps 20 periods */
+#define PZ_REQ_STALL 32       /* test hook: the next tick sleeps stall_ns (0: 20 periods) */
 
 #define PZ_REC_FIELDS 12      /* t, x, x_d, e, s, u, h, p_est, late, compute, flags, traj */
 #define PZ_HIST_BINS 4096     /* lateness histogram, 1 us bins */
@@ -236,6 +236,7 @@ typedef struct {
     double ramp_rate;            /* V/s towards the safe voltage */
     int rt_priority;             /* SCHED_FIFO priority, 0 = do not ask */
     int rt_mlock, rt_cpu;        /* mlockall if 1; CPU to pin to, -1 = none */
+    long long stall_ns;          /* test hook: how long PZ_REQ_STALL stalls the loop */
     pz_backend backend;
     pz_ctrl *ctrl;
     double *ring;                /* cap x PZ_REC_FIELDS doubles, owner-owned */

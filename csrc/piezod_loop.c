@@ -159,7 +159,7 @@ static void take_requests(pz_loop *L, double x)
         __atomic_store_n(&L->params_applied, L->params_applied + 1, __ATOMIC_RELEASE);
     }
     if (req & PZ_REQ_STALL)
-        sleep_until(pz_now_ns() + 20 * L->period_ns);
+        sleep_until(pz_now_ns() + (L->stall_ns > 0 ? L->stall_ns : 20 * L->period_ns));
     /* a queued trajectory takes over at its start tick; the present one plays until then */
     if (__atomic_load_n(&L->pending_seq, __ATOMIC_ACQUIRE) != L->applied_seq &&
         L->tick >= L->pending.start_tick) {

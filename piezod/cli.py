@@ -153,21 +153,33 @@ def _runtime_dir(a: argparse.Namespace):
     return Path(a.runtime_dir) if a.runtime_dir else default_runtime_dir()
 
 
+def _run_config(a: argparse.Namespace):
+    """The configuration file (or the defaults) with the command-line flags over it."""
+    from piezod.config import load_config, parse_config
+
+    if not a.config and not a.sim:
+        raise CliError("say which plant: --sim for the simulated one, or --config FILE")
+    cfg = load_config(a.config) if a.config else parse_config("", "<defaults>")
+    return cfg.override(**{
+        "daemon.backend": "sim" if a.sim else None, "daemon.rate": a.rate,
+        "daemon.runtime_dir": a.runtime_dir, "sim.plant": a.plant, "sim.noise": a.noise,
+        "sim.seed": a.seed, "controller.kind": a.controller, "realtime.priority": a.rt_priority,
+        "realtime.mlock": True if a.mlock else None, "realtime.cpu": a.cpu})
+
+
 def _cmd_run(a: argparse.Namespace) -> int:
     import logging
 
     from piezod.server import Daemon, DaemonConfig
 
     logging.basicConfig(level=logging.INFO, format="piezod: %(message)s")
-    if not a.sim:
-        raise CliError("only the simulated plant is available yet: use --sim")
-    from piezod.loop import LoopConfig
-
-    lc = LoopConfig(rate=a.rate, rt_priority=a.rt_priority, rt_mlock=a.mlock, rt_cpu=a.cpu)
-    d = Daemon(DaemonConfig(runtime_dir=_runtime_dir(a), rate=a.rate, plant=a.plant,
-                            controller=a.controller, noise=a.noise, seed=a.seed, loop=lc))
+    cfg = _run_config(a)
+    if cfg.get("daemon.backend") != "sim":
+        raise CliError("the apt backend (KPZ101 + KSG101) is not available yet: "
+                       "set daemon.backend = \"sim\" or use --sim")
+    d = Daemon(DaemonConfig.from_config(cfg))
     try:
-        return d.serve(on_ready=lambda: _ready(d, a))
+        return d.serve(on_ready=lambda: _ready(d))
     except RuntimeError as exc:
         raise CliError(str(exc)) from None
     except OSError as exc:
@@ -175,19 +187,45 @@ def _cmd_run(a: argparse.Namespace) -> int:
                        f"(choose another place with --runtime-dir)") from None
 
 
-def _ready(d, a: argparse.Namespace) -> None:
-    import time
-
+def _ready(d) -> None:
     from piezod.loop import rt_settings
 
-    time.sleep(0.05)   # the loop thread reports its real-time settings on its first tick
-    rt = rt_settings(d.loop.L.rt_status)
-    print(f"piezod: serving {a.plant} (simulated) at {a.rate:g} Hz in {d.cfg.runtime_dir}",
-          flush=True)
+    rt = rt_settings(d.loop.L.rt_status)   # known once the loop has ticked
+    print(f"piezod: {d.cfg.name}: serving {d.cfg.plant} (simulated) at {d.rate:g} Hz "
+          f"in {d.cfg.runtime_dir}", flush=True)
     for k, v in rt.items():
         if v == "refused":
             print(f"piezod: warning: {k} was refused; running without it", file=sys.stderr,
                   flush=True)
+
+
+def _cmd_check_config(a: argparse.Namespace) -> int:
+    from piezod.config import ConfigError, load_config
+
+    try:
+        cfg = load_config(a.file)
+    except ConfigError as exc:
+        for p in exc.problems:
+            print(p.format(exc.path), file=sys.stderr)
+        n = len(exc.problems)
+        print(f"{exc.path}: {n} problem{'s' if n != 1 else ''}", file=sys.stderr)
+        return 1
+    v = cfg.values
+    print(f"{a.file}: ok ({v['daemon']['name']}: backend {v['daemon']['backend']}, "
+          f"{v['daemon']['rate']:g} Hz, {cfg.controller.kind})")
+    return 0
+
+
+def _cmd_safe_off(a: argparse.Namespace) -> int:
+    """The unit's ExecStopPost= backstop: the output to 0 V and disabled, even after a crash."""
+    from piezod.config import load_config, parse_config
+
+    cfg = load_config(a.config) if a.config else parse_config("", "<defaults>")
+    if cfg.get("daemon.backend") == "sim":
+        print("piezod: safe-off: the simulated plant ends with its daemon; nothing to drive")
+        return 0
+    raise CliError("safe-off for the apt backend needs the KPZ101 driver, which is not "
+                   "available yet")
 
 
 def _cmd_record(a: argparse.Namespace) -> int:
@@ -312,19 +350,28 @@ def _parser() -> argparse.ArgumentParser:
         q.add_argument("--timeout", type=_positive(float, "--timeout"), default=5.0,
                        help="seconds to wait for an answer")
 
-    r = sub.add_parser("run", help="run the daemon")
+    r = sub.add_parser("run", help="run the daemon (flags override --config)")
+    r.add_argument("--config", metavar="FILE", help="configuration file (TOML)")
     r.add_argument("--sim", action="store_true", help="on the simulated plant")
-    r.add_argument("--rate", type=_positive(float, "--rate"), default=1000.0, help="loop rate, Hz")
-    r.add_argument("--plant", default="pk4fyc2")
-    r.add_argument("--controller", default="smcpe-pid", choices=["open", "pi", "smcpe", "smcpe-pid"])
-    r.add_argument("--noise", type=_nonneg_float, default=2e-9, help="sensor noise, m RMS")
-    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--rate", type=_positive(float, "--rate"), help="loop rate, Hz (default 1000)")
+    r.add_argument("--plant", help="simulated plant: preset or model file (default pk4fyc2)")
+    r.add_argument("--controller", choices=["open", "pi", "smcpe", "smcpe-pid"])
+    r.add_argument("--noise", type=_nonneg_float, help="sensor noise, m RMS (default 2e-9)")
+    r.add_argument("--seed", type=int)
     r.add_argument("--runtime-dir")
-    r.add_argument("--rt-priority", type=int, default=0,
+    r.add_argument("--rt-priority", type=int,
                    help="SCHED_FIFO priority for the loop thread (0: do not ask); refused -> warning")
     r.add_argument("--mlock", action="store_true", help="mlockall (refused -> warning)")
-    r.add_argument("--cpu", type=int, default=-1, help="pin the loop thread to this CPU")
+    r.add_argument("--cpu", type=int, help="pin the loop thread to this CPU")
     r.set_defaults(func=_cmd_run)
+
+    cc = sub.add_parser("check-config", help="validate a configuration file")
+    cc.add_argument("file")
+    cc.set_defaults(func=_cmd_check_config)
+
+    so = sub.add_parser("safe-off", help="drive the output to 0 V and disable it (backstop)")
+    so.add_argument("--config", metavar="FILE")
+    so.set_defaults(func=_cmd_safe_off)
 
     st = sub.add_parser("status", help="the daemon's state")
     client_opts(st)
@@ -370,10 +417,15 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = _parser()
     a = parser.parse_args(argv)
+    from piezod.config import ConfigError
     from piezod.params import ParamError
 
     try:
         return a.func(a)
+    except ConfigError as exc:
+        for p in exc.problems:
+            print(f"piezod: error: {p.format(exc.path)}", file=sys.stderr)
+        return 2
     except (ParamError, CliError, ValueError, TimeoutError) as exc:
         print(f"piezod: error: {exc}", file=sys.stderr)
         return 2

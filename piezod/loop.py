@@ -7,6 +7,7 @@ per-tick records from a preallocated ring (`PZ_REC_FIELDS` doubles a tick).
 from __future__ import annotations
 
 import threading
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -96,6 +97,15 @@ class RtLoop:
             return True
         self._thread.join(timeout)
         return not self._thread.is_alive()
+
+    def wait_ticking(self, timeout: float) -> bool:
+        """True once the loop has run its first tick (its real-time settings are then known)."""
+        deadline = time.monotonic() + timeout
+        while self.L.tick == 0:
+            if not self.alive or time.monotonic() > deadline:
+                return False
+            time.sleep(0.001)
+        return True
 
     @property
     def alive(self) -> bool:

@@ -16,7 +16,7 @@ import stat
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 import msgpack
 import numpy as np
@@ -27,9 +27,13 @@ from piezod._core import lib
 from piezod.gains import default_gains
 from piezod.loop import RECORD_FIELDS, LoopConfig, RtLoop
 from piezod.params import CONTROLLER_KINDS, ControllerParams, ParamError, PlantOptions, load_preset
+from piezod.sdnotify import Notifier
 from piezod.protocol import (PROTOCOL_VERSION, MAX_MESSAGE, Code, ProtocolError, array_frame,
                              decode_request, encode_reply, frame_array)
 from piezod.trajectory import Limits, TrajectoryError, move_profile, stop_profile, validate
+
+if TYPE_CHECKING:
+    from piezod.config import Config
 
 __all__ = ["DaemonConfig", "Daemon", "default_runtime_dir", "endpoints"]
 
@@ -65,6 +69,26 @@ class DaemonConfig:
     start_lead: float = 0.02             # s between a command and the tick a move starts at
     limits: Limits = dataclasses.field(default_factory=Limits)
     loop: LoopConfig | None = None
+    name: str = "piezod"
+    model: str | None = None             # the controller's nominal model; None = the plant's preset
+    controller_params: ControllerParams | None = None   # None = the preset's gains for `controller`
+
+    @classmethod
+    def from_config(cls, cfg: "Config") -> "DaemonConfig":
+        """From a validated configuration file (piezod.config), SI units throughout."""
+        v = cfg.values
+        d, sim, safe, rt, tel = v["daemon"], v["sim"], v["safety"], v["realtime"], v["telemetry"]
+        loop = LoopConfig(rate=d["rate"], overrun_limit=safe["overrun_limit"],
+                          x_min=safe["sensor_min"], x_max=safe["sensor_max"],
+                          safe_u=safe["safe_voltage"], ramp_rate=safe["ramp_rate"],
+                          ring_seconds=tel["ring"], rt_priority=rt["priority"],
+                          rt_mlock=rt["mlock"], rt_cpu=rt["cpu"])
+        return cls(runtime_dir=Path(d["runtime_dir"]) if d["runtime_dir"] else default_runtime_dir(),
+                   rate=d["rate"], plant=sim["plant"], controller=cfg.controller.kind,
+                   noise=sim["noise"], seed=sim["seed"], safe_u=safe["safe_voltage"],
+                   ramp_rate=safe["ramp_rate"], telemetry_hz=tel["rate"],
+                   status_hz=tel["status_rate"], limits=cfg.limits, loop=loop, name=d["name"],
+                   model=v["model"]["file"] or None, controller_params=cfg.controller)
 
 
 class Daemon:
@@ -75,13 +99,15 @@ class Daemon:
         self.preset = preset
         if cfg.controller not in CONTROLLER_KINDS:
             raise ParamError(f"controller must be one of {', '.join(CONTROLLER_KINDS)}")
-        self.cp = preset.gains.get(cfg.controller) or default_gains(cfg.controller)
+        self.cp = (cfg.controller_params or preset.gains.get(cfg.controller)
+                   or default_gains(cfg.controller))
         self.cp.check_rate(cfg.rate)
+        model = load_preset(cfg.model).model if cfg.model else preset.model
         # the simulated actuator starts at rest at the safe voltage, output disabled
         x0 = core.curve_eval(preset.plant.curve, cfg.safe_u)
         self.plant = core.Plant(preset.plant, PlantOptions(noise_rms=cfg.noise), cfg.rate,
                                 x0=x0, seed=cfg.seed)
-        self.ctrl = core.Controller(self.cp, preset.model, cfg.rate, x0, self.plant.u0)
+        self.ctrl = core.Controller(self.cp, model, cfg.rate, x0, self.plant.u0)
         lc = cfg.loop or LoopConfig(rate=cfg.rate, safe_u=cfg.safe_u, ramp_rate=cfg.ramp_rate)
         self.loop = RtLoop(lc, self.plant, self.ctrl)
         self.trajs: dict[int, dict[str, Any]] = {}
@@ -102,6 +128,9 @@ class Daemon:
             "clear_fault": self.c_clear_fault, "snapshot": self.c_snapshot,
             "shutdown": self.c_shutdown,
         }
+        if os.environ.get("PIEZOD_TEST_HOOKS") == "1":
+            # fault injection for the test suite only: never on in a service
+            self.handlers["debug_stall"] = self.c_debug_stall
 
     # ------------------------------------------------------------------ set-up
     def _take_runtime_dir(self) -> None:
@@ -407,6 +436,14 @@ class Daemon:
         return {"seq": seq - n, "fields": [f for f, _ in RECORD_FIELDS],
                 "units": [u for _, u in RECORD_FIELDS], **head, "data": buf}
 
+    def c_debug_stall(self, p, frames):
+        secs = self._float(p, "seconds")
+        if not 0 < secs <= 30:
+            raise ProtocolError(Code.BAD_PARAMS, "seconds must be in (0, 30]")
+        self.loop.L.stall_ns = int(secs * 1e9)
+        self.loop.request(lib.PZ_REQ_STALL)
+        return {"stalling": secs}
+
     def c_shutdown(self, p, frames):
         self._stop = True
         return {"shutting_down": True}
@@ -463,8 +500,22 @@ class Daemon:
             self.stats["published"] += 1
             self._pub_seq = seq
 
+    def status_line(self) -> str:
+        """One line for systemd's STATUS=: state, rate, jitter, controller, clients, fault."""
+        t = self.loop.timing()
+        now = time.monotonic()
+        n = sum(1 for c in self.clients.values() if now - c < 10.0)
+        return (f"{self.loop.state}, {self.rate:g} Hz, jitter p99 {t['p99_us']:.0f} us, "
+                f"{t['misses']} missed, {self.cp.kind}, {n} client{'s' if n != 1 else ''}, "
+                f"fault: {self.loop.fault or 'none'}")
+
     def serve(self, on_ready: Callable[[], None] | None = None) -> int:
-        """Run until SIGTERM/SIGINT or `shutdown`; ramps the output down, returns 0."""
+        """Run until SIGTERM/SIGINT or `shutdown`; ramps the output down, returns 0.
+
+        Under systemd: READY=1 once the sockets are bound and the loop has ticked, STATUS=
+        with every status publication, WATCHDOG=1 only while the loop advances, STOPPING=1
+        at shutdown."""
+        notify = Notifier()
         self.bind()
         self._pub_seq = 0
         self.loop.start()
@@ -472,9 +523,17 @@ class Daemon:
             signal.signal(sig, lambda *_: setattr(self, "_stop", True))
         poller = zmq.Poller()
         poller.register(self.router, zmq.POLLIN)
+        if not self.loop.wait_ticking(5.0):
+            self.loop.request(lib.PZ_REQ_SHUTDOWN)
+            self.loop.join(2.0)
+            raise RuntimeError("the control loop did not start ticking within 5 s")
         next_tel = next_status = time.monotonic()
         if on_ready:
             on_ready()
+        notify.ready(self.status_line())
+        wd_every = notify.watchdog_s / 2 if notify.watchdog_s else None
+        next_wd = time.monotonic()
+        wd_tick = -1
         try:
             while not self._stop and self.loop.alive:
                 events = dict(poller.poll(timeout=5))
@@ -491,8 +550,16 @@ class Daemon:
                     next_tel = now + 1.0 / self.cfg.telemetry_hz
                 if now >= next_status:
                     self.pub.send_multipart([b"status/", msgpack.packb(self.status())])
+                    notify.status(self.status_line())
                     next_status = now + 1.0 / self.cfg.status_hz
+                if wd_every and now >= next_wd:
+                    tick = self.tick
+                    if tick != wd_tick:       # only a loop that advanced is alive
+                        notify.watchdog()
+                        wd_tick = tick
+                    next_wd = now + wd_every
         finally:
+            notify.stopping(f"stopping: ramping the output to {self.cfg.safe_u:g} V")
             self.loop.request(lib.PZ_REQ_HOLD | lib.PZ_REQ_SHUTDOWN)
             deadline = time.monotonic() + 150.0 / self.cfg.ramp_rate + 2.0
             while self.loop.alive and time.monotonic() < deadline:
@@ -508,4 +575,5 @@ class Daemon:
             self.router.close(0)
             self.pub.close(0)
             self.ctx.term()
+            notify.close()
         return 0 if not self.loop.alive else 1

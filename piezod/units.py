@@ -33,6 +33,7 @@ UNITS: dict[str, dict[str, float]] = {
     "1/V": {"1/V": 1.0},
     "m/s": {f"{k}/s": v for k, v in _LEN.items()},
     "m/s^2": {f"{k}/s^2": v for k, v in _LEN.items()},
+    "m/s^3": {f"{k}/s^3": v for k, v in _LEN.items()},
     "s": {"s": 1.0, "ms": 1e-3, "us": 1e-6, "µs": 1e-6},
     "Hz": {"Hz": 1.0, "kHz": 1e3},
     "1/s": {"1/s": 1.0},
