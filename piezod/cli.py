@@ -238,7 +238,9 @@ def _cmd_record(a: argparse.Namespace) -> int:
 def _client(a: argparse.Namespace):
     from piezod.client import Client
 
-    return Client(runtime_dir=_runtime_dir(a), timeout=a.timeout)
+    return Client(a.endpoint, runtime_dir=_runtime_dir(a), timeout=a.timeout,
+                  telemetry_endpoint=a.telemetry_endpoint, server_key=a.server_key,
+                  client_key=a.client_key)
 
 
 def _cmd_status(a: argparse.Namespace) -> int:
@@ -349,6 +351,11 @@ def _parser() -> argparse.ArgumentParser:
                        "(default $RUNTIME_DIRECTORY, $XDG_RUNTIME_DIR/piezod, /run/piezod)")
         q.add_argument("--timeout", type=_positive(float, "--timeout"), default=5.0,
                        help="seconds to wait for an answer")
+        q.add_argument("--endpoint", help="command endpoint instead of the runtime directory's, "
+                       "e.g. tcp://127.0.0.1:5555")
+        q.add_argument("--telemetry-endpoint", help="telemetry endpoint, e.g. tcp://127.0.0.1:5556")
+        q.add_argument("--server-key", metavar="FILE", help="CURVE: the server's public key file")
+        q.add_argument("--client-key", metavar="FILE", help="CURVE: this client's secret key file")
 
     r = sub.add_parser("run", help="run the daemon (flags override --config)")
     r.add_argument("--config", metavar="FILE", help="configuration file (TOML)")

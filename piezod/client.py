@@ -74,11 +74,28 @@ class TrajectoryResult:
 
 class Client:
     def __init__(self, endpoint: str | None = None, runtime_dir: str | os.PathLike | None = None,
-                 timeout: float = 5.0, retries: int = 2) -> None:
+                 timeout: float = 5.0, retries: int = 2, telemetry_endpoint: str | None = None,
+                 server_key: str | os.PathLike | None = None,
+                 client_key: str | os.PathLike | None = None) -> None:
+        """A client of the daemon owning `runtime_dir` (ipc), or of `endpoint` (e.g.
+        "tcp://127.0.0.1:5555") and `telemetry_endpoint`.  Over CURVE: `server_key` is the
+        server's public key file, `client_key` this client's secret key file (both as written
+        by zmq.auth.create_certificates)."""
         rd = Path(runtime_dir) if runtime_dir else default_runtime_dir()
         cmd, tel = endpoints(rd)
         self.endpoint = endpoint or cmd
-        self.telemetry_endpoint = tel
+        self.telemetry_endpoint = telemetry_endpoint or tel
+        self._curve: tuple[bytes, bytes, bytes] | None = None
+        if server_key or client_key:
+            if not (server_key and client_key):
+                raise ValueError("CURVE needs both server_key and client_key")
+            from zmq.auth import load_certificate
+
+            server_public, _ = load_certificate(server_key)
+            public, secret = load_certificate(client_key)
+            if not secret:
+                raise ValueError(f"{client_key} holds no secret key")
+            self._curve = (server_public, public, secret)
         self.timeout, self.retries = timeout, retries
         self.ctx = zmq.Context.instance()
         self._ids = itertools.count(1)
@@ -91,7 +108,12 @@ class Client:
             self.sock.close(0)
         self.sock = self.ctx.socket(zmq.DEALER)
         self.sock.setsockopt(zmq.LINGER, 0)
+        self._secure(self.sock)
         self.sock.connect(self.endpoint)
+
+    def _secure(self, sock: zmq.Socket) -> None:
+        if self._curve is not None:
+            sock.curve_serverkey, sock.curve_publickey, sock.curve_secretkey = self._curve
 
     def close(self) -> None:
         if self.sock is not None:
@@ -218,6 +240,7 @@ class Client:
         sub.setsockopt(zmq.LINGER, 0)
         sub.setsockopt(zmq.RCVHWM, 100000)
         sub.setsockopt(zmq.SUBSCRIBE, topic)
+        self._secure(sub)
         sub.connect(self.telemetry_endpoint)
         expect: int | None = None
         try:

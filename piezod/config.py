@@ -108,6 +108,15 @@ SCHEMA: dict[str, dict[str, Opt]] = {
         "sensor_min": Opt("m", -5e-6, -1e-3, 1e-3, help="plausible sensor range"),
         "sensor_max": Opt("m", 45e-6, -1e-3, 1e-3),
     },
+    "endpoints": {
+        "tcp_command": Opt("str", "", help="extra command endpoint, e.g. \"tcp://127.0.0.1:5555\"; "
+                                           "the ipc sockets in daemon.runtime_dir are always there"),
+        "tcp_telemetry": Opt("str", "", help="extra telemetry endpoint, e.g. \"tcp://127.0.0.1:5556\""),
+        "curve_secret_key": Opt("str", "", help="the server's zmq.auth secret key file; required for "
+                                                "a non-loopback address; $CREDENTIALS_DIRECTORY "
+                                                "expands (LoadCredential=)"),
+        "curve_clients": Opt("str", "", help="directory of authorised client public keys (*.key)"),
+    },
     "realtime": {
         "priority": Opt("int", 0, 0, 99, help="SCHED_FIFO priority, 0 = do not ask"),
         "mlock": Opt("bool", False),
@@ -254,14 +263,9 @@ def _value(opt: Opt, dotted: str, raw: Any) -> Any:
 
 def _adder(problems: list[Problem], lines: dict[tuple[str, ...], int]):
     def add(key: tuple[str, ...], msg: str, at: tuple[str, ...] = ()) -> None:
-        line = None
-        for k in (key, at):                   # the key's line, else its table's, else at's
-            for n in range(len(k), 0, -1):
-                if k[:n] in lines:
-                    line = lines[k[:n]]
-                    break
-            if line is not None:
-                break
+        # the key's own line, else the related key's, else its table's
+        cands = [key, at] + [key[:n] for n in range(len(key) - 1, 0, -1)]
+        line = next((lines[k] for k in cands if k and k in lines), None)
         problems.append(Problem(line, ".".join(key), msg))
     return add
 
@@ -395,8 +399,39 @@ def _cross_checks(cfg: Config, given: dict[str, set[str]], add, bad: set[str]) -
             msg = str(exc)
             key = next((k for k in _GAIN_UNITS if msg.startswith(k)), "kind")
             add(("controller", key), msg)
+    _check_endpoints(v["endpoints"], add)
     if not math.isfinite(d["rate"]):
         add(("daemon", "rate"), "not finite")
+
+
+def _check_endpoints(ep: dict[str, Any], add) -> None:
+    from piezod.protocol import is_loopback
+
+    for key in ("tcp_command", "tcp_telemetry"):
+        e = ep[key]
+        if not e:
+            continue
+        if not re.match(r"^tcp://(\[[^\]]+\]|[^:/]+):\d{1,5}$", e):
+            add(("endpoints", key), f"{e!r} is not tcp://HOST:PORT")
+        elif not is_loopback(e) and not (ep["curve_secret_key"] and ep["curve_clients"]):
+            add(("endpoints", key), f"{e} is not a loopback address: binding it needs CURVE "
+                                    f"(endpoints.curve_secret_key and endpoints.curve_clients)")
+    key_file = os.path.expandvars(ep["curve_secret_key"])
+    if key_file:
+        try:
+            from zmq.auth import load_certificate
+            _, secret = load_certificate(key_file)
+            if not secret:
+                add(("endpoints", "curve_secret_key"), f"{key_file} holds no secret key")
+        except (OSError, ValueError) as exc:
+            add(("endpoints", "curve_secret_key"), f"{key_file}: {exc}")
+    clients = os.path.expandvars(ep["curve_clients"])
+    if clients and not os.path.isdir(clients):
+        add(("endpoints", "curve_clients"), f"{clients} is not a directory")
+    if bool(key_file) != bool(clients):
+        add(("endpoints", "curve_clients" if key_file else "curve_secret_key"),
+            "CURVE needs both curve_secret_key and curve_clients",
+            at=("endpoints", "curve_secret_key" if key_file else "curve_clients"))
 
 
 _TABLE_HELP = {
@@ -408,6 +443,7 @@ _TABLE_HELP = {
                   "for the kind (see docs/controller.md)",
     "limits": "output voltage, slew and trajectory limits",
     "safety": "safe state and fault thresholds",
+    "endpoints": "TCP endpoints and CURVE security (ipc sockets need neither)",
     "realtime": "real-time settings, tried at start, a warning when refused",
     "telemetry": "what the daemon publishes and keeps",
 }

@@ -5,13 +5,15 @@ Pure encode/decode; no sockets here.
 
 from __future__ import annotations
 
+import ipaddress
+import re
 from enum import IntEnum
 from typing import Any
 
 import msgpack
 import numpy as np
 
-__all__ = ["PROTOCOL_VERSION", "MAX_MESSAGE", "Code", "ProtocolError", "decode_request",
+__all__ = ["PROTOCOL_VERSION", "MAX_MESSAGE", "is_loopback", "Code", "ProtocolError", "decode_request",
            "encode_request", "encode_reply", "decode_reply", "array_frame", "frame_array"]
 
 PROTOCOL_VERSION = 1
@@ -115,3 +117,17 @@ def frame_array(header: Any, frames: list[bytes], key: str) -> np.ndarray:
     if len(buf) != 8 * shape[0]:
         raise ProtocolError(Code.BAD_PARAMS, f"{key}: frame holds {len(buf)} bytes, shape needs {8 * shape[0]}")
     return np.frombuffer(buf, dtype="<f8")
+
+
+def is_loopback(endpoint: str) -> bool:
+    """True for a tcp:// endpoint on a loopback address (127.0.0.0/8, ::1, localhost)."""
+    m = re.match(r"^tcp://(\[[^\]]+\]|[^:]+):(\d+|\*)$", endpoint)
+    if not m:
+        return False
+    host = m.group(1).strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False

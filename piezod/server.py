@@ -29,7 +29,7 @@ from piezod.loop import RECORD_FIELDS, LoopConfig, RtLoop
 from piezod.params import CONTROLLER_KINDS, ControllerParams, ParamError, PlantOptions, load_preset
 from piezod.sdnotify import Notifier
 from piezod.protocol import (PROTOCOL_VERSION, MAX_MESSAGE, Code, ProtocolError, array_frame,
-                             decode_request, encode_reply, frame_array)
+                             decode_request, encode_reply, frame_array, is_loopback)
 from piezod.trajectory import Limits, TrajectoryError, move_profile, stop_profile, validate
 
 if TYPE_CHECKING:
@@ -72,6 +72,10 @@ class DaemonConfig:
     name: str = "piezod"
     model: str | None = None             # the controller's nominal model; None = the plant's preset
     controller_params: ControllerParams | None = None   # None = the preset's gains for `controller`
+    tcp_command: str = ""                # extra TCP endpoints ("" = ipc only)
+    tcp_telemetry: str = ""
+    curve_secret_key: str = ""           # zmq.auth secret key file of the server
+    curve_clients: str = ""              # directory of authorised client public keys
 
     @classmethod
     def from_config(cls, cfg: "Config") -> "DaemonConfig":
@@ -88,7 +92,11 @@ class DaemonConfig:
                    noise=sim["noise"], seed=sim["seed"], safe_u=safe["safe_voltage"],
                    ramp_rate=safe["ramp_rate"], telemetry_hz=tel["rate"],
                    status_hz=tel["status_rate"], limits=cfg.limits, loop=loop, name=d["name"],
-                   model=v["model"]["file"] or None, controller_params=cfg.controller)
+                   model=v["model"]["file"] or None, controller_params=cfg.controller,
+                   tcp_command=v["endpoints"]["tcp_command"],
+                   tcp_telemetry=v["endpoints"]["tcp_telemetry"],
+                   curve_secret_key=v["endpoints"]["curve_secret_key"],
+                   curve_clients=v["endpoints"]["curve_clients"])
 
 
 class Daemon:
@@ -150,17 +158,67 @@ class Daemon:
         self._take_runtime_dir()
         self.ctx = zmq.Context()
         cmd_ep, tel_ep = endpoints(self.cfg.runtime_dir)
-        self.router = self.ctx.socket(zmq.ROUTER)
-        self.router.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE)
-        self.router.setsockopt(zmq.LINGER, 0)
-        self.router.setsockopt(zmq.ROUTER_HANDOVER, 1)
-        self.router.bind(cmd_ep)
-        self.pub = self.ctx.socket(zmq.PUB)
-        self.pub.setsockopt(zmq.SNDHWM, 1000)
-        self.pub.setsockopt(zmq.LINGER, 0)
-        self.pub.bind(tel_ep)
+        self.router = self._router(cmd_ep)
+        self.pub = self._pub(tel_ep)
         for ep in (cmd_ep, tel_ep):
             os.chmod(ep[len("ipc://"):], stat.S_IRUSR | stat.S_IWUSR | stat.S_IRGRP | stat.S_IWGRP)
+        self.routers, self.pubs = [self.router], [self.pub]
+        cfg = self.cfg
+        if cfg.tcp_command or cfg.tcp_telemetry:
+            curve = None
+            if cfg.curve_secret_key:
+                curve = self._start_curve()
+            for ep in (cfg.tcp_command, cfg.tcp_telemetry):
+                if ep and not is_loopback(ep) and curve is None:
+                    raise RuntimeError(f"refusing to bind {ep} without CURVE: set "
+                                       f"endpoints.curve_secret_key and endpoints.curve_clients")
+            if cfg.tcp_command:
+                self.routers.append(self._router(cfg.tcp_command, curve))
+            if cfg.tcp_telemetry:
+                self.pubs.append(self._pub(cfg.tcp_telemetry, curve))
+
+    def _start_curve(self) -> tuple[bytes, bytes]:
+        from zmq.auth import load_certificate
+        from zmq.auth.thread import ThreadAuthenticator
+
+        path = os.path.expandvars(self.cfg.curve_secret_key)
+        public, secret = load_certificate(path)
+        if not secret:
+            raise RuntimeError(f"{path} holds no secret key")
+        clients = os.path.expandvars(self.cfg.curve_clients)
+        if not clients or not os.path.isdir(clients):
+            raise RuntimeError(f"endpoints.curve_clients {clients!r} is not a directory of "
+                               f"authorised client public keys")
+        self.auth = ThreadAuthenticator(self.ctx)
+        self.auth.start()
+        self.auth.configure_curve(domain="*", location=clients)
+        return public, secret
+
+    def _secure(self, sock: zmq.Socket, curve: tuple[bytes, bytes] | None) -> None:
+        if curve is not None:
+            sock.curve_publickey, sock.curve_secretkey = curve
+            sock.curve_server = True
+
+    def _router(self, ep: str, curve: tuple[bytes, bytes] | None = None) -> zmq.Socket:
+        r = self.ctx.socket(zmq.ROUTER)
+        r.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE)
+        r.setsockopt(zmq.LINGER, 0)
+        r.setsockopt(zmq.ROUTER_HANDOVER, 1)
+        self._secure(r, curve)
+        r.bind(ep)
+        return r
+
+    def _pub(self, ep: str, curve: tuple[bytes, bytes] | None = None) -> zmq.Socket:
+        p = self.ctx.socket(zmq.PUB)
+        p.setsockopt(zmq.SNDHWM, 1000)
+        p.setsockopt(zmq.LINGER, 0)
+        self._secure(p, curve)
+        p.bind(ep)
+        return p
+
+    def _publish_parts(self, parts: list[Any], copy: bool = True) -> None:
+        for p in self.pubs:
+            p.send_multipart(parts, copy=copy)
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -449,7 +507,7 @@ class Daemon:
         return {"shutting_down": True}
 
     # ------------------------------------------------------------------ serving
-    def _handle(self, frames: list[bytes]) -> None:
+    def _handle(self, sock: zmq.Socket, frames: list[bytes]) -> None:
         ident = frames[0]
         rest = frames[1:]
         delim = []
@@ -463,7 +521,7 @@ class Daemon:
             key = (ident, rid)
             if key in self.replies:           # a retry: answer again, do not execute twice
                 self.stats["deduplicated"] += 1
-                self.router.send_multipart([ident, *delim, *self.replies[key]])
+                sock.send_multipart([ident, *delim, *self.replies[key]])
                 return
             h = self.handlers.get(cmd)
             if h is None:
@@ -482,7 +540,7 @@ class Daemon:
             self.replies[key] = reply
             while len(self.replies) > 1000:
                 self.replies.popitem(last=False)
-        self.router.send_multipart([ident, *delim, *reply])
+        sock.send_multipart([ident, *delim, *reply])
 
     def _publish(self) -> None:
         seq = self.loop.seq
@@ -496,7 +554,7 @@ class Daemon:
             head, buf = array_frame(rows)
             hdr = {"seq": int(start), "n": int(seq - start), "t0": float(rows[0, 0]),
                    "rate": self.rate, "fields": [f for f, _ in RECORD_FIELDS], **head}
-            self.pub.send_multipart([b"telemetry/", msgpack.packb(hdr), buf], copy=False)
+            self._publish_parts([b"telemetry/", msgpack.packb(hdr), buf], copy=False)
             self.stats["published"] += 1
             self._pub_seq = seq
 
@@ -522,7 +580,8 @@ class Daemon:
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda *_: setattr(self, "_stop", True))
         poller = zmq.Poller()
-        poller.register(self.router, zmq.POLLIN)
+        for r in self.routers:
+            poller.register(r, zmq.POLLIN)
         if not self.loop.wait_ticking(5.0):
             self.loop.request(lib.PZ_REQ_SHUTDOWN)
             self.loop.join(2.0)
@@ -537,19 +596,21 @@ class Daemon:
         try:
             while not self._stop and self.loop.alive:
                 events = dict(poller.poll(timeout=5))
-                if self.router in events:
+                for r in self.routers:
+                    if r not in events:
+                        continue
                     for _ in range(50):       # bounded work per pass
                         try:
-                            frames = self.router.recv_multipart(zmq.NOBLOCK)
+                            frames = r.recv_multipart(zmq.NOBLOCK)
                         except zmq.Again:
                             break
-                        self._handle(frames)
+                        self._handle(r, frames)
                 now = time.monotonic()
                 if now >= next_tel:
                     self._publish()
                     next_tel = now + 1.0 / self.cfg.telemetry_hz
                 if now >= next_status:
-                    self.pub.send_multipart([b"status/", msgpack.packb(self.status())])
+                    self._publish_parts([b"status/", msgpack.packb(self.status())])
                     notify.status(self.status_line())
                     next_status = now + 1.0 / self.cfg.status_hz
                 if wd_every and now >= next_wd:
@@ -568,12 +629,14 @@ class Daemon:
             self.loop.join(1.0)
             self._publish()
             try:
-                self.pub.send_multipart([b"status/", msgpack.packb(self.status())])
+                self._publish_parts([b"status/", msgpack.packb(self.status())])
             except zmq.ZMQError:
                 pass
             time.sleep(0.05)            # let the last telemetry leave
-            self.router.close(0)
-            self.pub.close(0)
+            for sock in (*self.routers, *self.pubs):
+                sock.close(0)
+            if getattr(self, "auth", None) is not None:
+                self.auth.stop()
             self.ctx.term()
             notify.close()
         return 0 if not self.loop.alive else 1

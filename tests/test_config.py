@@ -86,6 +86,10 @@ CORPUS = [
      'voltage_limit = "100 V"\n', [(None, "limits.u_max", "above apt.voltage_limit")]),
     ('[apt]\nvoltage_limit = "120 V"\n', [(2, "apt.voltage_limit", "one of 75, 100, 150")]),
     ('[sim]\nplant = "no-such-preset"\n', [(2, "sim.plant", "no-such-preset")]),
+    ('[endpoints]\ntcp_command = "tcp://0.0.0.0:5555"\n', [(2, "endpoints.tcp_command", "needs CURVE")]),
+    ('[endpoints]\ntcp_command = "127.0.0.1:5555"\n', [(2, "endpoints.tcp_command", "tcp://HOST:PORT")]),
+    ('[endpoints]\ncurve_secret_key = "/nonexistent.key_secret"\n',
+     [(2, "endpoints.curve_secret_key", "/nonexistent"), (2, "endpoints.curve_clients", "both")]),
     ("[daemon\nrate = 1\n", [(1, "", "not valid TOML")]),
     ("daemon = 3\n", [(1, "daemon", "expected a table")]),
     # several problems at once: every one reported, in line order
