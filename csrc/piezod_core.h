@@ -195,6 +195,7 @@ int pz_run_open(pz_plant *pl, const double *u, long n, double *x_meas, double *x
 #define PZ_FAULT_OVERRUN 3
 #define PZ_FAULT_BACKEND 4
 #define PZ_FAULT_STALL 5
+#define PZ_FAULT_STALE 6      /* no new sensor sample for stale_limit ticks */
 
 #define PZ_REQ_ENABLE 1
 #define PZ_REQ_DISABLE 2
@@ -273,6 +274,29 @@ long long pz_now_ns(void);
 /* the simulated backend over a pz_plant */
 int pz_sim_read(void *plant, double *x);
 int pz_sim_write(void *plant, double u);
+
+/* A mailbox backend for devices served by an I/O thread of the owner's (the APT serial
+ * links): the loop takes the newest sample and leaves the newest voltage, and never waits.
+ * A tick without a new sample holds the last one; stale_limit ticks in a row without one
+ * make the read fail with PZ_BACKEND_STALE.  error != 0 (set by the I/O thread: device
+ * lost, no reply) makes it fail with PZ_BACKEND_ERROR. */
+#define PZ_BACKEND_ERROR 1
+#define PZ_BACKEND_STALE 2
+typedef struct {
+    double x;                    /* newest sample, m (I/O thread -> loop) */
+    long long x_seq;             /* samples posted */
+    int error;
+    double u;                    /* newest voltage, V (loop -> I/O thread) */
+    long long u_seq;             /* voltages left */
+    long long seen_seq;          /* the loop's own */
+    int stale, stale_limit;
+} pz_mailbox;
+void pz_mailbox_post(pz_mailbox *mb, double x);
+void pz_mailbox_set_error(pz_mailbox *mb, int error);
+/* the newest voltage and its sequence number */
+double pz_mailbox_take(pz_mailbox *mb, long long *seq);
+int pz_mailbox_read(void *mb, double *x);
+int pz_mailbox_write(void *mb, double u);
 /* C reference loop for the benchmark: n absolute-deadline waits with the loop's timer
  * slack (and SCHED_FIFO at rt_priority if > 0) on the calling thread; lateness (ns) out.
  * Returns the PZ_RT_* bits in force. */

@@ -38,6 +38,51 @@ int pz_sim_write(void *plant, double u)
     return 0;
 }
 
+void pz_mailbox_post(pz_mailbox *mb, double x)
+{
+    __atomic_store(&mb->x, &x, __ATOMIC_RELAXED);
+    __atomic_fetch_add(&mb->x_seq, 1, __ATOMIC_RELEASE);
+}
+
+void pz_mailbox_set_error(pz_mailbox *mb, int error)
+{
+    __atomic_store_n(&mb->error, error, __ATOMIC_RELEASE);
+}
+
+double pz_mailbox_take(pz_mailbox *mb, long long *seq)
+{
+    long long s = __atomic_load_n(&mb->u_seq, __ATOMIC_ACQUIRE);
+    double u;
+    __atomic_load(&mb->u, &u, __ATOMIC_RELAXED);
+    if (seq)
+        *seq = s;
+    return u;
+}
+
+int pz_mailbox_read(void *ctx, double *x)
+{
+    pz_mailbox *mb = ctx;
+    if (__atomic_load_n(&mb->error, __ATOMIC_ACQUIRE) != 0)
+        return PZ_BACKEND_ERROR;
+    long long s = __atomic_load_n(&mb->x_seq, __ATOMIC_ACQUIRE);
+    __atomic_load(&mb->x, x, __ATOMIC_RELAXED);
+    if (s != mb->seen_seq) {
+        mb->seen_seq = s;
+        mb->stale = 0;
+    } else if (++mb->stale >= mb->stale_limit && mb->stale_limit > 0) {
+        return PZ_BACKEND_STALE;
+    }
+    return s > 0 ? 0 : PZ_BACKEND_STALE;
+}
+
+int pz_mailbox_write(void *ctx, double u)
+{
+    pz_mailbox *mb = ctx;
+    __atomic_store(&mb->u, &u, __ATOMIC_RELAXED);
+    __atomic_fetch_add(&mb->u_seq, 1, __ATOMIC_RELEASE);
+    return 0;
+}
+
 int pz_loop_init(pz_loop *L)
 {
     if (L->period_ns <= 0 || !L->ctrl || !L->ring || L->cap < 2 || !L->backend.read ||
@@ -198,7 +243,10 @@ long long pz_loop_run(pz_loop *L)
         L->hist[late / 1000 < PZ_HIST_BINS ? late / 1000 : PZ_HIST_BINS - 1]++;
 
         double x = NAN;
-        if (L->backend.read(L->backend.ctx, &x) != 0)
+        int rs = L->backend.read(L->backend.ctx, &x);
+        if (rs == PZ_BACKEND_STALE)
+            fault(L, PZ_FAULT_STALE);
+        else if (rs != 0)
             fault(L, PZ_FAULT_BACKEND);
         else if (!isfinite(x))
             fault(L, PZ_FAULT_SENSOR_NAN);

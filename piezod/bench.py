@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from piezod import core, pyref, references
+from piezod.backends import SimBackend
 from piezod.gains import default_gains
 from piezod.params import PlantOptions, load_preset
 
@@ -117,7 +118,7 @@ def bench_loop(rate: float = 1000.0, seconds: float = 5.0, rt_priority: int = 0)
     pl = core.Plant(preset.plant, PlantOptions(noise_rms=2e-9), rate, x0=x0)
     ct = core.Controller(default_gains("smcpe-pid"), preset.model, rate, x0, pl.u0)
     loop = RtLoop(LoopConfig(rate=rate, ring_seconds=seconds + 1, rt_priority=rt_priority,
-                             safe_u=pl.u0), pl, ct)
+                             safe_u=pl.u0), SimBackend(pl), ct)
     loop.start()
     loop.request(lib.PZ_REQ_ENABLE)
     while loop.seq < n:

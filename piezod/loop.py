@@ -14,7 +14,8 @@ from typing import Any
 import numpy as np
 
 from piezod._core import ffi, lib
-from piezod.core import Controller, Plant
+from piezod.backends import Backend
+from piezod.core import Controller
 
 __all__ = ["LoopConfig", "RtLoop", "STATES", "FAULTS", "RECORD_FIELDS", "rt_settings"]
 
@@ -24,7 +25,8 @@ STATES = {lib.PZ_STATE_IDLE: "idle", lib.PZ_STATE_RUNNING: "running",
 FAULTS = {lib.PZ_FAULT_NONE: None, lib.PZ_FAULT_SENSOR_NAN: "sensor reading is not a number",
           lib.PZ_FAULT_SENSOR_RANGE: "sensor reading outside the plausible range",
           lib.PZ_FAULT_OVERRUN: "overrun streak", lib.PZ_FAULT_BACKEND: "backend error",
-          lib.PZ_FAULT_STALL: "loop stalled"}
+          lib.PZ_FAULT_STALL: "loop stalled",
+          lib.PZ_FAULT_STALE: "no new sensor sample (stale sensor)"}
 # the ring's columns, with units
 RECORD_FIELDS = (("t", "s"), ("x", "m"), ("x_d", "m"), ("e", "m"), ("s", "m/s"), ("u", "V"),
                  ("h", "m"), ("p_est", "N"), ("late", "s"), ("compute", "s"), ("flags", "1"),
@@ -57,12 +59,12 @@ class LoopConfig:
 
 
 class RtLoop:
-    """The loop over the simulated plant (the APT backend will plug into `backend`)."""
+    """The C loop over a backend (piezod.backends), run in a thread of its own."""
 
-    def __init__(self, cfg: LoopConfig, plant: Plant, ctrl: Controller) -> None:
+    def __init__(self, cfg: LoopConfig, backend: Backend, ctrl: Controller) -> None:
         if not 100.0 <= cfg.rate <= 20000.0:
             raise ValueError(f"rate {cfg.rate:g} Hz is outside 100-20000 Hz")
-        self.cfg, self.plant, self.ctrl = cfg, plant, ctrl
+        self.cfg, self.backend, self.ctrl = cfg, backend, ctrl
         cap = max(1024, int(cfg.ring_seconds * cfg.rate))
         self.ring = np.zeros((cap, lib.PZ_REC_FIELDS))
         L = ffi.new("pz_loop *")
@@ -71,9 +73,9 @@ class RtLoop:
         L.x_min, L.x_max = cfg.x_min, cfg.x_max
         L.safe_u, L.ramp_rate = cfg.safe_u, cfg.ramp_rate
         L.rt_priority, L.rt_mlock, L.rt_cpu = cfg.rt_priority, int(cfg.rt_mlock), cfg.rt_cpu
-        L.backend.read = ffi.addressof(lib, "pz_sim_read")
-        L.backend.write = ffi.addressof(lib, "pz_sim_write")
-        L.backend.ctx = plant.struct
+        L.backend.read = backend.c_read
+        L.backend.write = backend.c_write
+        L.backend.ctx = backend.c_ctx
         L.ctrl = ctrl.struct
         L.ring = ffi.cast("double *", ffi.from_buffer(self.ring))
         L.cap = cap

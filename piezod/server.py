@@ -25,6 +25,7 @@ import zmq
 from piezod import __version__, core, references
 from piezod._core import lib
 from piezod.gains import default_gains
+from piezod.backends import SimBackend
 from piezod.loop import RECORD_FIELDS, LoopConfig, RtLoop
 from piezod.params import CONTROLLER_KINDS, ControllerParams, ParamError, PlantOptions, load_preset
 from piezod.sdnotify import Notifier
@@ -117,7 +118,8 @@ class Daemon:
                                 x0=x0, seed=cfg.seed)
         self.ctrl = core.Controller(self.cp, model, cfg.rate, x0, self.plant.u0)
         lc = cfg.loop or LoopConfig(rate=cfg.rate, safe_u=cfg.safe_u, ramp_rate=cfg.ramp_rate)
-        self.loop = RtLoop(lc, self.plant, self.ctrl)
+        self.backend = SimBackend(self.plant)
+        self.loop = RtLoop(lc, self.backend, self.ctrl)
         self.trajs: dict[int, dict[str, Any]] = {}
         self.next_id = 1
         self.replies: collections.OrderedDict[tuple[bytes, Any], list[bytes]] = collections.OrderedDict()

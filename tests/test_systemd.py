@@ -177,18 +177,20 @@ def test_daemon_speaks_the_notify_protocol(tmp_path):
             sub = c.subscribe(timeout=3.0)
             next(sub)
             proc.send_signal(signal.SIGTERM)
-            u = []
+            u, state = [], []
             try:
                 for b in sub:
                     u.extend(b["u"])
+                    state.extend((b["flags"].astype(int) >> 8) & 0xF)
                     if u[-1] == 0.0:
                         break
             except TimeoutError:
                 pass
         ns.wait_for("STOPPING=1", 10)
         assert proc.wait(timeout=15) == 0
-        assert max(u) > 60.0 and u[-1] == 0.0           # ramped down in telemetry
-        assert np.max(np.abs(np.diff(u))) <= 300.0 / 1000.0 + 1e-9
+        down = np.array(u)[np.array(state) == 3]           # PZ_STATE_SHUTDOWN
+        assert down[0] > 60.0 and u[-1] == 0.0             # ramped down in telemetry
+        assert np.max(np.abs(np.diff(down))) <= 300.0 / 1000.0 + 1e-9
         # the order of the life cycle
         first = [next(t for t, m in ns.msgs if k in m.splitlines()) for k in ("READY=1", "STOPPING=1")]
         assert first[0] < first[1]

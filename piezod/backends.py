@@ -1,0 +1,60 @@
+"""What the loop reads positions from and writes voltages to, seen only through this interface.
+
+A backend gives the C loop a read and a write function with their context (cffi pointers:
+`c_read`, `c_write`, `c_ctx`) and has a life cycle around the loop's:
+configure() -> (x0 m, u0 V) before the loop exists; activate() once it runs; deactivate() when
+it has stopped; close().  `status()` reports what the backend knows (rates, link, errors).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from piezod._core import ffi, lib
+from piezod.core import Plant
+
+__all__ = ["Backend", "SimBackend"]
+
+
+class Backend:
+    name = "backend"
+    c_read: Any
+    c_write: Any
+    c_ctx: Any
+
+    def configure(self) -> tuple[float, float]:
+        raise NotImplementedError
+
+    def activate(self, loop: Any) -> None:
+        pass
+
+    def deactivate(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+    def status(self) -> dict[str, Any]:
+        return {"name": self.name}
+
+    def fault_reason(self) -> str | None:
+        """Why the backend failed, when the loop reports a backend fault."""
+        return None
+
+
+class SimBackend(Backend):
+    """The in-process C plant, advanced one tick per loop tick."""
+
+    name = "sim"
+
+    def __init__(self, plant: Plant) -> None:
+        self.plant = plant
+        self.c_read = ffi.addressof(lib, "pz_sim_read")
+        self.c_write = ffi.addressof(lib, "pz_sim_write")
+        self.c_ctx = plant.struct
+
+    def configure(self) -> tuple[float, float]:
+        return float(self.plant.x), float(self.plant.u0)
+
+    def status(self) -> dict[str, Any]:
+        return {"name": "sim", "plant": self.plant.model.name}
