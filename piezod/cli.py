@@ -173,11 +173,13 @@ def _cmd_run(a: argparse.Namespace) -> int:
     from piezod.server import Daemon, DaemonConfig
 
     logging.basicConfig(level=logging.INFO, format="piezod: %(message)s")
+    from piezod.apt.devices import AptDeviceError
+
     cfg = _run_config(a)
-    if cfg.get("daemon.backend") != "sim":
-        raise CliError("the apt backend (KPZ101 + KSG101) is not available yet: "
-                       "set daemon.backend = \"sim\" or use --sim")
-    d = Daemon(DaemonConfig.from_config(cfg))
+    try:
+        d = Daemon(DaemonConfig.from_config(cfg))
+    except AptDeviceError as exc:
+        raise CliError(str(exc)) from None
     try:
         return d.serve(on_ready=lambda: _ready(d))
     except RuntimeError as exc:
@@ -191,8 +193,10 @@ def _ready(d) -> None:
     from piezod.loop import rt_settings
 
     rt = rt_settings(d.loop.L.rt_status)   # known once the loop has ticked
-    print(f"piezod: {d.cfg.name}: serving {d.cfg.plant} (simulated) at {d.rate:g} Hz "
-          f"in {d.cfg.runtime_dir}", flush=True)
+    what = (f"{d.cfg.plant} (simulated)" if d.backend.name == "sim" else
+            f"KPZ101 {d.backend.kpz.link.path} + KSG101 {d.backend.ksg.link.path}")
+    print(f"piezod: {d.cfg.name}: serving {what} at {d.rate:g} Hz in {d.cfg.runtime_dir}",
+          flush=True)
     for k, v in rt.items():
         if v == "refused":
             print(f"piezod: warning: {k} was refused; running without it", file=sys.stderr,
@@ -376,6 +380,11 @@ def _parser() -> argparse.ArgumentParser:
     cc.add_argument("file")
     cc.set_defaults(func=_cmd_check_config)
 
+    em = sub.add_parser("emulate", help="a simulated KPZ101 + KSG101 on pseudo-terminals",
+                        add_help=False)
+    em.add_argument("rest", nargs=argparse.REMAINDER)
+    em.set_defaults(func=lambda a: __import__("piezod.apt.emulator", fromlist=["main"]).main(a.rest))
+
     so = sub.add_parser("safe-off", help="drive the output to 0 V and disable it (backstop)")
     so.add_argument("--config", metavar="FILE")
     so.set_defaults(func=_cmd_safe_off)
@@ -422,8 +431,13 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    args = list(sys.argv[1:] if argv is None else argv)
+    if args[:1] == ["emulate"]:              # its own parser: see piezod.apt.emulator
+        from piezod.apt.emulator import main as emulate
+
+        return emulate(args[1:])
     parser = _parser()
-    a = parser.parse_args(argv)
+    a = parser.parse_args(args)
     from piezod.config import ConfigError
     from piezod.params import ParamError
 

@@ -78,7 +78,12 @@ SCHEMA: dict[str, dict[str, Opt]] = {
         "kpz101": Opt("str", "", help="KPZ101 serial (29xxxxxx) or device path"),
         "ksg101": Opt("str", "", help="KSG101 serial (59xxxxxx) or device path"),
         "voltage_limit": Opt("V", 150.0, choices=(75.0, 100.0, 150.0)),
-        "timeout": Opt("s", 0.05, 1e-3, 1.0, help="reply timeout"),
+        "timeout": Opt("s", 0.05, 1e-3, 1.0, help="reply timeout; this long without a new "
+                                                  "gauge sample is a stale-sensor fault"),
+        "latency_timer": Opt("s", 1e-3, 1e-3, 16e-3, help="the FTDI latency timer the udev rule "
+                                                        "sets; bounds the loop rate"),
+        "stuck_samples": Opt("int", 500, 0, 1_000_000, help="identical gauge readings in a row "
+                                                            "that fault; 0 = never"),
     },
     "model": {
         "file": Opt("str", "", help="the controller's nominal model: preset name or model "
@@ -322,6 +327,13 @@ def _cross_checks(cfg: Config, given: dict[str, set[str]], add, bad: set[str]) -
             elif not s.startswith("/") and not re.fullmatch(prefix + r"\d{6}", s):
                 add(("apt", dev), f"{s!r} is neither a /dev path nor an 8-digit serial "
                                   f"starting with {prefix}")
+        if "daemon.rate" not in bad:
+            from piezod.apt.devices import LinkBudget
+            budget = LinkBudget(latency_timer=v["apt"]["latency_timer"])
+            if d["rate"] > budget.max_rate:
+                add(("daemon", "rate"), f"{d['rate']:g} Hz is more than the APT links carry: "
+                                        f"{budget.max_rate:.0f} Hz at 115200 baud with a "
+                                        f"{v['apt']['latency_timer'] * 1e3:g} ms latency timer")
     # presets and model files
     try:
         cfg.plant = load_preset(v["sim"]["plant"])

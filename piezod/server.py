@@ -73,6 +73,8 @@ class DaemonConfig:
     name: str = "piezod"
     model: str | None = None             # the controller's nominal model; None = the plant's preset
     controller_params: ControllerParams | None = None   # None = the preset's gains for `controller`
+    backend: str = "sim"                 # "sim" or "apt"
+    apt: dict[str, Any] = dataclasses.field(default_factory=dict)   # the [apt] table, SI
     tcp_command: str = ""                # extra TCP endpoints ("" = ipc only)
     tcp_telemetry: str = ""
     curve_secret_key: str = ""           # zmq.auth secret key file of the server
@@ -94,6 +96,7 @@ class DaemonConfig:
                    ramp_rate=safe["ramp_rate"], telemetry_hz=tel["rate"],
                    status_hz=tel["status_rate"], limits=cfg.limits, loop=loop, name=d["name"],
                    model=v["model"]["file"] or None, controller_params=cfg.controller,
+                   backend=d["backend"], apt=dict(v["apt"]),
                    tcp_command=v["endpoints"]["tcp_command"],
                    tcp_telemetry=v["endpoints"]["tcp_telemetry"],
                    curve_secret_key=v["endpoints"]["curve_secret_key"],
@@ -112,14 +115,29 @@ class Daemon:
                    or default_gains(cfg.controller))
         self.cp.check_rate(cfg.rate)
         model = load_preset(cfg.model).model if cfg.model else preset.model
-        # the simulated actuator starts at rest at the safe voltage, output disabled
-        x0 = core.curve_eval(preset.plant.curve, cfg.safe_u)
-        self.plant = core.Plant(preset.plant, PlantOptions(noise_rms=cfg.noise), cfg.rate,
-                                x0=x0, seed=cfg.seed)
-        self.ctrl = core.Controller(self.cp, model, cfg.rate, x0, self.plant.u0)
         lc = cfg.loop or LoopConfig(rate=cfg.rate, safe_u=cfg.safe_u, ramp_rate=cfg.ramp_rate)
-        self.backend = SimBackend(self.plant)
-        self.loop = RtLoop(lc, self.backend, self.ctrl)
+        if cfg.backend == "apt":
+            from piezod.apt.backend import AptBackend
+
+            a = cfg.apt
+            self.backend = AptBackend(a["kpz101"], a["ksg101"], cfg.rate,
+                                      voltage_limit=a["voltage_limit"], timeout=a["timeout"],
+                                      latency_timer=a["latency_timer"], safe_u=cfg.safe_u,
+                                      stuck_samples=a["stuck_samples"])
+            self.plant = None
+        else:
+            # the simulated actuator starts at rest at the safe voltage, output disabled
+            x0 = core.curve_eval(preset.plant.curve, cfg.safe_u)
+            self.plant = core.Plant(preset.plant, PlantOptions(noise_rms=cfg.noise), cfg.rate,
+                                    x0=x0, seed=cfg.seed)
+            self.backend = SimBackend(self.plant)
+        x0, u0 = self.backend.configure()
+        try:
+            self.ctrl = core.Controller(self.cp, model, cfg.rate, x0, u0)
+            self.loop = RtLoop(lc, self.backend, self.ctrl)
+        except Exception:
+            self.backend.close()
+            raise
         self.trajs: dict[int, dict[str, Any]] = {}
         self.next_id = 1
         self.replies: collections.OrderedDict[tuple[bytes, Any], list[bytes]] = collections.OrderedDict()
@@ -289,7 +307,7 @@ class Daemon:
     def c_hello(self, p, frames):
         lim = self.cfg.limits
         return {"protocol": PROTOCOL_VERSION, "version": __version__, "rate_hz": self.rate,
-                "backend": "sim", "plant": self.preset.name,
+                "backend": self.backend.name, "plant": self.preset.name,
                 "commands": sorted(self.handlers), "controllers": list(CONTROLLER_KINDS),
                 "references": list(references.NAMES),
                 "units": {"position": "m", "velocity": "m/s", "acceleration": "m/s^2",
@@ -312,7 +330,10 @@ class Daemon:
             t = self.trajs[run]
             traj = {"id": run, "state": "running", "progress": min(1.0, L.traj_index / t["n"])}
         now = time.monotonic()
-        return {"state": self.loop.state, "fault": self.loop.fault,
+        fault = self.loop.fault
+        if fault and self.backend.fault_reason():
+            fault = f"{fault}: {self.backend.fault_reason()}"
+        return {"state": self.loop.state, "fault": fault, "backend": self.backend.status(),
                 "output_enabled": self.loop.state == "running",
                 "time": float(self.tick / self.rate), "seq": int(seq), "rate_hz": self.rate,
                 "controller": self.cp.kind, "position": float(last[1]), "setpoint": float(last[2]),
@@ -588,6 +609,7 @@ class Daemon:
             self.loop.request(lib.PZ_REQ_SHUTDOWN)
             self.loop.join(2.0)
             raise RuntimeError("the control loop did not start ticking within 5 s")
+        self.backend.activate(self.loop)
         next_tel = next_status = time.monotonic()
         if on_ready:
             on_ready()
@@ -629,6 +651,8 @@ class Daemon:
                 self._publish()
                 time.sleep(0.02)
             self.loop.join(1.0)
+            self.backend.deactivate()
+            self.backend.close()
             self._publish()
             try:
                 self._publish_parts([b"status/", msgpack.packb(self.status())])

@@ -1,0 +1,313 @@
+"""The `apt` backend: KPZ101 + KSG101 over two serial links, pipelined beside the C loop.
+
+The C loop never waits on the links.  It reads the newest gauge sample from a mailbox and
+leaves its voltage there (pz_mailbox, csrc/piezod_loop.c).  An I/O thread serves the links
+on the loop's own schedule:
+- just after tick k it sends the voltage tick k computed to the KPZ101, and requests a
+  reading from the KSG101;
+- the reply is posted when it arrives, so tick k+1 uses the sample taken one tick earlier.
+
+The loop rate must leave room for that round trip (LinkBudget); a faster rate is refused at
+start.  A tick that finds no new sample holds the last one.  `apt.timeout` worth of ticks in
+a row without one is a stale-sensor fault.
+
+Faults (the loop then ramps the output to the safe voltage on what is still reachable):
+- a link that fails to read or write (unplugged);
+- a device that stops answering (stale sensor);
+- a reading that stops changing for `stuck_samples` samples.
+A lost device is reopened every 0.5 s and checked against its serial number. Output stays
+disabled until the fault is cleared and the output enabled again.
+
+The KPZ101's high-voltage output is on only while the loop is running, or ramping down to
+the safe voltage; once it is there, the output is disabled.
+"""
+
+from __future__ import annotations
+
+import logging
+import select
+import threading
+import time
+from typing import Any
+
+from piezod._core import ffi, lib
+from piezod.apt import codec
+from piezod.apt.codec import MsgId
+from piezod.apt.devices import AptDeviceError, AptLink, Kpz101, Ksg101, LinkBudget, find_port
+from piezod.backends import Backend
+
+__all__ = ["AptBackend"]
+
+log = logging.getLogger("piezod.apt")
+
+
+class AptBackend(Backend):
+    name = "apt"
+
+    def __init__(self, kpz: str, ksg: str, rate: float, voltage_limit: float = 150.0,
+                 timeout: float = 0.05, latency_timer: float = 1e-3, safe_u: float = 0.0,
+                 stuck_samples: int = 500, baud: float = 115200.0) -> None:
+        self.budget = LinkBudget(baud=baud, latency_timer=latency_timer)
+        self.budget.check(rate)
+        self.kpz_spec, self.ksg_spec = kpz, ksg
+        self.rate, self.period = rate, 1.0 / rate
+        self.voltage_limit, self.timeout, self.safe_u = voltage_limit, timeout, safe_u
+        self.stuck_samples = stuck_samples
+        self.mb = ffi.new("pz_mailbox *")
+        self.mb.stale_limit = max(3, int(timeout * rate + 0.999))
+        self.c_read = ffi.addressof(lib, "pz_mailbox_read")
+        self.c_write = ffi.addressof(lib, "pz_mailbox_write")
+        self.c_ctx = self.mb
+        self.kpz: Kpz101 | None = None
+        self.ksg: Ksg101 | None = None
+        self.reason: str | None = None
+        self.hv_on = False
+        self.loop: Any = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.counts = {"samples": 0, "writes": 0, "no_reply": 0, "unrequested": 0,
+                       "reconnects": 0, "garbage_bytes": 0}
+        self._rates = {"sensor_hz": 0.0, "actuator_hz": 0.0}
+        self._last_reading: int | None = None
+        self._same = 0
+        self.notes: list[str] = []
+
+    # ------------------------------------------------------------------ set-up
+    def _open_kpz(self) -> Kpz101:
+        link = AptLink(find_port(self.kpz_spec, "KPZ101"), "KPZ101",
+                       int(self.kpz_spec) if self.kpz_spec.isdigit() else None, self.timeout)
+        link.on_frame = self._other_frame
+        try:
+            link.open()
+            kpz = Kpz101(link, self.voltage_limit)
+            kpz.configure()
+        except Exception:
+            link.close()
+            raise
+        self.notes = sorted(set(self.notes + link.notes))
+        return kpz
+
+    def _open_ksg(self) -> Ksg101:
+        link = AptLink(find_port(self.ksg_spec, "KSG101"), "KSG101",
+                       int(self.ksg_spec) if self.ksg_spec.isdigit() else None, self.timeout)
+        link.on_frame = self._other_frame
+        try:
+            link.open()
+            ksg = Ksg101(link)
+            ksg.configure()
+        except Exception:
+            link.close()
+            raise
+        self.notes = sorted(set(self.notes + link.notes))
+        return ksg
+
+    def _open(self) -> tuple[Kpz101, Ksg101]:
+        kpz = self._open_kpz()
+        try:
+            return kpz, self._open_ksg()
+        except Exception:
+            kpz.link.close()
+            raise
+
+    def configure(self) -> tuple[float, float]:
+        """Open and check both devices; the present position (m) and output voltage (V)."""
+        kpz, ksg = self._open()
+        st = kpz.status()
+        u0 = kpz.read_volts() if st.has("enabled") else 0.0
+        self.hv_on = st.has("enabled")
+        if not self.hv_on:
+            kpz.link.send(codec.set_output_volts(0))
+        x0 = ksg.read()
+        self.kpz, self.ksg = kpz, ksg
+        lib.pz_mailbox_post(self.mb, x0)
+        self.counts["samples"] += 1
+        for n in self.notes:
+            log.info("apt: %s", n)
+        return x0, u0
+
+    def activate(self, loop: Any) -> None:
+        self.loop = loop
+        self._thread = threading.Thread(target=self._run, name="piezod-apt", daemon=True)
+        self._thread.start()
+
+    def deactivate(self) -> None:
+        """After the loop has stopped: its last (safe) voltage out, output disabled."""
+        self._stop.set()
+        if self._thread:
+            self._thread.join(2.0)
+        if self.kpz and self.kpz.link.port is not None:
+            try:
+                u = lib.pz_mailbox_take(self.mb, ffi.NULL)
+                self.kpz.link.send(self.kpz.set_volts_bytes(min(max(u, 0.0), self.voltage_limit)))
+                self.kpz.enable(False)
+                self.hv_on = False
+            except AptDeviceError as exc:
+                log.warning("apt: could not make the output safe at shutdown: %s", exc)
+
+    def close(self) -> None:
+        for dev in (self.kpz, self.ksg):
+            if dev is not None:
+                dev.link.close()
+
+    def status(self) -> dict[str, Any]:
+        return {"name": "apt", "kpz101": self.kpz.link.path if self.kpz else None,
+                "ksg101": self.ksg.link.path if self.ksg else None,
+                "connected": self.kpz is not None and self.ksg is not None,
+                "output_enabled": self.hv_on, "error": self.reason,
+                "link_bound_hz": self.budget.max_rate, **self._rates, **self.counts,
+                "notes": self.notes}
+
+    def fault_reason(self) -> str | None:
+        return self.reason
+
+    # ------------------------------------------------------------------ the I/O thread
+    def _other_frame(self, f: codec.Frame) -> None:
+        if f.msg_id == MsgId.PZ_GET_INPUTVOLTSSRC:
+            self.counts["unrequested"] += 1        # after an enable (pitfall 1): ignored
+        elif f.msg_id in (MsgId.HW_RESPONSE, MsgId.HW_RICHRESPONSE):
+            self.counts["unrequested"] += 1
+        else:
+            self.counts["unrequested"] += 1
+
+    def _fail(self, why: str) -> None:
+        if self.reason is None:
+            log.error("apt: %s", why)
+        self.reason = why
+        lib.pz_mailbox_set_error(self.mb, lib.PZ_BACKEND_ERROR)
+        # what still works goes on: a lost KSG101 leaves the KPZ101 to ramp down
+
+    def _sample(self, f: codec.Frame) -> None:
+        assert self.ksg is not None
+        r = codec.decode(f)
+        x = codec.reading_to_metres(r.reading, self.ksg.max_travel)
+        self._same = self._same + 1 if r.reading == self._last_reading else 0
+        self._last_reading = r.reading
+        if self.stuck_samples and self._same >= self.stuck_samples:
+            self._fail(f"the KSG101 reading is stuck at {x * 1e6:.4f} um "
+                       f"({self._same} identical samples)")
+            return
+        if self._same == 0 and self.reason and self.reason.startswith("the KSG101 reading is stuck"):
+            self._clear()                          # it moves again: the fault may be cleared
+        lib.pz_mailbox_post(self.mb, x)
+        self.counts["samples"] += 1
+
+    def _run(self) -> None:
+        L = self.loop.L
+        period_ns = int(L.period_ns)
+        offset_ns = 100_000                        # after the loop has left its voltage
+        pending_since: float | None = None         # the outstanding reading request
+        last_useq = -1
+        win_t, win_s, win_w = time.monotonic(), self.counts["samples"], self.counts["writes"]
+        next_retry = 0.0
+        while not self._stop.is_set():
+            now_ns = lib.pz_now_ns()
+            k = (now_ns - L.t0_ns) // period_ns + 1
+            target = L.t0_ns + k * period_ns + offset_ns
+            # wait for the slot, taking whatever arrives meanwhile
+            while True:
+                left = (target - lib.pz_now_ns()) / 1e9
+                links = [d.link for d in (self.kpz, self.ksg)
+                         if d is not None and d.link.port is not None]
+                if left <= 0:
+                    break
+                if not links:
+                    time.sleep(min(left, 0.05))
+                    continue
+                try:
+                    r, _, _ = select.select([li.fd for li in links], [], [], left)
+                    for li in links:
+                        if li.fd in r:
+                            for f in li.read_frames():
+                                if li.model == "KSG101" and f.msg_id == MsgId.PZ_GET_TSG_READING:
+                                    pending_since = None
+                                    self._sample(f)
+                                else:
+                                    self._other_frame(f)
+                            self.counts["garbage_bytes"] = sum(
+                                d.link.parser.dropped for d in (self.kpz, self.ksg) if d)
+                except AptDeviceError as exc:
+                    self._lost(exc)
+                    pending_since = None
+            now = time.monotonic()
+            # the voltage this tick left, and the output state the loop is in
+            u, useq = self._take()
+            try:
+                if self.kpz is not None:
+                    self._drive(u, useq != last_useq)
+                    last_useq = useq
+                if self.ksg is not None and self.reason is None:
+                    if pending_since is not None and now - pending_since > self.timeout:
+                        self.counts["no_reply"] += 1
+                        pending_since = None
+                    if pending_since is None:
+                        self.ksg.link.send(codec.req_tsg_reading())
+                        pending_since = now
+            except AptDeviceError as exc:
+                self._lost(exc)
+                pending_since = None
+            if (self.kpz is None or self.ksg is None) and now >= next_retry:
+                next_retry = now + 0.5
+                self._reconnect()
+            if now - win_t >= 1.0:
+                self._rates = {"sensor_hz": (self.counts["samples"] - win_s) / (now - win_t),
+                               "actuator_hz": (self.counts["writes"] - win_w) / (now - win_t)}
+                win_t, win_s, win_w = now, self.counts["samples"], self.counts["writes"]
+
+    def _take(self) -> tuple[float, int]:
+        seq = ffi.new("long long *")
+        u = lib.pz_mailbox_take(self.mb, seq)
+        return u, int(seq[0])
+
+    def _drive(self, u: float, new: bool) -> None:
+        """The voltage out; the high-voltage output on only while running (turned on only
+        when running without a backend fault) or still ramping down to the safe voltage."""
+        assert self.kpz is not None
+        running = int(self.loop.L.state) == lib.PZ_STATE_RUNNING
+        u = min(max(u, 0.0), self.voltage_limit)
+        if running and not self.hv_on and self.reason is None:
+            self.kpz.link.send(self.kpz.set_volts_bytes(u))
+            self.kpz.enable(True)
+            self.hv_on = True
+        if new:
+            self.kpz.link.send(self.kpz.set_volts_bytes(u))
+            self.counts["writes"] += 1
+        if self.hv_on and not running and u <= self.safe_u + 1e-6:
+            self.kpz.enable(False)
+            self.hv_on = False
+
+    def _lost(self, exc: Exception) -> None:
+        for name in ("kpz", "ksg"):
+            dev = getattr(self, name)
+            if dev is not None and dev.link.model in str(exc):
+                dev.link.close()
+                setattr(self, name, None)
+                if name == "kpz":
+                    self.hv_on = False
+        self._fail(str(exc))
+
+    def _reconnect(self) -> None:
+        """Reopen whatever was lost (the KPZ101 at 0 V, disabled); the loop's fault stays
+        until it is cleared."""
+        try:
+            if self.kpz is None:
+                kpz = self._open_kpz()
+                kpz.link.send(codec.set_output_volts(0))
+                kpz.enable(False)
+                self.kpz, self.hv_on = kpz, False
+            if self.ksg is None:
+                ksg = self._open_ksg()
+                x = ksg.read()
+                self.ksg = ksg
+                self._last_reading, self._same = None, 0
+                lib.pz_mailbox_post(self.mb, x)
+        except (AptDeviceError, OSError) as exc:
+            log.debug("apt: reconnect failed: %s", exc)
+            return
+        self.counts["reconnects"] += 1
+        log.warning("apt: devices back (%s, %s); clear the fault to go on",
+                    self.kpz.link.path, self.ksg.link.path)
+        self._clear()
+
+    def _clear(self) -> None:
+        self.reason = None
+        lib.pz_mailbox_set_error(self.mb, 0)

@@ -1,0 +1,280 @@
+"""KPZ101 and KSG101 over their serial APT links: opening, the start-up sequence, settings.
+
+These are the blocking set-up calls (used before the loop runs and when reconnecting); the
+per-tick traffic is pipelined by piezod.apt.backend.
+"""
+
+from __future__ import annotations
+
+import errno
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import serial
+
+from piezod.apt import codec
+from piezod.apt.codec import AptError, Frame, MsgId, Parser
+
+__all__ = ["find_port", "AptLink", "Kpz101", "Ksg101", "LinkBudget", "AptDeviceError"]
+
+log = logging.getLogger("piezod.apt")
+
+VID, PID = 0x0403, 0xFAF0
+MODELS = {"29": "KPZ101", "59": "KSG101"}
+
+
+class AptDeviceError(AptError):
+    """A device that cannot be opened, is not the one configured, or does not answer."""
+
+
+def find_port(spec: str, model: str) -> str:
+    """A device path from a path or an 8-digit serial (pyserial's port list, 0403:faf0)."""
+    if spec.startswith("/"):
+        return spec
+    from serial.tools import list_ports
+
+    prefix = {v: k for k, v in MODELS.items()}[model]
+    if not (len(spec) == 8 and spec.isdigit() and spec.startswith(prefix)):
+        raise AptDeviceError(f"{model} serial {spec!r} must be 8 digits starting {prefix}")
+    found = [p for p in list_ports.comports() if p.vid == VID and p.pid == PID]
+    for p in found:
+        if p.serial_number == spec:
+            return p.device
+    have = ", ".join(f"{p.serial_number} ({p.device})" for p in found) or "none"
+    raise AptDeviceError(f"no Thorlabs device with serial {spec} (connected: {have})")
+
+
+@dataclass
+class LinkBudget:
+    """What the two links can carry per control tick, from bytes on the wire and latency."""
+
+    baud: float = 115200.0
+    latency_timer: float = 1e-3      # FTDI latency timer, s
+
+    # per tick: KSG101 REQ_TSG_READING (6) + GET_TSG_READING (12); KPZ101 SET_OUTPUTVOLTS (10)
+    KSG_OUT, KSG_IN, KPZ_OUT = 6, 12, 10
+
+    @property
+    def byte_time(self) -> float:
+        return 10.0 / self.baud
+
+    @property
+    def ksg_round_trip(self) -> float:
+        """Request out, reply back, and the latency timer the reply waits for, s."""
+        return (self.KSG_OUT + self.KSG_IN) * self.byte_time + self.latency_timer
+
+    @property
+    def kpz_wire(self) -> float:
+        return self.KPZ_OUT * self.byte_time
+
+    @property
+    def max_rate(self) -> float:
+        """Hz: one sample per tick on the busier link (the two links run in parallel)."""
+        return 1.0 / max(self.ksg_round_trip, self.kpz_wire)
+
+    def check(self, rate: float) -> None:
+        if rate > self.max_rate:
+            raise AptDeviceError(
+                f"the APT links cannot carry {rate:g} Hz: each tick needs "
+                f"{self.KSG_OUT + self.KSG_IN} bytes on the KSG101 link "
+                f"({(self.KSG_OUT + self.KSG_IN) * self.byte_time * 1e3:.2f} ms at {self.baud:g} "
+                f"baud) plus the {self.latency_timer * 1e3:g} ms latency timer, so at most "
+                f"{self.max_rate:.0f} Hz")
+
+
+@dataclass
+class AptLink:
+    """One serial APT link (one USB cable, one device)."""
+
+    path: str
+    model: str
+    serial_number: int | None = None
+    timeout: float = 0.05
+    port: serial.Serial | None = None
+    parser: Parser = field(default_factory=Parser)
+    info: codec.HwInfo | None = None
+    notes: list[str] = field(default_factory=list)
+    on_frame: Callable[[Frame], None] | None = None    # frames not awaited
+
+    def open(self) -> "AptLink":
+        """The documented start-up: 115200 8N1 RTS/CTS, RTS cycle and purge, no flash
+        programming, update messages off, purge, then HW_GET_INFO checked against the
+        configured model and serial."""
+        try:
+            self.port = serial.Serial(self.path, 115200, bytesize=8, parity="N", stopbits=1,
+                                      rtscts=True, timeout=0, write_timeout=self.timeout)
+        except (serial.SerialException, OSError) as exc:
+            raise AptDeviceError(f"{self.model} at {self.path}: {exc}") from None
+        try:
+            self.port.rts = True
+            time.sleep(0.05)
+            self.port.reset_input_buffer()
+            self.port.reset_output_buffer()
+            self.port.rts = False
+        except OSError as exc:
+            if exc.errno != errno.ENOTTY:
+                raise AptDeviceError(f"{self.model} at {self.path}: {exc}") from None
+            self.notes.append("no modem-control lines (a pseudo-terminal?): RTS/CTS not cycled")
+            self.port.reset_input_buffer()
+        self.notes.append(self._low_latency())
+        self.send(codec.no_flash_programming())
+        self.send(codec.stop_update_msgs())
+        time.sleep(0.05)
+        self.port.reset_input_buffer()
+        self.parser = Parser()
+        reply = self.request(codec.hw_req_info(), MsgId.HW_GET_INFO, timeout=max(0.5, self.timeout))
+        info = codec.decode(reply)
+        assert isinstance(info, codec.HwInfo)
+        self.info = info
+        if info.model.strip() != self.model:
+            self.close()
+            raise AptDeviceError(f"{self.path} is a {info.model!r} (serial {info.serial}), "
+                                 f"not the configured {self.model}")
+        if self.serial_number is not None and info.serial != self.serial_number:
+            self.close()
+            raise AptDeviceError(f"{self.path}: {self.model} serial {info.serial}, not the "
+                                 f"configured {self.serial_number}")
+        return self
+
+    def _low_latency(self) -> str:
+        """Set the FTDI latency timer to 1 ms through sysfs where the kernel offers it."""
+        real = Path(os.path.realpath(self.path)).name
+        f = Path("/sys/bus/usb-serial/devices") / real / "latency_timer"
+        if not f.exists():
+            return f"latency timer: not an FTDI usb-serial device ({real}); left as it is"
+        try:
+            if f.read_text().strip() != "1":
+                f.write_text("1")
+            return "latency timer: 1 ms"
+        except OSError as exc:
+            return f"latency timer: could not set 1 ms ({exc.strerror}); the udev rule sets it"
+
+    def close(self) -> None:
+        if self.port is not None:
+            try:
+                self.port.close()
+            except (OSError, serial.SerialException):
+                pass
+            self.port = None
+
+    @property
+    def fd(self) -> int:
+        assert self.port is not None
+        return self.port.fileno()
+
+    def send(self, data: bytes) -> None:
+        if self.port is None:
+            raise AptDeviceError(f"{self.model} at {self.path} is not open")
+        try:
+            self.port.write(data)
+        except (serial.SerialException, OSError) as exc:
+            raise AptDeviceError(f"{self.model} at {self.path}: write failed ({exc})") from None
+
+    def read_frames(self) -> list[Frame]:
+        """Whatever whole frames have arrived (non-blocking)."""
+        if self.port is None:
+            raise AptDeviceError(f"{self.model} at {self.path} is not open")
+        try:
+            data = os.read(self.fd, 4096)
+        except BlockingIOError:
+            return []
+        except OSError as exc:
+            raise AptDeviceError(f"{self.model} at {self.path}: read failed ({exc.strerror})") from None
+        if not data:
+            raise AptDeviceError(f"{self.model} at {self.path}: the device went away")
+        return list(self.parser.feed(data))
+
+    def request(self, data: bytes, want: int, timeout: float | None = None) -> Frame:
+        """Send and wait for the frame with id `want`; others go to on_frame (routed by id,
+        never mistaken for the reply)."""
+        import select
+
+        self.send(data)
+        deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise AptDeviceError(f"{self.model} at {self.path}: no {codec.NAMES.get(want)} "
+                                     f"reply within {(self.timeout if timeout is None else timeout) * 1e3:.0f} ms")
+            r, _, _ = select.select([self.fd], [], [], left)
+            if not r:
+                continue
+            for f in self.read_frames():
+                if f.msg_id == want:
+                    return f
+                self._other(f)
+
+    def _other(self, f: Frame) -> None:
+        if f.msg_id in (codec.MsgId.HW_RESPONSE, codec.MsgId.HW_RICHRESPONSE):
+            log.warning("%s: device reports %s", self.model, codec.decode(f))
+        if self.on_frame:
+            self.on_frame(f)
+
+
+class Kpz101:
+    """The piezo driver: voltage limit, open loop, software-only input, enable, set volts."""
+
+    def __init__(self, link: AptLink, voltage_limit: float) -> None:
+        if voltage_limit not in codec.VOLTAGE_LIMITS:
+            raise AptDeviceError(f"voltage limit {voltage_limit:g} V is not 75, 100 or 150 V")
+        self.link, self.voltage_limit = link, voltage_limit
+
+    def configure(self) -> None:
+        L = self.link
+        L.send(codec.set_enable(False))
+        L.send(codec.set_tpz_io_settings(self.voltage_limit))
+        got = codec.decode(L.request(codec.req_tpz_io_settings(), MsgId.PZ_GET_TPZ_IOSETTINGS))
+        if got["voltage_limit"] != self.voltage_limit:
+            raise AptDeviceError(f"KPZ101 kept its voltage limit at {got['voltage_limit']} V, "
+                                 f"not {self.voltage_limit:g} V")
+        L.send(codec.set_pos_control_mode(1))                  # open loop
+        L.send(codec.set_input_volts_src(0))                   # software only
+        mode = codec.decode(L.request(codec.short(MsgId.PZ_REQ_POSCONTROLMODE),
+                                      MsgId.PZ_GET_POSCONTROLMODE))
+        if mode != 1:
+            raise AptDeviceError(f"KPZ101 is in position control mode {mode}, not open loop")
+        L.send(codec.set_output_volts(0))
+
+    def set_volts_bytes(self, u: float) -> bytes:
+        return codec.set_output_volts(codec.volts_to_code(u, self.voltage_limit))
+
+    def enable(self, on: bool) -> None:
+        self.link.send(codec.set_enable(on))
+
+    def read_volts(self) -> float:
+        code = codec.decode(self.link.request(codec.req_output_volts(), MsgId.PZ_GET_OUTPUTVOLTS))
+        return codec.code_to_volts(code, self.voltage_limit)
+
+    def status(self) -> codec.PzStatus:
+        return codec.decode(self.link.request(codec.req_status_update(), MsgId.PZ_GET_PZSTATUSUPDATE))
+
+
+class Ksg101:
+    """The strain-gauge reader: display mode position, max travel, readings in metres."""
+
+    def __init__(self, link: AptLink) -> None:
+        self.link = link
+        self.max_travel = 0.0      # m
+
+    def configure(self) -> None:
+        L = self.link
+        L.send(codec.set_tsg_io_settings(display_mode=1))
+        io = codec.decode(L.request(codec.req_tsg_io_settings(), MsgId.PZ_GET_TSG_IOSETTINGS))
+        if io["display_mode"] != 1:
+            raise AptDeviceError(f"KSG101 display mode is {io['display_mode']}, not position (1)")
+        travel = codec.decode(L.request(codec.req_max_travel(), MsgId.PZ_GET_MAXTRAVEL))
+        if not travel:
+            raise AptDeviceError("KSG101 reports a max travel of 0: is a strain gauge connected?")
+        self.max_travel = travel * 100e-9
+
+    def read(self) -> float:
+        r = codec.decode(self.link.request(codec.req_tsg_reading(), MsgId.PZ_GET_TSG_READING))
+        return codec.reading_to_metres(r.reading, self.max_travel)
+
+    def zero(self, timeout: float = 30.0) -> None:
+        """Zero the reading at the present position (can take many seconds)."""
+        self.link.send(codec.set_zero())
