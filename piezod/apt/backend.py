@@ -73,9 +73,16 @@ class AptBackend(Backend):
         self.notes: list[str] = []
 
     # ------------------------------------------------------------------ set-up
+    @staticmethod
+    def _expected_serial(spec: str) -> int | None:
+        """The serial a device must report: the configured one, or the one a stable link
+        names (/dev/thorlabs/<serial>, as the udev rule makes them)."""
+        name = spec.rstrip("/").rsplit("/", 1)[-1]
+        return int(name) if len(name) == 8 and name.isdigit() else None
+
     def _open_kpz(self) -> Kpz101:
         link = AptLink(find_port(self.kpz_spec, "KPZ101"), "KPZ101",
-                       int(self.kpz_spec) if self.kpz_spec.isdigit() else None, self.timeout)
+                       self._expected_serial(self.kpz_spec), self.timeout)
         link.on_frame = self._other_frame
         try:
             link.open()
@@ -89,7 +96,7 @@ class AptBackend(Backend):
 
     def _open_ksg(self) -> Ksg101:
         link = AptLink(find_port(self.ksg_spec, "KSG101"), "KSG101",
-                       int(self.ksg_spec) if self.ksg_spec.isdigit() else None, self.timeout)
+                       self._expected_serial(self.ksg_spec), self.timeout)
         link.on_frame = self._other_frame
         try:
             link.open()
@@ -199,6 +206,9 @@ class AptBackend(Backend):
         last_useq = -1
         win_t, win_s, win_w = time.monotonic(), self.counts["samples"], self.counts["writes"]
         next_retry = 0.0
+        # a reply not back within twice the round trip (or a tick) is lost: ask again; the
+        # loop's stale-sensor fault (apt.timeout) decides when that has gone on too long
+        retry_after = max(2.0 * self.budget.ksg_round_trip, self.period)
         while not self._stop.is_set():
             now_ns = lib.pz_now_ns()
             k = (now_ns - L.t0_ns) // period_ns + 1
@@ -235,8 +245,8 @@ class AptBackend(Backend):
                 if self.kpz is not None:
                     self._drive(u, useq != last_useq)
                     last_useq = useq
-                if self.ksg is not None and self.reason is None:
-                    if pending_since is not None and now - pending_since > self.timeout:
+                if self.ksg is not None:
+                    if pending_since is not None and now - pending_since > retry_after:
                         self.counts["no_reply"] += 1
                         pending_since = None
                     if pending_since is None:

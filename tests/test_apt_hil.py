@@ -1,0 +1,213 @@
+"""Hardware in the loop without the hardware: the daemon with the `apt` backend, a real
+subprocess, on the APT emulator's pseudo-terminals (another real subprocess, 115200-baud wire
+timing, 1 ms latency timer), commanded over real ZeroMQ sockets."""
+
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+import pytest
+
+from piezod.client import Client, DaemonError
+from test_daemon import stop_daemon
+
+RATE = 250.0      # Hz: below the 390 Hz the links carry, with room for a loaded CI machine
+
+
+class Emulator:
+    def __init__(self, link_dir, *extra):
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "piezod.cli", "emulate", "--link-dir", str(link_dir), *extra],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            cwd=tempfile.gettempdir())
+        self.paths = {}
+        for _ in range(2):
+            model, serial, path = self.proc.stdout.readline().split()
+            self.paths[model] = path
+
+    def inject(self, *words):
+        self.proc.stdin.write(" ".join(map(str, words)) + "\n")
+        self.proc.stdin.flush()
+        reply = self.proc.stdout.readline().strip()
+        assert reply.startswith("ok"), reply
+        return reply
+
+    def close(self):
+        if self.proc.poll() is None:
+            self.proc.stdin.write("quit\n")
+            self.proc.stdin.flush()
+            try:
+                self.proc.wait(5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+
+
+def config(tmp, emu, rate=RATE, kpz=None, **apt):
+    extra = "".join(f"{k} = {v}\n" for k, v in apt.items())
+    text = (f'[daemon]\nbackend = "apt"\nrate = "{rate:g} Hz"\nruntime_dir = "{tmp / "rt"}"\n'
+            f'[apt]\nkpz101 = "{kpz or emu.paths["KPZ101"]}"\nksg101 = "{emu.paths["KSG101"]}"\n'
+            + extra)
+    p = tmp / "piezod.toml"
+    p.write_text(text)
+    return p
+
+
+def start(cfg, rd):
+    proc = subprocess.Popen([sys.executable, "-m", "piezod.cli", "run", "--config", str(cfg)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=tempfile.gettempdir())
+    deadline = time.monotonic() + 30
+    with Client(runtime_dir=rd, timeout=0.5, retries=0) as c:
+        while True:
+            try:
+                c.hello()
+                return proc
+            except TimeoutError:
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    raise RuntimeError(f"daemon did not come up: {proc.communicate(timeout=5)[1]}")
+
+
+@pytest.fixture
+def rig(tmp_path):
+    emu = Emulator(tmp_path / "dev")
+    proc = start(config(tmp_path, emu), tmp_path / "rt")
+    try:
+        with Client(runtime_dir=tmp_path / "rt", timeout=5.0) as c:
+            yield emu, c, proc
+    finally:
+        stop_daemon(proc)
+        emu.close()
+
+
+def wait_for(pred, timeout, what):
+    deadline = time.monotonic() + timeout
+    while True:
+        v = pred()
+        if v:
+            return v
+        if time.monotonic() > deadline:
+            raise AssertionError(f"not within {timeout} s: {what}")
+        time.sleep(0.02)
+
+
+def test_paper_sine_and_ramp_track_over_the_apt_links(rig):
+    emu, c, _ = rig
+    hello = c.hello()
+    assert hello["backend"] == "apt" and hello["rate_hz"] == RATE
+    c.enable()
+    # bounds for a 250 Hz loop closed over the links (one tick of sensor delay):
+    # the simulated plant at 1 kHz reaches ~1e-7 m s; see docs/apt.md for the figures
+    for name, iae_bound, max_bound in (("sine", 1.5e-5, 3e-6), ("ramp", 1.5e-5, 3e-6)):
+        r = c.run_trajectory(name)
+        assert r.iae < iae_bound and r.max_abs < max_bound, (name, r.iae, r.max_abs)
+    st = c.status()
+    b = st["backend"]
+    assert st["state"] == "running" and b["connected"] and b["output_enabled"]
+    assert 0.9 * RATE < b["sensor_hz"] <= 1.02 * RATE
+    assert 0.9 * RATE < b["actuator_hz"] <= 1.02 * RATE
+    assert b["unrequested"] >= 1               # the frame after enabling was routed, not taken as a reply
+
+
+def test_garbage_and_dropped_replies_are_absorbed(rig):
+    emu, c, _ = rig
+    c.enable()
+    c.move_to(20e-6, wait=True)
+    before = c.status()["backend"]
+    emu.inject("garbage", "ksg", 500)
+    emu.inject("drop", "ksg", 0.2)
+    wait_for(lambda: c.status()["backend"]["no_reply"] >= before["no_reply"] + 20, 10.0,
+             "20 replies dropped")
+    emu.inject("drop", "ksg", 0)
+    st = c.status()
+    assert st["state"] == "running", st["fault"]
+    assert st["backend"]["garbage_bytes"] >= before["garbage_bytes"] + 400
+    assert st["backend"]["no_reply"] > before["no_reply"]
+    assert abs(st["position"] - 20e-6) < 1e-6
+
+
+def test_a_silent_device_is_a_stale_sensor_fault_and_recovers_after_clear(rig):
+    emu, c, _ = rig
+    c.enable()
+    c.move_to(25e-6, wait=True)
+    emu.inject("silent", "ksg", 1)
+    st = wait_for(lambda: (s := c.status())["state"] == "fault" and s, 2.0, "stale fault")
+    assert "stale sensor" in st["fault"]
+    # the output goes to the safe voltage on the device still reachable, then is disabled
+    wait_for(lambda: c.status()["voltage"] == 0.0, 3.0, "ramp to 0 V")
+    wait_for(lambda: not c.status()["backend"]["output_enabled"], 2.0, "output disabled")
+    with pytest.raises(DaemonError):
+        c.move_to(20e-6)                   # refused while in fault
+    emu.inject("silent", "ksg", 0)
+    wait_for(lambda: c.status()["backend"]["sensor_hz"] > 0.9 * RATE, 4.0, "samples again")
+    assert c.status()["state"] == "fault"      # stays until cleared
+    c.call("clear_fault")
+    c.enable()
+    c.move_to(15e-6, wait=True)
+    assert abs(c.status()["position"] - 15e-6) < 1e-6
+
+
+def test_a_stuck_reading_faults(rig):
+    emu, c, _ = rig
+    c.enable()
+    c.move_to(18e-6, wait=True)
+    emu.inject("stuck", "ksg", 1)
+    st = wait_for(lambda: (s := c.status())["state"] == "fault" and s, 5.0, "stuck fault")
+    assert "stuck" in st["fault"]
+    emu.inject("stuck", "ksg", 0)
+    wait_for(lambda: c.status()["backend"]["error"] is None, 3.0, "reading moves again")
+    c.call("clear_fault")
+    c.enable()
+    assert c.status()["state"] == "running"
+
+
+def test_unplug_and_replug_recover_without_a_restart(rig):
+    emu, c, proc = rig
+    c.enable()
+    c.move_to(22e-6, wait=True)
+    emu.inject("unplug", "ksg")
+    st = wait_for(lambda: (s := c.status())["state"] == "fault" and s, 2.0, "fault on unplug")
+    assert "KSG101" in st["fault"] and not st["backend"]["connected"]
+    wait_for(lambda: c.status()["voltage"] == 0.0, 3.0, "ramp to 0 V on the KPZ101")
+    emu.inject("replug", "ksg")
+    wait_for(lambda: c.status()["backend"]["connected"], 5.0, "reconnected")
+    st = c.status()
+    assert st["state"] == "fault" and not st["backend"]["output_enabled"]   # not re-enabled
+    assert st["backend"]["reconnects"] == 1 and proc.poll() is None
+    c.call("clear_fault")
+    c.enable()
+    c.move_to(12e-6, wait=True)
+    assert abs(c.status()["position"] - 12e-6) < 1e-6
+
+
+def test_a_wrong_serial_number_is_refused_at_start(tmp_path):
+    emu = Emulator(tmp_path / "dev")
+    try:
+        # a stable link named for another serial, pointing at the emulated KPZ101
+        wrong = tmp_path / "29000002"
+        os.symlink(os.path.realpath(emu.paths["KPZ101"]), wrong)
+        cfg = config(tmp_path, emu, kpz=str(wrong))
+        r = subprocess.run([sys.executable, "-m", "piezod.cli", "run", "--config", str(cfg)],
+                           capture_output=True, text=True, timeout=60, cwd=tempfile.gettempdir())
+        assert r.returncode == 2
+        assert "serial 29000001, not the configured 29000002" in r.stderr
+        # the KSG101's path given as the KPZ101: refused by model
+        cfg = config(tmp_path, emu, kpz=emu.paths["KSG101"])
+        r = subprocess.run([sys.executable, "-m", "piezod.cli", "run", "--config", str(cfg)],
+                           capture_output=True, text=True, timeout=60, cwd=tempfile.gettempdir())
+        assert r.returncode == 2 and "not the configured KPZ101" in r.stderr
+    finally:
+        emu.close()
+
+
+def test_a_rate_the_links_cannot_carry_is_refused(tmp_path):
+    emu = Emulator(tmp_path / "dev")
+    try:
+        cfg = config(tmp_path, emu, rate=1000.0)
+        r = subprocess.run([sys.executable, "-m", "piezod.cli", "check-config", str(cfg)],
+                           capture_output=True, text=True, timeout=60, cwd=tempfile.gettempdir())
+        assert r.returncode == 1
+        assert "more than the APT links carry: 390 Hz" in r.stderr
+    finally:
+        emu.close()
