@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from typing import Sequence
 
 import numpy as np
@@ -99,6 +100,33 @@ def _cmd_experiments(a: argparse.Namespace) -> int:
 
 def _cmd_bench(a: argparse.Namespace) -> int:
     from piezod.bench import bench_core, bench_loop
+
+    if a.what == "apt":
+        from piezod.bench_apt import bench_apt
+
+        r = bench_apt(seconds=min(a.seconds, 30.0))
+        if a.json:
+            print(json.dumps(r))
+            return 0
+        print(f"APT emulator, 115200 baud, {r['latency_timer_s'] * 1e3:g} ms latency timer; "
+              f"{r['seconds_per_rate']:g} s held at each rate:")
+        for t in r["trials"]:
+            print(f"  {t['rate_hz']:6.0f} Hz  misses {t['misses']:4d}  lost replies "
+                  f"{t['no_reply']:4d}  samples/ticks {t['samples'] / max(1, t['ticks']):.3f}  "
+                  f"{'held' if t['held'] else 'NOT held'}"
+                  + (f"  sine IAE {t['iae_sine']:.2e} m s, max |e| {t['max_abs_sine'] * 1e6:.2f} um"
+                     if "iae_sine" in t else ""))
+        print(f"highest rate held {r['max_rate_hz']:.0f} Hz, bound from the wire and latency "
+              f"{r['bound_hz']:.0f} Hz: ratio {r['ratio']:.2f} (target >= 0.8)")
+        if r["iae_sine"] is not None:
+            print(f"paper's sine at {r['max_rate_hz']:.0f} Hz over APT: IAE {r['iae_sine']:.3e} m s, "
+                  f"max |e| {r['max_abs_sine'] * 1e6:.3f} um; simulated plant at 1 kHz: "
+                  f"IAE {r['iae_sim_1khz']:.3e} m s")
+        q = r["parser"]
+        print(f"parser: {q['frames_per_s']:.0f} frames/s; after {q['garbage_bytes']} random bytes: "
+              f"{q['dropped_bytes']} dropped, {q['frames_after_garbage']}/{q['frames_sent_after']} "
+              f"frames recovered, {q['spurious_frames']} spurious")
+        return 0
 
     if a.what == "loop" and a.load:
         from piezod.bench import bench_loop_load
@@ -221,15 +249,37 @@ def _cmd_check_config(a: argparse.Namespace) -> int:
 
 
 def _cmd_safe_off(a: argparse.Namespace) -> int:
-    """The unit's ExecStopPost= backstop: the output to 0 V and disabled, even after a crash."""
+    """The unit's ExecStopPost= backstop: the output ramped to 0 V and disabled, even after a
+    crash (the daemon is gone, so the port is free)."""
     from piezod.config import load_config, parse_config
 
     cfg = load_config(a.config) if a.config else parse_config("", "<defaults>")
     if cfg.get("daemon.backend") == "sim":
         print("piezod: safe-off: the simulated plant ends with its daemon; nothing to drive")
         return 0
-    raise CliError("safe-off for the apt backend needs the KPZ101 driver, which is not "
-                   "available yet")
+    from piezod.apt.backend import AptBackend
+    from piezod.apt.devices import AptDeviceError, Kpz101
+
+    spec = cfg.get("apt.kpz101")
+    try:
+        kpz = Kpz101(AptBackend._link(spec, "KPZ101", cfg.get("apt.timeout")).open(),
+                     cfg.get("apt.voltage_limit"))
+        u = kpz.read_volts()
+        rate = cfg.get("safety.ramp_rate")
+        t0 = time.monotonic()
+        while u > 0.0:                       # down at the configured ramp rate
+            time.sleep(0.01)
+            u = max(0.0, u - rate * (time.monotonic() - t0))
+            t0 = time.monotonic()
+            kpz.link.send(kpz.set_volts_bytes(u))
+        kpz.link.send(kpz.set_volts_bytes(0.0))
+        kpz.enable(False)
+        left = kpz.read_volts()
+        kpz.link.close()
+    except AptDeviceError as exc:
+        raise CliError(f"safe-off: {exc}") from None
+    print(f"piezod: safe-off: KPZ101 at {spec}: output {left:.3f} V, disabled")
+    return 0
 
 
 def _cmd_record(a: argparse.Namespace) -> int:
@@ -418,7 +468,7 @@ def _parser() -> argparse.ArgumentParser:
     sd.set_defaults(func=_cmd_shutdown)
 
     b = sub.add_parser("bench", help="benchmarks that print figures")
-    b.add_argument("what", choices=["core", "loop"])
+    b.add_argument("what", choices=["core", "loop", "apt"])
     b.add_argument("--rate", type=_positive(float, "--rate"), default=1000.0, help="loop, Hz")
     b.add_argument("--seconds", type=_positive(float, "--seconds"), default=5.0, help="loop, s")
     b.add_argument("--rt-priority", type=int, default=0, help="loop: SCHED_FIFO priority to ask for")

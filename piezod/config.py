@@ -65,7 +65,9 @@ SCHEMA: dict[str, dict[str, Opt]] = {
     "daemon": {
         "name": Opt("str", "piezod", help="instance name, shown in status"),
         "backend": Opt("choice", "sim", choices=("sim", "apt")),
-        "rate": Opt("Hz", 1000.0, 100.0, 20000.0, help="control loop rate"),
+        "rate": Opt("Hz", 1000.0, 100.0, 20000.0, help="control loop rate; with the apt "
+                                                    "backend the default is 80 % of what the "
+                                                    "links carry (312 Hz at a 1 ms latency timer)"),
         "runtime_dir": Opt("str", "", help="sockets and lock; default $RUNTIME_DIRECTORY"),
         "state_dir": Opt("str", "", help="recordings; default $STATE_DIRECTORY"),
     },
@@ -330,6 +332,8 @@ def _cross_checks(cfg: Config, given: dict[str, set[str]], add, bad: set[str]) -
         if "daemon.rate" not in bad:
             from piezod.apt.devices import LinkBudget
             budget = LinkBudget(latency_timer=v["apt"]["latency_timer"])
+            if "rate" not in given["daemon"]:      # the default: 80 % of what the links carry
+                d["rate"] = float(int(0.8 * budget.max_rate))
             if d["rate"] > budget.max_rate:
                 add(("daemon", "rate"), f"{d['rate']:g} Hz is more than the APT links carry: "
                                         f"{budget.max_rate:.0f} Hz at 115200 baud with a "

@@ -10,63 +10,22 @@ import time
 
 import pytest
 
+from piezod.apt.harness import EmulatorProcess, apt_config, start_daemon, stop_daemon
 from piezod.client import Client, DaemonError
-from test_daemon import stop_daemon
 
 RATE = 250.0      # Hz: below the 390 Hz the links carry, with room for a loaded CI machine
 
 
-class Emulator:
-    def __init__(self, link_dir, *extra):
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "piezod.cli", "emulate", "--link-dir", str(link_dir), *extra],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-            cwd=tempfile.gettempdir())
-        self.paths = {}
-        for _ in range(2):
-            model, serial, path = self.proc.stdout.readline().split()
-            self.paths[model] = path
-
-    def inject(self, *words):
-        self.proc.stdin.write(" ".join(map(str, words)) + "\n")
-        self.proc.stdin.flush()
-        reply = self.proc.stdout.readline().strip()
-        assert reply.startswith("ok"), reply
-        return reply
-
-    def close(self):
-        if self.proc.poll() is None:
-            self.proc.stdin.write("quit\n")
-            self.proc.stdin.flush()
-            try:
-                self.proc.wait(5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
+def Emulator(link_dir):
+    return EmulatorProcess(link_dir)
 
 
-def config(tmp, emu, rate=RATE, kpz=None, **apt):
-    extra = "".join(f"{k} = {v}\n" for k, v in apt.items())
-    text = (f'[daemon]\nbackend = "apt"\nrate = "{rate:g} Hz"\nruntime_dir = "{tmp / "rt"}"\n'
-            f'[apt]\nkpz101 = "{kpz or emu.paths["KPZ101"]}"\nksg101 = "{emu.paths["KSG101"]}"\n'
-            + extra)
-    p = tmp / "piezod.toml"
-    p.write_text(text)
-    return p
+def config(tmp, emu, rate=RATE, kpz=None):
+    return apt_config(tmp, emu, rate, kpz=kpz)
 
 
 def start(cfg, rd):
-    proc = subprocess.Popen([sys.executable, "-m", "piezod.cli", "run", "--config", str(cfg)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            cwd=tempfile.gettempdir())
-    deadline = time.monotonic() + 30
-    with Client(runtime_dir=rd, timeout=0.5, retries=0) as c:
-        while True:
-            try:
-                c.hello()
-                return proc
-            except TimeoutError:
-                if proc.poll() is not None or time.monotonic() > deadline:
-                    raise RuntimeError(f"daemon did not come up: {proc.communicate(timeout=5)[1]}")
+    return start_daemon(["--config", str(cfg)], rd)
 
 
 @pytest.fixture
@@ -210,4 +169,27 @@ def test_a_rate_the_links_cannot_carry_is_refused(tmp_path):
         assert r.returncode == 1
         assert "more than the APT links carry: 390 Hz" in r.stderr
     finally:
+        emu.close()
+
+
+def test_safe_off_after_a_crash_ramps_the_kpz101_down_and_disables_it(tmp_path):
+    emu = Emulator(tmp_path / "dev")
+    cfg = config(tmp_path, emu)
+    proc = start(cfg, tmp_path / "rt")
+    try:
+        with Client(runtime_dir=tmp_path / "rt") as c:
+            c.enable()
+            c.move_to(30e-6, wait=True)
+            assert c.status()["voltage"] > 80.0
+        proc.kill()                          # a crash: no ramp, the output stays high
+        proc.wait(10)
+        t0 = time.monotonic()
+        r = subprocess.run([sys.executable, "-m", "piezod.cli", "safe-off", "--config", str(cfg)],
+                           capture_output=True, text=True, timeout=60, cwd=tempfile.gettempdir())
+        took = time.monotonic() - t0
+        assert r.returncode == 0, r.stderr
+        assert "output 0.000 V, disabled" in r.stdout
+        assert took > 80.0 / 300.0           # ramped at 300 V/s, not dropped at once
+    finally:
+        stop_daemon(proc)
         emu.close()

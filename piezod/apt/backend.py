@@ -24,6 +24,7 @@ the safe voltage; once it is there, the output is disabled.
 
 from __future__ import annotations
 
+import collections
 import logging
 import select
 import threading
@@ -80,9 +81,13 @@ class AptBackend(Backend):
         name = spec.rstrip("/").rsplit("/", 1)[-1]
         return int(name) if len(name) == 8 and name.isdigit() else None
 
+
+    @classmethod
+    def _link(cls, spec: str, model: str, timeout: float) -> AptLink:
+        return AptLink(find_port(spec, model), model, cls._expected_serial(spec), timeout)
+
     def _open_kpz(self) -> Kpz101:
-        link = AptLink(find_port(self.kpz_spec, "KPZ101"), "KPZ101",
-                       self._expected_serial(self.kpz_spec), self.timeout)
+        link = self._link(self.kpz_spec, "KPZ101", self.timeout)
         link.on_frame = self._other_frame
         try:
             link.open()
@@ -95,8 +100,7 @@ class AptBackend(Backend):
         return kpz
 
     def _open_ksg(self) -> Ksg101:
-        link = AptLink(find_port(self.ksg_spec, "KSG101"), "KSG101",
-                       self._expected_serial(self.ksg_spec), self.timeout)
+        link = self._link(self.ksg_spec, "KSG101", self.timeout)
         link.on_frame = self._other_frame
         try:
             link.open()
@@ -199,23 +203,33 @@ class AptBackend(Backend):
         self.counts["samples"] += 1
 
     def _run(self) -> None:
+        """Two timed actions a tick, on the loop's own clock (CLOCK_MONOTONIC, ns):
+        - write: 0.1 ms after tick k, the voltage tick k left goes to the KPZ101;
+        - request: a measured round trip (plus a margin) before tick k+1, the KSG101 is asked
+          for a reading, so that the sample tick k+1 reads is fresh.
+        Replies are taken whenever they arrive, routed by id.  At most two requests are in
+        flight: when the period is close to the round trip, the next request goes out before
+        the last reply is in (the link is full duplex; the device answers in order)."""
         L = self.loop.L
-        period_ns = int(L.period_ns)
-        offset_ns = 100_000                        # after the loop has left its voltage
-        pending_since: float | None = None         # the outstanding reading request
+        P = int(L.period_ns)
+        offset = 100_000                           # ns after the tick: its voltage is out
+        margin = 300_000                           # ns before the tick the sample should be in
+        rt_est = (self.budget.ksg_round_trip + 0.3e-3) * 1e9   # ns, refined by measurement
+        pending: collections.deque[int] = collections.deque()   # send times in flight, ns
         last_useq = -1
         win_t, win_s, win_w = time.monotonic(), self.counts["samples"], self.counts["writes"]
         next_retry = 0.0
         # a reply not back within twice the round trip (or a tick) is lost: ask again; the
         # loop's stale-sensor fault (apt.timeout) decides when that has gone on too long
-        retry_after = max(2.0 * self.budget.ksg_round_trip, self.period)
+        retry_after = int(max(2.0 * self.budget.ksg_round_trip, self.period) * 1e9)
+        k = (lib.pz_now_ns() - L.t0_ns) // P + 1
+        t_write = L.t0_ns + k * P + offset
+        t_req = L.t0_ns + k * P - int(rt_est) - margin
         while not self._stop.is_set():
-            now_ns = lib.pz_now_ns()
-            k = (now_ns - L.t0_ns) // period_ns + 1
-            target = L.t0_ns + k * period_ns + offset_ns
-            # wait for the slot, taking whatever arrives meanwhile
+            # wait for the next action, taking whatever arrives meanwhile
             while True:
-                left = (target - lib.pz_now_ns()) / 1e9
+                now_ns = lib.pz_now_ns()
+                left = (min(t_write, t_req) - now_ns) / 1e9
                 links = [d.link for d in (self.kpz, self.ksg)
                          if d is not None and d.link.port is not None]
                 if left <= 0:
@@ -226,41 +240,53 @@ class AptBackend(Backend):
                 try:
                     r, _, _ = select.select([li.fd for li in links], [], [], left)
                     for li in links:
-                        if li.fd in r:
-                            for f in li.read_frames():
-                                if li.model == "KSG101" and f.msg_id == MsgId.PZ_GET_TSG_READING:
-                                    pending_since = None
-                                    self._sample(f)
-                                else:
-                                    self._other_frame(f)
-                            self.counts["garbage_bytes"] = sum(
-                                d.link.parser.dropped for d in (self.kpz, self.ksg) if d)
+                        if li.fd not in r:
+                            continue
+                        for f in li.read_frames():
+                            if li.model == "KSG101" and f.msg_id == MsgId.PZ_GET_TSG_READING:
+                                if pending:
+                                    rt_est += 0.1 * ((lib.pz_now_ns() - pending.popleft()) - rt_est)
+                                self._sample(f)
+                            else:
+                                self._other_frame(f)
+                    self.counts["garbage_bytes"] = sum(
+                        d.link.parser.dropped for d in (self.kpz, self.ksg) if d)
                 except AptDeviceError as exc:
                     self._lost(exc)
-                    pending_since = None
-            now = time.monotonic()
-            # the voltage this tick left, and the output state the loop is in
-            u, useq = self._take()
+                    pending.clear()
+            now_ns = lib.pz_now_ns()
             try:
-                if self.kpz is not None:
-                    self._drive(u, useq != last_useq)
-                    last_useq = useq
-                if self.ksg is not None:
-                    if pending_since is not None and now - pending_since > retry_after:
-                        self.counts["no_reply"] += 1
-                        pending_since = None
-                    if pending_since is None:
-                        self.ksg.link.send(codec.req_tsg_reading())
-                        pending_since = now
+                if now_ns >= t_write:
+                    u, useq = self._take()             # the voltage this tick left
+                    if self.kpz is not None:
+                        self._drive(u, useq != last_useq)
+                        last_useq = useq
+                    t_write += P
+                if now_ns >= t_req:
+                    if self.ksg is not None:
+                        while pending and now_ns - pending[0] > retry_after:
+                            self.counts["no_reply"] += 1
+                            pending.popleft()
+                        if len(pending) < 2:
+                            self.ksg.link.send(codec.req_tsg_reading())
+                            pending.append(lib.pz_now_ns())
+                    # the next one: a round trip and the margin before the tick after this
+                    k_next = (now_ns + int(rt_est) + margin - L.t0_ns) // P + 1
+                    t_req = L.t0_ns + k_next * P - int(min(rt_est, P - margin)) - margin
             except AptDeviceError as exc:
                 self._lost(exc)
-                pending_since = None
+                pending.clear()
+            # fell behind (the process was not scheduled): skip to the present, never burst
+            if lib.pz_now_ns() - t_write > P:
+                t_write = L.t0_ns + ((lib.pz_now_ns() - L.t0_ns) // P + 1) * P + offset
+            now = time.monotonic()
             if (self.kpz is None or self.ksg is None) and now >= next_retry:
                 next_retry = now + 0.5
                 self._reconnect()
             if now - win_t >= 1.0:
                 self._rates = {"sensor_hz": (self.counts["samples"] - win_s) / (now - win_t),
-                               "actuator_hz": (self.counts["writes"] - win_w) / (now - win_t)}
+                               "actuator_hz": (self.counts["writes"] - win_w) / (now - win_t),
+                               "round_trip_ms": rt_est / 1e6}
                 win_t, win_s, win_w = now, self.counts["samples"], self.counts["writes"]
 
     def _take(self) -> tuple[float, int]:
