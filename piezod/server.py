@@ -154,7 +154,7 @@ class Daemon:
             "trajectory_status": self.c_trajectory_status,
             "enable_output": self.c_enable, "disable_output": self.c_disable,
             "clear_fault": self.c_clear_fault, "snapshot": self.c_snapshot,
-            "shutdown": self.c_shutdown,
+            "shutdown": self.c_shutdown, "zero_sensor": self.c_zero_sensor,
         }
         if os.environ.get("PIEZOD_TEST_HOOKS") == "1":
             # fault injection for the test suite only: never on in a service
@@ -516,6 +516,18 @@ class Daemon:
         head, buf = array_frame(rows)
         return {"seq": seq - n, "fields": [f for f, _ in RECORD_FIELDS],
                 "units": [u for _, u in RECORD_FIELDS], **head, "data": buf}
+
+    def c_zero_sensor(self, p, frames):
+        if not hasattr(self.backend, "request_zero"):
+            raise ProtocolError(Code.BAD_PARAMS, f"the {self.backend.name} backend has no "
+                                                 f"sensor to zero")
+        if self.loop.state == "running":
+            raise ProtocolError(Code.BUSY, "disable the output before zeroing the sensor")
+        try:
+            self.backend.request_zero()
+        except Exception as exc:
+            raise ProtocolError(Code.FAULT, str(exc)) from None
+        return {"zeroing": True}
 
     def c_debug_stall(self, p, frames):
         secs = self._float(p, "seconds")

@@ -193,3 +193,24 @@ def test_safe_off_after_a_crash_ramps_the_kpz101_down_and_disables_it(tmp_path):
     finally:
         stop_daemon(proc)
         emu.close()
+
+
+def test_zero_sensor_only_while_holding_the_output_off(rig):
+    emu, c, _ = rig
+    c.enable()
+    c.move_to(10e-6, wait=True)
+    with pytest.raises(DaemonError) as ei:
+        c.call("zero_sensor")
+    assert ei.value.code == 6                      # BUSY while running
+    c.call("disable_output")
+    wait_for(lambda: c.status()["voltage"] == 0.0, 3.0, "ramp to 0 V")
+    # at rest at 0 V (on the descending branch of the loop: below zero)
+    hist = []
+
+    def settled():
+        hist.append(c.status()["position"])
+        return len(hist) > 15 and max(hist[-15:]) - min(hist[-15:]) < 30e-9
+    wait_for(settled, 10.0, "at rest at 0 V")
+    assert hist[-1] < -0.3e-6
+    assert c.call("zero_sensor") == {"zeroing": True}
+    wait_for(lambda: abs(c.status()["position"]) < 0.05e-6, 3.0, "gauge reads zero here")

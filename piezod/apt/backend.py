@@ -72,6 +72,7 @@ class AptBackend(Backend):
         self._last_reading: int | None = None
         self._same = 0
         self.notes: list[str] = []
+        self._zero = threading.Event()
 
     # ------------------------------------------------------------------ set-up
     @staticmethod
@@ -168,6 +169,12 @@ class AptBackend(Backend):
                 "link_bound_hz": self.budget.max_rate, **self._rates, **self.counts,
                 "notes": self.notes}
 
+    def request_zero(self) -> None:
+        """Zero the KSG101 reading at the present position (sent by the I/O thread)."""
+        if self.ksg is None:
+            raise AptDeviceError("the KSG101 is not connected")
+        self._zero.set()
+
     def fault_reason(self) -> str | None:
         return self.reason
 
@@ -262,6 +269,9 @@ class AptBackend(Backend):
                         self._drive(u, useq != last_useq)
                         last_useq = useq
                     t_write += P
+                if self._zero.is_set() and self.ksg is not None:
+                    self._zero.clear()
+                    self.ksg.link.send(codec.set_zero())
                 if now_ns >= t_req:
                     if self.ksg is not None:
                         while pending and now_ns - pending[0] > retry_after:
