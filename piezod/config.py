@@ -84,6 +84,9 @@ SCHEMA: dict[str, dict[str, Opt]] = {
                                                   "gauge sample is a stale-sensor fault"),
         "latency_timer": Opt("s", 1e-3, 1e-3, 16e-3, help="the FTDI latency timer the udev rule "
                                                         "sets; bounds the loop rate"),
+        "max_jump": Opt("m", 0.5e-6, 0.0, 1e-4, help="a reading this far from the line through "
+                                                    "the last two is held back until the next "
+                                                    "confirms it (APT has no checksum); 0 = off"),
         "stuck_samples": Opt("int", 500, 0, 1_000_000, help="identical gauge readings in a row "
                                                             "that fault; 0 = never"),
     },

@@ -123,7 +123,7 @@ class Daemon:
             self.backend = AptBackend(a["kpz101"], a["ksg101"], cfg.rate,
                                       voltage_limit=a["voltage_limit"], timeout=a["timeout"],
                                       latency_timer=a["latency_timer"], safe_u=cfg.safe_u,
-                                      stuck_samples=a["stuck_samples"])
+                                      stuck_samples=a["stuck_samples"], max_jump=a["max_jump"])
             self.plant = None
         else:
             # the simulated actuator starts at rest at the safe voltage, output disabled

@@ -98,8 +98,9 @@ def test_a_silent_device_is_a_stale_sensor_fault_and_recovers_after_clear(rig):
     wait_for(lambda: not c.status()["backend"]["output_enabled"], 2.0, "output disabled")
     with pytest.raises(DaemonError):
         c.move_to(20e-6)                   # refused while in fault
+    s0 = c.status()["backend"]["samples"]
     emu.inject("silent", "ksg", 0)
-    wait_for(lambda: c.status()["backend"]["sensor_hz"] > 0.9 * RATE, 4.0, "samples again")
+    wait_for(lambda: c.status()["backend"]["samples"] > s0 + 50, 4.0, "samples again")
     assert c.status()["state"] == "fault"      # stays until cleared
     c.call("clear_fault")
     c.enable()
@@ -214,3 +215,23 @@ def test_zero_sensor_only_while_holding_the_output_off(rig):
     assert hist[-1] < -0.3e-6
     assert c.call("zero_sensor") == {"zeroing": True}
     wait_for(lambda: abs(c.status()["position"]) < 0.05e-6, 3.0, "gauge reads zero here")
+
+
+def test_corrupted_replies_neither_fault_nor_reach_the_loop_as_gross_jumps(rig):
+    emu, c, _ = rig
+    c.enable()
+    c.move_to(20e-6, wait=True)
+    sub = c.subscribe(timeout=2.0)
+    next(sub)
+    emu.inject("corrupt", "ksg", 0.05)              # one flipped bit in 5 % of the replies
+    x = []
+    for b in sub:
+        x.extend(b["x"])
+        if len(x) >= 3 * RATE:
+            break
+    emu.inject("corrupt", "ksg", 0)
+    st = c.status()
+    assert st["state"] == "running", st["fault"]
+    # bit errors in the high bits (up to the full 40 um) are held back; what passes is small
+    assert max(abs(v - 20e-6) for v in x) < 0.6e-6
+    assert st["backend"]["rejected_jumps"] + st["backend"]["garbage_bytes"] > 0

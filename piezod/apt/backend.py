@@ -47,13 +47,18 @@ class AptBackend(Backend):
 
     def __init__(self, kpz: str, ksg: str, rate: float, voltage_limit: float = 150.0,
                  timeout: float = 0.05, latency_timer: float = 1e-3, safe_u: float = 0.0,
-                 stuck_samples: int = 500, baud: float = 115200.0) -> None:
+                 stuck_samples: int = 500, baud: float = 115200.0,
+                 max_jump: float = 0.5e-6) -> None:
         self.budget = LinkBudget(baud=baud, latency_timer=latency_timer)
         self.budget.check(rate)
         self.kpz_spec, self.ksg_spec = kpz, ksg
         self.rate, self.period = rate, 1.0 / rate
         self.voltage_limit, self.timeout, self.safe_u = voltage_limit, timeout, safe_u
         self.stuck_samples = stuck_samples
+        self.max_jump = max_jump                   # m between samples before one is doubted
+        self._suspect: float | None = None
+        self._last_x: float | None = None
+        self._prev_x: float | None = None
         self.mb = ffi.new("pz_mailbox *")
         self.mb.stale_limit = max(3, int(timeout * rate + 0.999))
         self.c_read = ffi.addressof(lib, "pz_mailbox_read")
@@ -67,7 +72,7 @@ class AptBackend(Backend):
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.counts = {"samples": 0, "writes": 0, "no_reply": 0, "unrequested": 0,
-                       "reconnects": 0, "garbage_bytes": 0}
+                       "reconnects": 0, "garbage_bytes": 0, "rejected_jumps": 0}
         self._rates = {"sensor_hz": 0.0, "actuator_hz": 0.0}
         self._last_reading: int | None = None
         self._same = 0
@@ -130,6 +135,7 @@ class AptBackend(Backend):
         if not self.hv_on:
             kpz.link.send(codec.set_output_volts(0))
         x0 = ksg.read()
+        self._last_x = x0
         self.kpz, self.ksg = kpz, ksg
         lib.pz_mailbox_post(self.mb, x0)
         self.counts["samples"] += 1
@@ -206,6 +212,19 @@ class AptBackend(Backend):
             return
         if self._same == 0 and self.reason and self.reason.startswith("the KSG101 reading is stuck"):
             self._clear()                          # it moves again: the fault may be cleared
+        # APT has no checksum: a bit error in a reading is a jump no stage makes between two
+        # samples.  A sample further than max_jump from the line through the last two is held
+        # back until the next one confirms it.
+        if self.max_jump and self._last_x is not None:
+            pred = self._last_x + (self._last_x - (self._prev_x if self._prev_x is not None
+                                                   else self._last_x))
+            if abs(x - pred) > self.max_jump and (self._suspect is None
+                                                   or abs(x - self._suspect) > self.max_jump):
+                self._suspect = x
+                self.counts["rejected_jumps"] += 1
+                return
+        self._suspect = None
+        self._prev_x, self._last_x = self._last_x, x
         lib.pz_mailbox_post(self.mb, x)
         self.counts["samples"] += 1
 
@@ -345,6 +364,7 @@ class AptBackend(Backend):
                 x = ksg.read()
                 self.ksg = ksg
                 self._last_reading, self._same = None, 0
+                self._last_x, self._prev_x, self._suspect = x, None, None
                 lib.pz_mailbox_post(self.mb, x)
         except (AptDeviceError, OSError) as exc:
             log.debug("apt: reconnect failed: %s", exc)

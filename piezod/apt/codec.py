@@ -86,6 +86,7 @@ LONG_LENGTHS = {
     MsgId.PZ_GET_TPZ_IOSETTINGS: 10, MsgId.PZ_SET_TSG_IOSETTINGS: 14,
     MsgId.PZ_GET_TSG_IOSETTINGS: 14, MsgId.PZ_GET_TSG_READING: 6,
 }
+CHAN_FIRST = set(LONG_LENGTHS) - {MsgId.HW_GET_INFO, MsgId.HW_RICHRESPONSE}
 SHORT_IDS = {
     MsgId.HW_DISCONNECT, MsgId.HW_REQ_INFO, MsgId.HW_START_UPDATEMSGS, MsgId.HW_STOP_UPDATEMSGS,
     MsgId.HW_YES_FLASH_PROGRAMMING, MsgId.HW_NO_FLASH_PROGRAMMING, MsgId.HW_RESPONSE,
@@ -361,7 +362,7 @@ class Parser:
 
     A frame is accepted only if its id is known, its addresses are plausible (a source and a
     destination among the host and the USB unit/rack/bays) and, for a long frame, its length
-    is the one that id has.  Anything else is one byte of garbage: the parser drops it and
+    is the one that id has and its channel word (where it has one) is channel 1.  Anything else is one byte of garbage: the parser drops it and
     tries again at the next byte, so it resynchronises after noise or a truncated frame.
     `dropped` counts bytes thrown away, `frames` frames accepted; the buffer is capped."""
 
@@ -387,6 +388,9 @@ class Parser:
         if dest & 0x80:
             n = b[2] | b[3] << 8
             if LONG_LENGTHS.get(mid) != n or (dest & 0x7F) not in self._ADDR or src not in self._ADDR:
+                return 0
+            # data packets that start with the channel word must carry channel 1
+            if mid in CHAN_FIRST and len(b) >= 8 and (b[6] != CHAN or b[7] != 0):
                 return 0
             return 6 + n
         if mid not in SHORT_IDS or dest not in self._ADDR or src not in self._ADDR:
