@@ -235,3 +235,31 @@ def test_corrupted_replies_neither_fault_nor_reach_the_loop_as_gross_jumps(rig):
     # bit errors in the high bits (up to the full 40 um) are held back; what passes is small
     assert max(abs(v - 20e-6) for v in x) < 0.6e-6
     assert st["backend"]["rejected_jumps"] + st["backend"]["garbage_bytes"] > 0
+
+
+def test_a_third_party_apt_client_works_against_the_emulator(tmp_path):
+    """yaq-project's thorlabs-apt-protocol, with pyserial, as it would talk to a KPZ101."""
+    apt = pytest.importorskip("thorlabs_apt_protocol")
+    import serial
+
+    emu = Emulator(tmp_path / "dev")
+    try:
+        port = serial.Serial(emu.paths["KPZ101"], 115200, rtscts=True, timeout=0.5)
+        port.reset_input_buffer()
+        port.write(apt.hw_no_flash_programming(source=1, dest=0x50))
+        port.write(apt.hw_req_info(source=1, dest=0x50))
+        port.write(apt.pz_set_outputvolts(source=1, dest=0x50, chan_ident=1, voltage=16384))
+        port.write(apt.pz_req_outputvolts(source=1, dest=0x50, chan_ident=1))
+        got = []
+        deadline = time.monotonic() + 5
+        for msg in apt.Unpacker(port):
+            got.append(msg)
+            if len(got) == 2 or time.monotonic() > deadline:
+                break
+        port.close()
+        info, volts = got
+        assert info.msg == "hw_get_info" and info.serial_number == 29000001
+        assert info.model_number.rstrip(b"\0") == b"KPZ101"
+        assert volts.msg == "pz_get_outputvolts" and volts.voltage == 16384
+    finally:
+        emu.close()
