@@ -263,3 +263,23 @@ def test_a_third_party_apt_client_works_against_the_emulator(tmp_path):
         assert volts.msg == "pz_get_outputvolts" and volts.voltage == 16384
     finally:
         emu.close()
+
+
+def test_replies_later_than_the_timeout_are_a_stale_fault(rig):
+    emu, c, _ = rig
+    c.enable()
+    c.move_to(15e-6, wait=True)
+    emu.inject("delay", "ksg", 0.004)               # 4 ms late: samples still come, late
+    s0 = c.status()["backend"]["samples"]
+    wait_for(lambda: c.status()["backend"]["samples"] > s0 + 100, 5.0, "late samples")
+    assert c.status()["state"] == "running"         # late but within apt.timeout: held
+    emu.inject("delay", "ksg", 0.2)                 # beyond the 50 ms timeout
+    st = wait_for(lambda: (s := c.status())["state"] == "fault" and s, 3.0, "stale fault")
+    assert "stale sensor" in st["fault"]
+    emu.inject("delay", "ksg", 0)
+    s0 = c.status()["backend"]["samples"]
+    wait_for(lambda: c.status()["backend"]["samples"] > s0 + 50, 5.0, "samples again")
+    c.call("clear_fault")
+    c.enable()
+    c.move_to(16e-6, wait=True)
+    assert abs(c.status()["position"] - 16e-6) < 1e-6
