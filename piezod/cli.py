@@ -231,6 +231,61 @@ def _ready(d) -> None:
                   flush=True)
 
 
+def _cmd_excite(a: argparse.Namespace) -> int:
+    from piezod.identify import excite_offline, save_record
+
+    if a.offline:
+        rec = excite_offline(a.plant, a.signal, a.rate, a.noise, a.seed)
+    else:
+        from piezod.excite import excite_daemon
+
+        with _client(a) as c:
+            rec = excite_daemon(c, a.signal, progress=lambda s: print(s, file=sys.stderr, flush=True))
+    path = save_record(rec, a.out)
+    print(f"{a.signal}: {len(rec.t)} samples at {rec.rate:g} Hz "
+          f"({'simulated ' + rec.meta['plant'] if a.offline else 'through the daemon'}) -> {path}")
+    return 0
+
+
+def _cmd_identify(a: argparse.Namespace) -> int:
+    from piezod.identify import IdentifyError, identify, load_record, model_toml
+
+    try:
+        recs = [load_record(p) for p in a.files]
+        ver = [load_record(p) for p in a.verify or []]
+        say = (lambda s: print(s, file=sys.stderr, flush=True)) if not a.json else None
+        fit = identify(recs, ver, k=a.k, starts=a.starts, passive=not a.non_passive, progress=say)
+    except IdentifyError as exc:
+        raise CliError(str(exc)) from None
+    from pathlib import Path
+
+    Path(a.out).write_text(model_toml(fit.model, fit))
+    try:
+        fit.model.validate()
+    except Exception as exc:      # still written: the user decides, but is told
+        print(f"piezod: warning: the identified model fails a check: {exc}", file=sys.stderr)
+    plots = []
+    if a.plot:
+        from piezod.plots import plot_identification
+
+        plots = [str(p) for p in plot_identification(fit, recs, ver, a.plot)]
+    s = fit.summary()
+    if a.json:
+        print(json.dumps({**s, "out": a.out, "plots": plots}))
+        return 0
+    print(f"identified from {len(recs)} record(s) in {s['seconds']:.1f} s -> {a.out}")
+    for name, p in fit.parameters.items():
+        print(f"  {name:6s} {p['value']: .6g} {p['unit']:6s} +- {p['ci95']:.2g} (95 %)")
+    for kind in ("fit", "verify"):
+        for name, q in s[kind]["records"].items():
+            print(f"  {kind:6s} {name:14s} NRMSE {q['nrmse_pct']:.4f} %  max |e| {q['max_abs_m'] * 1e9:.1f} nm")
+    for n in s["notes"]:
+        print(f"  note: {n}")
+    for p in plots:
+        print(f"  plot: {p}")
+    return 0
+
+
 def _cmd_check_config(a: argparse.Namespace) -> int:
     from piezod.config import ConfigError, load_config
 
@@ -426,6 +481,31 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--cpu", type=int, help="pin the loop thread to this CPU")
     r.set_defaults(func=_cmd_run)
 
+    ex = sub.add_parser("excite", help="record an identification signal (open loop)")
+    client_opts(ex)
+    ex.add_argument("--signal", required=True,
+                    choices=["ramp", "sine", "stepped-sine", "verify-ramp", "verify-sine"])
+    ex.add_argument("--out", required=True, metavar="FILE.npz")
+    ex.add_argument("--offline", action="store_true", help="the C simulator, no daemon")
+    ex.add_argument("--plant", default="pk4fyc2", help="offline: preset or model file")
+    ex.add_argument("--noise", type=_nonneg_float, default=2e-9, help="offline: m RMS")
+    ex.add_argument("--seed", type=int, default=0)
+    ex.add_argument("--rate", type=_positive(float, "--rate"), default=1000.0, help="offline: Hz")
+    ex.set_defaults(func=_cmd_excite)
+
+    idf = sub.add_parser("identify", help="fit the model to recorded runs")
+    idf.add_argument("files", nargs="+", metavar="FILE")
+    idf.add_argument("--verify", nargs="+", metavar="FILE")
+    idf.add_argument("--out", required=True, metavar="MODEL.toml")
+    idf.add_argument("--plot", metavar="DIR")
+    idf.add_argument("--json", action="store_true")
+    idf.add_argument("--k", type=_positive(float, "--k"),
+                     help="stiffness to hold k at, N/m (not identifiable; default the paper's)")
+    idf.add_argument("--starts", type=_positive(int, "--starts"), default=3)
+    idf.add_argument("--non-passive", action="store_true",
+                     help="allow beta < |gamma| (the paper's Table 1 reads so)")
+    idf.set_defaults(func=_cmd_identify)
+
     cc = sub.add_parser("check-config", help="validate a configuration file")
     cc.add_argument("file")
     cc.set_defaults(func=_cmd_check_config)
@@ -488,6 +568,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return emulate(args[1:])
     parser = _parser()
     a = parser.parse_args(args)
+    from piezod.client import DaemonError
     from piezod.config import ConfigError
     from piezod.params import ParamError
 
@@ -497,7 +578,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         for p in exc.problems:
             print(f"piezod: error: {p.format(exc.path)}", file=sys.stderr)
         return 2
-    except (ParamError, CliError, ValueError, TimeoutError) as exc:
+    except (ParamError, CliError, ValueError, TimeoutError, DaemonError) as exc:
         print(f"piezod: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -185,12 +185,13 @@ UNITS = {"m/k": "s^2", "b/k": "s", "alpha": "1", "beta": "1/V", "gamma": "1/V",
          "p1": "m/V^3", "p2": "m/V^2", "p3": "m/V", "p4": "m"}
 
 
-def _model(theta: np.ndarray, k: float, d: float, curve0: Curve) -> ModelParams:
+def _model(theta: np.ndarray, k: float, d: float, curve0: Curve,
+           refine_curve: bool = True) -> ModelParams:
     lt2, lt1, alpha, q, r = theta[:5]
     c = curve0
-    if len(theta) > 5:
+    if refine_curve:
         s = _curve_scales(curve0)
-        p = theta[5:] * s
+        p = theta[5:9] * s
         c = Curve(p1=p[0], p2=p[1], p3=p[2], p4=p[3], u_min=curve0.u_min, u_max=curve0.u_max)
     return ModelParams(name="identified", m=math.exp(lt2) * k, b=math.exp(lt1) * k, k=k,
                        curve=c, hysteresis=Hysteresis(alpha=alpha, beta=0.5 * (q + r),
@@ -203,8 +204,13 @@ def _curve_scales(c: Curve) -> np.ndarray:
     return np.array([1e-6 / um ** 3, 1e-6 / um ** 2, 1e-6 / um, 1e-6])
 
 
-def _simulate(model: ModelParams, rec: Record) -> np.ndarray:
+def _simulate(model: ModelParams, rec: Record, h0: float = 0.0) -> np.ndarray:
+    """The model's response to the record's voltages from rest, with h = h0 (m) at the start:
+    what came before a record (a real device's history) leaves h unknown there."""
     pl = core.Plant(model, PlantOptions(), rec.rate, x0=core.curve_eval(model.curve, float(rec.u[0])))
+    if h0:
+        pl.struct.h = h0
+        pl.struct.x -= h0
     _, xt, _ = core.run_open_loop(pl, rec.u)
     return xt
 
@@ -255,13 +261,15 @@ def identify(records: list[Record], verify: list[Record] | None = None, k: float
     # record's rate, the residuals need not all be kept
     w = [slice(None, None, max(1, len(r.t) // 3000)) for r in records]
     scale = max(float(np.ptp(r.x)) for r in records)
+    n_fixed = 5 + (4 if refine_curve else 0)
 
     def resid(theta: np.ndarray) -> np.ndarray:
         # no model check here: the C plant refuses only what it cannot integrate (a curve
         # that is not increasing); the loop-monotonic condition is checked on the result
         try:
-            m = _model(theta, k, d, curve0)
-            out = [(_simulate(m, r) - r.x)[s] / scale for r, s in zip(records, w)]
+            m = _model(theta, k, d, curve0, refine_curve)
+            h0 = theta[n_fixed:] * 1e-6
+            out = [(_simulate(m, r, h) - r.x)[s] / scale for r, s, h in zip(records, w, h0)]
         except (ParamError, ValueError, RuntimeError):
             return np.full(sum(len(r.t[s]) for r, s in zip(records, w)), 10.0)
         return np.concatenate(out)
@@ -276,14 +284,16 @@ def identify(records: list[Record], verify: list[Record] | None = None, k: float
                                 rng.uniform(0.05, 1.0), 10 ** rng.uniform(-2.5, -0.7),
                                 rng.uniform(0, 0.02)]) for _ in range(max(0, starts - 1))]
     c0 = np.array([curve0.p1, curve0.p2, curve0.p3, curve0.p4]) / _curve_scales(curve0)
-    lo_all = lo + ([-np.inf] * 4 if refine_curve else [])
-    hi_all = hi + ([np.inf] * 4 if refine_curve else [])
+    # and each record's initial h, in um (what came before a record is unknown)
+    lo_all = lo + ([-np.inf] * 4 if refine_curve else []) + [-10.0] * len(records)
+    hi_all = hi + ([np.inf] * 4 if refine_curve else []) + [10.0] * len(records)
     best = None
     for i, th0 in enumerate(cands):
         th0 = np.clip(th0, np.array(lo) + 1e-9, np.array(hi) - 1e-9)
         th0[4] = min(th0[4], th0[3]) if passive else th0[4]
         if refine_curve:                    # the curve's coefficients fit with the rest
             th0 = np.concatenate([th0, c0])
+        th0 = np.concatenate([th0, [np.clip(_rest_h(curve0, r) * 1e6, -9.9, 9.9) for r in records]])
         r = least_squares(resid, th0, bounds=(lo_all, hi_all), method="trf", x_scale="jac",
                           diff_step=1e-4, max_nfev=300)
         say(f"start {i + 1}/{len(cands)}: cost {r.cost:.4g} after {r.nfev} evaluations")
@@ -291,7 +301,8 @@ def identify(records: list[Record], verify: list[Record] | None = None, k: float
             best = r
     assert best is not None
     theta = best.x
-    model = _model(theta, k, d, curve0)
+    model = _model(theta, k, d, curve0, refine_curve)
+    h0_fit = theta[n_fixed:] * 1e-6
     # 95 % intervals from the Jacobian: cov = s^2 (J^T J)^-1 in the fitted coordinates
     J = best.jac
     dof = max(1, J.shape[0] - J.shape[1])
@@ -307,7 +318,7 @@ def identify(records: list[Record], verify: list[Record] | None = None, k: float
             "gamma": hy.gamma}
     sds = {"m/k": vals["m/k"] * sd[0], "b/k": vals["b/k"] * sd[1], "alpha": sd[2],
            "beta": 0.5 * math.hypot(sd[3], sd[4]), "gamma": 0.5 * math.hypot(sd[3], sd[4])}
-    if len(theta) > 5:
+    if refine_curve:
         sc = _curve_scales(curve0)
         for j, name in enumerate(("p1", "p2", "p3", "p4")):
             vals[name] = getattr(model.curve, name)
@@ -321,7 +332,7 @@ def identify(records: list[Record], verify: list[Record] | None = None, k: float
     params.update({"m": {"value": model.m, "ci95": 1.96 * sds["m/k"] * k, "unit": "kg"},
                    "b": {"value": model.b, "ci95": 1.96 * sds["b/k"] * k, "unit": "N s/m"},
                    "k": {"value": k, "ci95": float("nan"), "unit": "N/m"}})
-    fit = {r.name: _quality(model, r) for r in records}
+    fit = {r.name: _quality(model, r, h) for r, h in zip(records, h0_fit)}
     ver = {r.name: _quality(model, r) for r in (verify or [])}
     notes = [f"k is not identifiable from position records (only m/k and b/k are): held at "
              f"{k:g} N/m; m and b follow from the ratios"]
@@ -329,9 +340,26 @@ def identify(records: list[Record], verify: list[Record] | None = None, k: float
                seconds=time.perf_counter() - t_start, notes=notes, curve0=curve0)
 
 
-def _quality(model: ModelParams, rec: Record) -> dict[str, float]:
-    xs = _simulate(model, rec)
-    return {"nrmse_pct": nrmse_pct(rec.x, xs), "max_abs_m": float(np.max(np.abs(xs - rec.x)))}
+def _rest_h(curve: Curve, rec: Record) -> float:
+    """The h (m) that puts a plant at rest at the record's first sample: curve(u0) - x0,
+    from the first 10 ms (the start of every signal is at rest)."""
+    n = max(1, int(0.01 * rec.rate))
+    return float(curve(float(rec.u[0])) - np.mean(rec.x[:n]))
+
+
+def _quality(model: ModelParams, rec: Record, h0: float | None = None) -> dict[str, float]:
+    """NRMSE and max error of the model on a record; a verification record's unknown
+    initial h (the only thing not taken from the fit) is fitted alone."""
+    if h0 is None:
+        from scipy.optimize import least_squares
+
+        g = float(np.clip(_rest_h(model.curve, rec) * 1e6, -9.9, 9.9))
+        r = least_squares(lambda v: _simulate(model, rec, v[0] * 1e-6)[::10] - rec.x[::10],
+                          [g], bounds=([-10.0], [10.0]), method="trf", diff_step=1e-3)
+        h0 = float(r.x[0]) * 1e-6
+    xs = _simulate(model, rec, h0)
+    return {"nrmse_pct": nrmse_pct(rec.x, xs), "max_abs_m": float(np.max(np.abs(xs - rec.x))),
+            "h0_m": float(h0)}
 
 
 def model_toml(model: ModelParams, fit: Fit | None = None) -> str:

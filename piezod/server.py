@@ -155,6 +155,7 @@ class Daemon:
             "enable_output": self.c_enable, "disable_output": self.c_disable,
             "clear_fault": self.c_clear_fault, "snapshot": self.c_snapshot,
             "shutdown": self.c_shutdown, "zero_sensor": self.c_zero_sensor,
+            "excite": self.c_excite,
         }
         if os.environ.get("PIEZOD_TEST_HOOKS") == "1":
             # fault injection for the test suite only: never on in a service
@@ -272,6 +273,7 @@ class Daemon:
                 t["state"] = "running"
             if t["state"] == "running" and (L.traj_done_id >= tid or L.traj_id > tid):
                 t["state"] = "done"
+        self._restore_after_excite()
 
     def _cancel_running(self) -> None:
         for t in self.trajs.values():
@@ -516,6 +518,59 @@ class Daemon:
         head, buf = array_frame(rows)
         return {"seq": seq - n, "fields": [f for f, _ in RECORD_FIELDS],
                 "units": [u for _, u in RECORD_FIELDS], **head, "data": buf}
+
+    def c_excite(self, p, frames):
+        """Open-loop identification signal (2.2.3) in volts: the controller switches to open
+        loop without hysteresis compensation, whose law inverts the model curve exactly, and
+        is given positions curve(u); it is restored when the run ends.  Voltage and slew
+        limits hold; position limits do not (0 V is below them)."""
+        from piezod.identify import SIGNALS
+
+        self._need_running()
+        self._refresh_trajs()
+        if any(t["state"] in ("queued", "running") for t in self.trajs.values()):
+            raise ProtocolError(Code.BUSY, "a trajectory is running: stop it first")
+        sig = p.get("signal")
+        if sig not in SIGNALS:
+            raise ProtocolError(Code.BAD_PARAMS, f"signal must be one of {', '.join(SIGNALS)}")
+        hold = self._float(p, "settle", 1.0)
+        if not 0.0 <= hold <= 10.0:
+            raise ProtocolError(Code.BAD_PARAMS, "settle must be 0-10 s")
+        ref = references.make(SIGNALS[sig])
+        n = int(round(ref.duration * self.rate))
+        u = ref.volts(np.arange(n) / self.rate)[0]
+        u = np.where(np.abs(u - self.cp.u_min) < 1e-9, self.cp.u_min, u)   # rounding at the ends
+        u = np.where(np.abs(u - self.cp.u_max) < 1e-9, self.cp.u_max, u)
+        if u.min() < self.cp.u_min or u.max() > self.cp.u_max:
+            raise ProtocolError(Code.LIMIT, f"{sig} spans {u.min():g}-{u.max():g} V, outside the "
+                                            f"voltage limits {self.cp.u_min:g}-{self.cp.u_max:g} V")
+        curve = self.ctrl.model.curve
+        # from the voltage the open law will hold (the model inverse of the held setpoint)
+        # to the signal's first voltage at 50 V/s, then `settle` s at rest there
+        s0 = self.loop.setpoint_state(self._start_tick())
+        u_hold = core.curve_inverse(curve, float(s0[0]), strict=False)
+        n_ramp = max(1, int(abs(u[0] - u_hold) / 50.0 * self.rate))
+        pre = np.concatenate([np.linspace(u_hold, u[0], n_ramp), np.full(int(hold * self.rate), u[0])])
+        volts = np.concatenate([pre, u])
+        x = np.array([curve(v) for v in volts])
+        zeros = np.zeros_like(x)
+        old = self.cp
+        open_cp = dataclasses.replace(old, kind="open", hysteresis_compensation=False)
+        if not self.loop.set_params(self.ctrl.params_struct(open_cp)):
+            raise ProtocolError(Code.BUSY, "the previous controller change is not applied yet")
+        self.cp = open_cp
+        tid = self._new_traj(x, zeros, zeros, kind="excite")
+        self.trajs[tid]["restore"] = old
+        out = self._queue(tid, self._start_tick())
+        out.update(prefix=len(pre), signal=sig)
+        return out
+
+    def _restore_after_excite(self) -> None:
+        for t in self.trajs.values():
+            if t.get("restore") is not None and t["state"] in ("done", "cancelled"):
+                if self.loop.set_params(self.ctrl.params_struct(t["restore"])):
+                    self.cp = t["restore"]
+                    t["restore"] = None
 
     def c_zero_sensor(self, p, frames):
         if not hasattr(self.backend, "request_zero"):
