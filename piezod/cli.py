@@ -101,6 +101,24 @@ def _cmd_experiments(a: argparse.Namespace) -> int:
 def _cmd_bench(a: argparse.Namespace) -> int:
     from piezod.bench import bench_core, bench_loop
 
+    if a.what == "identify":
+        from piezod.bench_identify import bench_identify
+
+        r = bench_identify()
+        if a.json:
+            print(json.dumps(r))
+            return 0
+        print("recovery from three 15 s records at 1 kHz, 2 nm noise (error %, true k given):")
+        print("  " + " ".join(f"{n:>8s}" for n in r["parameters"]) + "   fit%    verify%   seconds")
+        for key in ("pk4fyc2", "paper_passive", "paper_non_passive"):
+            v = r[key]
+            print(f"  {key}\n  " + " ".join(f"{v['error_pct'][n]:8.2f}" for n in r["parameters"])
+                  + f"  {v['fit_nrmse_pct']:.4f}  {v['verify_nrmse_pct']:.4f}  {v['seconds']:6.1f}")
+        for c in r["closed_loop"]:
+            print(f"  SMCPE-PID on pk4fyc2, sine at {c['rate_hz']:g} Hz: IAE nominal model "
+                  f"{c['iae_nominal']:.3e}, identified {c['iae_identified']:.3e} m s "
+                  f"(ratio {c['ratio']:.2f})")
+        return 0
     if a.what == "apt":
         from piezod.bench_apt import bench_apt
 
@@ -548,7 +566,7 @@ def _parser() -> argparse.ArgumentParser:
     sd.set_defaults(func=_cmd_shutdown)
 
     b = sub.add_parser("bench", help="benchmarks that print figures")
-    b.add_argument("what", choices=["core", "loop", "apt"])
+    b.add_argument("what", choices=["core", "loop", "apt", "identify"])
     b.add_argument("--rate", type=_positive(float, "--rate"), default=1000.0, help="loop, Hz")
     b.add_argument("--seconds", type=_positive(float, "--seconds"), default=5.0, help="loop, s")
     b.add_argument("--rt-priority", type=int, default=0, help="loop: SCHED_FIFO priority to ask for")

@@ -162,10 +162,11 @@ def fit_curve(rec: Record, u_min: float = 0.0, u_max: float = 150.0) -> Curve:
         order = np.argsort(uu)
         # bin means on the grid (several passes average out)
         idx = np.clip(np.searchsorted(grid, uu[order]), 0, len(grid) - 1)
-        sums = np.bincount(idx, xx[order], len(grid))
         cnt = np.bincount(idx, None, len(grid))
         ok = cnt > 0
-        branches.append(np.interp(grid, grid[ok], sums[ok] / cnt[ok]))
+        mu = np.bincount(idx, uu[order], len(grid))[ok] / cnt[ok]     # bin means of u and x
+        mx = np.bincount(idx, xx[order], len(grid))[ok] / cnt[ok]
+        branches.append(np.interp(grid, mu, mx))
     avg = 0.5 * (branches[0] + branches[1])
     p = np.polynomial.polynomial.Polynomial.fit(grid, avg, 3).convert().coef
     c = Curve(p1=float(p[3]), p2=float(p[2]), p3=float(p[1]), p4=float(p[0]),
