@@ -170,3 +170,31 @@ def test_excite_through_a_real_daemon_applies_the_signal_in_open_loop(tmp_path):
             assert load_record(p).rate == 1000.0
     finally:
         stop_daemon(proc)
+
+
+def test_interrupted_excitation_disables_the_output(tmp_path):
+    import signal
+    import time
+
+    proc = start_daemon(tmp_path)
+    try:
+        ex = subprocess.Popen([sys.executable, "-m", "piezod.cli", "excite", "--signal", "sine",
+                               "--out", str(tmp_path / "x.npz"), "--runtime-dir", str(tmp_path)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                              cwd=tempfile.gettempdir())
+        with Client(runtime_dir=tmp_path) as c:
+            deadline = time.monotonic() + 20
+            while not (c.status()["trajectory"] and c.status()["voltage"] > 20.0):
+                assert time.monotonic() < deadline, "the excitation did not start"
+                time.sleep(0.05)
+            ex.send_signal(signal.SIGINT)
+            assert ex.wait(20) == 130
+            st = c.status()
+            assert st["state"] == "idle" and not st["output_enabled"]
+            while c.status()["voltage"] > 0.0:             # ramping down at 300 V/s
+                assert time.monotonic() < deadline + 5
+                time.sleep(0.05)
+        assert "interrupted: output disabled" in ex.stderr.read()
+        assert not (tmp_path / "x.npz").exists()
+    finally:
+        stop_daemon(proc)
