@@ -304,6 +304,52 @@ def _cmd_identify(a: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_plot(a: argparse.Namespace) -> int:
+    """The figure set of a recorded or simulated run: `piezod record`, `simulate --out` or
+    `excite` files."""
+    import zipfile
+
+    from piezod.plots import plot_run
+
+    if not zipfile.is_zipfile(a.file):
+        raise CliError(f"{a.file}: not an npz file (plot takes piezod record, simulate --out "
+                       f"or excite files)")
+    try:
+        z = np.load(a.file, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise CliError(f"{a.file}: not a readable npz file ({exc})") from None
+    with z:
+        if "data" in z.files and "fields" in z.files:          # piezod record
+            f = [str(v) for v in z["fields"]]
+            d = z["data"]
+            if not len(d):
+                raise CliError(f"{a.file}: the record is empty")
+            t, x, xd, u = (d[:, f.index(k)] for k in ("t", "x", "x_d", "u"))
+        elif all(k in z.files for k in ("t", "x", "x_d", "u")):   # simulate --out
+            t, x, xd, u = z["t"], z["x"], z["x_d"], z["u"]
+        elif all(k in z.files for k in ("t", "x", "u")):          # excite: open loop
+            t, x, u = z["t"], z["x"], z["u"]
+            xd = x
+        else:
+            raise CliError(f"{a.file}: has neither data+fields (piezod record) nor t, x, u "
+                           f"arrays (found {', '.join(z.files)})")
+    out = plot_run(t, x, xd, u, a.out, title=a.title or str(a.file))
+    print(f"{a.file}: {len(t)} samples -> {out}")
+    return 0
+
+
+def _param(text: str) -> tuple[str, object]:
+    """KEY=VALUE for a named reference: a number, or numbers separated by commas."""
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    k, v = text.split("=", 1)
+    try:
+        vals = [float(p) for p in v.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{k}: {v!r} is not a number or a list of numbers") from None
+    return k.strip(), (vals if "," in v else vals[0])
+
+
 def _cmd_check_config(a: argparse.Namespace) -> int:
     from piezod.config import ConfigError, load_config
 
@@ -418,13 +464,15 @@ def _cmd_trajectory(a: argparse.Namespace) -> int:
         try:
             if c.status()["state"] == "idle":
                 c.enable()
+            params = dict(a.param or [])
             if a.wait:
-                r = c.run_trajectory(a.name)
+                say = None if a.json else (lambda msg: print(msg, file=sys.stderr, flush=True))
+                r = c.run_trajectory(a.name, progress=say, **params)
                 print(json.dumps({"id": r.id, "state": r.state, "iae": r.iae,
                                   "max_abs": r.max_abs}) if a.json else
                       f"trajectory {r.id} {r.state}: IAE {r.iae:.4e} m s, max |e| {r.max_abs * 1e6:.4f} um")
             else:
-                info = c.load_trajectory(a.name)
+                info = c.load_trajectory(a.name, **params)
                 s = c.call("start_trajectory", {"id": info["id"], "approach": True})
                 print(f"trajectory {s['id']} starts at {s['start_time']:.3f} s, lasts {s['duration']:.3f} s")
         except DaemonError as exc:
@@ -524,6 +572,12 @@ def _parser() -> argparse.ArgumentParser:
                      help="allow beta < |gamma| (the paper's Table 1 reads so)")
     idf.set_defaults(func=_cmd_identify)
 
+    pl = sub.add_parser("plot", help="the figure set of a recorded or simulated run")
+    pl.add_argument("file")
+    pl.add_argument("--out", required=True, metavar="PNG")
+    pl.add_argument("--title")
+    pl.set_defaults(func=_cmd_plot)
+
     cc = sub.add_parser("check-config", help="validate a configuration file")
     cc.add_argument("file")
     cc.set_defaults(func=_cmd_check_config)
@@ -551,6 +605,9 @@ def _parser() -> argparse.ArgumentParser:
     tj = sub.add_parser("trajectory", help="run a named reference")
     client_opts(tj)
     tj.add_argument("name", choices=references.NAMES)
+    tj.add_argument("-p", "--param", type=_param, action="append", metavar="KEY=VALUE",
+                    help="a parameter of the reference in its own units (volts, seconds, Hz), "
+                         "e.g. -p freq=0.4 -p cycles=2, -p levels=10,140,10")
     tj.add_argument("--wait", action="store_true")
     tj.add_argument("--json", action="store_true")
     tj.set_defaults(func=_cmd_trajectory)

@@ -12,7 +12,7 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import msgpack
 import numpy as np
@@ -206,13 +206,16 @@ class Client:
 
     def run_trajectory(self, name: str | None = None, x: np.ndarray | None = None,
                        approach: bool = True, timeout: float = 60.0,
+                       progress: Callable[[str], None] | None = None,
                        **params: Any) -> TrajectoryResult:
-        """Upload, start, wait, and return the recorded tracking of the run."""
+        """Upload, start, wait, and return the recorded tracking of the run; `progress`
+        gets a line about once a second."""
         info = self.load_trajectory(name, x=x, **params)
         sub = self.subscribe(timeout=max(2.0, self.timeout))
         started = self.call("start_trajectory", {"id": info["id"], "approach": approach})
         deadline = time.monotonic() + started["duration"] + timeout
         rows, fields, state, check = [], None, "queued", 0.0
+        next_say, total = time.monotonic() + 1.0, started["duration"]
         # the daemon's own telemetry, filtered by trajectory id, is the record of the run
         for block in sub:
             fields = block.fields
@@ -222,6 +225,10 @@ class Client:
                 check = time.monotonic() + 0.2
             if state in ("done", "cancelled") and not len(rows[-1]):
                 break
+            if progress and time.monotonic() >= next_say:
+                got = sum(len(r) for r in rows) / float(started["samples"]) * total
+                progress(f"trajectory {info['id']}: {state}, {got:.1f} of {total:.1f} s")
+                next_say = time.monotonic() + 1.0
             if time.monotonic() > deadline:
                 sub.close()
                 raise DaemonTimeout(f"trajectory {info['id']} still {state} after its deadline")

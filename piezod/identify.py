@@ -70,7 +70,13 @@ def save_record(rec: Record, path: str | Path) -> Path:
 
 def load_record(path: str | Path) -> Record:
     """A record, checked: channels present, units SI, long enough, finite, not saturated."""
+    import zipfile
+
     path = Path(path)
+    if not path.exists():
+        raise IdentifyError(f"{path}: no such file")
+    if not zipfile.is_zipfile(path):
+        raise IdentifyError(f"{path}: not a readable npz record (not an npz file)")
     try:
         with np.load(path, allow_pickle=False) as z:
             missing = [k for k in ("t", "u", "x") if k not in z.files]

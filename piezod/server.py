@@ -412,6 +412,14 @@ class Daemon:
             if not isinstance(args, dict):
                 raise ProtocolError(Code.BAD_PARAMS, "params must be a map")
             ref = references.make(name)
+            allowed = [f.name for f in dataclasses.fields(ref)]
+            for k in args:
+                if k not in allowed:
+                    import difflib
+                    near = difflib.get_close_matches(str(k), allowed, n=1)
+                    raise ProtocolError(Code.BAD_PARAMS, (
+                        f"{name} has no parameter {k!r}" + (f" (did you mean {near[0]!r}?)" if near else "")
+                        + f"; it has {', '.join(allowed)}"))
             try:
                 ref = dataclasses.replace(ref, **{k: (tuple(v) if isinstance(v, list) else v)
                                                   for k, v in args.items()})

@@ -66,3 +66,21 @@ def test_bench_core_json():
     r = json.loads(piezod("bench", "core", "--repeats", "1", "--json").stdout)
     assert {"step_ns", "python_step_ns", "speedup", "realtime_factor"} <= set(r)
     assert r["step_ns"] > 0 and r["speedup"] > 1 and r["realtime_factor"] > 1
+
+
+def test_plot_cli_draws_a_recorded_file_and_refuses_others(tmp_path):
+    from piezod.loop import RECORD_FIELDS
+
+    f = [n for n, _ in RECORD_FIELDS]
+    d = np.zeros((500, len(f)))
+    d[:, f.index("t")] = np.arange(500) / 1000.0
+    d[:, f.index("x")] = 1e-5
+    rec = tmp_path / "r.npz"
+    np.savez(rec, data=d, fields=np.array(f))
+    r = piezod("plot", str(rec), "--out", str(tmp_path / "r.png"))
+    assert r.returncode == 0 and (tmp_path / "r.png").stat().st_size > 10000
+    txt = tmp_path / "x.toml"
+    txt.write_text("not npz")
+    r = piezod("plot", str(txt), "--out", str(tmp_path / "x.png"), check=False)
+    assert r.returncode == 2 and "not an npz file" in r.stderr
+    assert not (tmp_path / "x.png").exists()

@@ -270,3 +270,27 @@ def test_client_commands_without_a_daemon_time_out_clearly(tmp_path):
                         str(tmp_path), "--timeout", "0.3"], capture_output=True, text=True,
                        timeout=30, cwd=tempfile.gettempdir())
     assert r.returncode == 2 and "no answer to 'status'" in r.stderr
+
+
+def test_named_reference_parameters_and_unknown_ones(client):
+    info = client.load_trajectory("sine", freq=0.4, cycles=1.0)
+    assert info["duration"] == pytest.approx(2.5, abs=0.01)        # one cycle at 0.4 Hz
+    with pytest.raises(DaemonError) as ei:
+        client.load_trajectory("sine", fre=0.4)
+    assert ei.value.code == Code.BAD_PARAMS and "did you mean 'freq'" in str(ei.value)
+
+
+def test_a_client_reconnects_to_a_restarted_daemon(tmp_path):
+    proc = start_daemon(tmp_path)
+    try:
+        with Client(runtime_dir=tmp_path, timeout=1.0, retries=5) as c:
+            assert c.status()["state"] == "idle"
+            stop_daemon(proc)
+            proc = start_daemon(tmp_path)          # same runtime directory, new process
+            st = c.status()                         # the same client object, no reopen by hand
+            assert st["state"] == "idle" and st["seq"] >= 0
+            c.enable()
+            c.move_to(12e-6, wait=True)
+            assert abs(c.status()["position"] - 12e-6) < 0.2e-6
+    finally:
+        stop_daemon(proc)
