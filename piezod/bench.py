@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import statistics
 import time
 from typing import Any
@@ -143,7 +144,7 @@ def bench_loop(rate: float = 1000.0, seconds: float = 5.0, rt_priority: int = 0)
 
 
 def bench_loop_load(rate: float = 1000.0, seconds: float = 10.0,
-                    rt_priority: int = 0) -> dict[str, Any]:
+                    rt_priority: int = 0, mlock: bool = False, cpu: int = -1) -> dict[str, Any]:
     """The daemon (a subprocess) unloaded, then while 4 subscribers read its telemetry and a
     client uploads a 1,000,000-sample trajectory and polls status at 100 Hz.  Period error
     from the daemon's own per-tick lateness record; also the status round trip."""
@@ -157,7 +158,8 @@ def bench_loop_load(rate: float = 1000.0, seconds: float = 10.0,
 
     rd = tempfile.mkdtemp(prefix="piezod-bench-")
     proc = subprocess.Popen([sys.executable, "-m", "piezod.cli", "run", "--sim", "--rate",
-                             str(rate), "--runtime-dir", rd, "--rt-priority", str(rt_priority)],
+                             str(rate), "--runtime-dir", rd, "--rt-priority", str(rt_priority),
+                             *(["--mlock"] if mlock else []), "--cpu", str(cpu)],
                             stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, cwd=tempfile.gettempdir())
     try:

@@ -149,7 +149,8 @@ def _cmd_bench(a: argparse.Namespace) -> int:
     if a.what == "loop" and a.load:
         from piezod.bench import bench_loop_load
 
-        r = bench_loop_load(rate=a.rate, seconds=a.seconds, rt_priority=a.rt_priority)
+        r = bench_loop_load(rate=a.rate, seconds=a.seconds, rt_priority=a.rt_priority,
+                            mlock=a.mlock, cpu=a.cpu)
         if a.json:
             print(json.dumps(r))
             return 0
@@ -627,6 +628,8 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--rate", type=_positive(float, "--rate"), default=1000.0, help="loop, Hz")
     b.add_argument("--seconds", type=_positive(float, "--seconds"), default=5.0, help="loop, s")
     b.add_argument("--rt-priority", type=int, default=0, help="loop: SCHED_FIFO priority to ask for")
+    b.add_argument("--mlock", action="store_true", help="loop --load: the daemon does mlockall")
+    b.add_argument("--cpu", type=int, default=-1, help="loop --load: pin the daemon's loop thread")
     b.add_argument("--load", action="store_true",
                    help="loop: a daemon subprocess, unloaded and under client load")
     b.add_argument("--repeats", type=_positive(int, "--repeats"), default=7)
