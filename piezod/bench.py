@@ -239,3 +239,86 @@ def bench_loop_load(rate: float = 1000.0, seconds: float = 10.0,
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def bench_telemetry(rate: float = 10000.0, seconds: float = 60.0, subscribers: int = 4
+                    ) -> dict[str, Any]:
+    """Telemetry completeness: `subscribers` clients read every batch for `seconds` while one
+    more subscribes and stalls (reads nothing after its first block); sequence gaps per
+    subscriber, from the batches' sequence numbers."""
+    import subprocess
+    import sys
+    import tempfile
+    import threading
+    import time as _time
+
+    import zmq
+
+    from piezod.client import Client
+
+    rd = tempfile.mkdtemp(prefix="piezod-bench-tel-")
+    proc = subprocess.Popen([sys.executable, "-m", "piezod.cli", "run", "--sim", "--rate",
+                             str(rate), "--runtime-dir", rd], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, cwd=tempfile.gettempdir())
+    try:
+        with Client(runtime_dir=rd, timeout=0.5, retries=0) as c:
+            deadline = _time.monotonic() + 20
+            while True:
+                try:
+                    c.hello()
+                    break
+                except TimeoutError:
+                    if _time.monotonic() > deadline:
+                        raise
+        results: list[dict[str, Any]] = [{} for _ in range(subscribers)]
+        t_end = _time.monotonic() + seconds
+
+        def reader(k: int) -> None:
+            rows = gaps = blocks = 0
+            first = last = None
+            with Client(runtime_dir=rd) as s:
+                for b in s.subscribe(timeout=5.0):
+                    if first is None:
+                        first = b.seq
+                    elif b.gap:
+                        gaps += b.gap
+                    rows += len(b.data)
+                    blocks += 1
+                    last = b.seq + len(b.data)
+                    if _time.monotonic() >= t_end:
+                        break
+            results[k] = {"rows": rows, "blocks": blocks, "gap_rows": gaps,
+                          "span_rows": (last - first) if first is not None else 0}
+
+        # the stalled subscriber: a raw SUB socket that reads one message and then sleeps
+        ctx = zmq.Context.instance()
+        stalled = ctx.socket(zmq.SUB)
+        stalled.setsockopt(zmq.RCVHWM, 10)
+        stalled.setsockopt(zmq.SUBSCRIBE, b"telemetry/")
+        with Client(runtime_dir=rd) as c:
+            stalled.connect(c.telemetry_endpoint)
+        threads = [threading.Thread(target=reader, args=(k,)) for k in range(subscribers)]
+        for t in threads:
+            t.start()
+        stalled.recv_multipart()
+        for t in threads:
+            t.join(seconds + 30)
+        # what the stalled one has queued now is all it will ever get of the run
+        queued = 0
+        while stalled.poll(0):
+            stalled.recv_multipart()
+            queued += 1
+        stalled.close(0)
+        with Client(runtime_dir=rd) as c:
+            st = c.status()
+        return {"rate_hz": rate, "seconds": seconds, "subscribers": results,
+                "complete": all(r.get("gap_rows", 1) == 0 and r.get("rows", 0) >= r.get("span_rows", 1)
+                                for r in results),
+                "stalled_messages_kept": queued, "loop_misses": st["timing"]["misses"],
+                "server": st["server"]}
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(15)
+        except subprocess.TimeoutExpired:
+            proc.kill()

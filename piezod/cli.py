@@ -101,6 +101,23 @@ def _cmd_experiments(a: argparse.Namespace) -> int:
 def _cmd_bench(a: argparse.Namespace) -> int:
     from piezod.bench import bench_core, bench_loop
 
+    if a.what == "telemetry":
+        from piezod.bench import bench_telemetry
+
+        r = bench_telemetry(rate=a.rate if a.rate != 1000.0 else 10000.0,
+                            seconds=a.seconds if a.seconds != 5.0 else 60.0)
+        if a.json:
+            print(json.dumps(r))
+            return 0
+        print(f"telemetry at {r['rate_hz']:g} Hz for {r['seconds']:g} s, "
+              f"{len(r['subscribers'])} subscribers reading, 1 stalled:")
+        for k, v in enumerate(r["subscribers"]):
+            print(f"  subscriber {k}: {v['rows']} rows in {v['blocks']} batches, "
+                  f"{v['gap_rows']} rows missed")
+        print(f"  every sample to every reader: {'yes' if r['complete'] else 'NO'}; the stalled "
+              f"one kept {r['stalled_messages_kept']} batches (its high-water mark), the loop "
+              f"missed {r['loop_misses']} ticks")
+        return 0
     if a.what == "identify":
         from piezod.bench_identify import bench_identify
 
@@ -624,7 +641,7 @@ def _parser() -> argparse.ArgumentParser:
     sd.set_defaults(func=_cmd_shutdown)
 
     b = sub.add_parser("bench", help="benchmarks that print figures")
-    b.add_argument("what", choices=["core", "loop", "apt", "identify"])
+    b.add_argument("what", choices=["core", "loop", "apt", "identify", "telemetry"])
     b.add_argument("--rate", type=_positive(float, "--rate"), default=1000.0, help="loop, Hz")
     b.add_argument("--seconds", type=_positive(float, "--seconds"), default=5.0, help="loop, s")
     b.add_argument("--rt-priority", type=int, default=0, help="loop: SCHED_FIFO priority to ask for")
