@@ -183,7 +183,12 @@ def _cmd_bench(a: argparse.Namespace) -> int:
         print(f"  real-time settings: {r['rt']}")
         return 0
     if a.what == "loop":
-        r = bench_loop(rate=a.rate, seconds=a.seconds, rt_priority=a.rt_priority)
+        # repeated runs on a noisy machine: the run with the median ratio is shown
+        n = min(a.repeats, 5) if a.repeats != 7 else 3
+        runs = sorted((bench_loop(rate=a.rate, seconds=a.seconds, rt_priority=a.rt_priority)
+                       for _ in range(n)), key=lambda r: r["p99_ratio"])
+        r = dict(runs[len(runs) // 2])
+        r["p99_ratios"] = [x["p99_ratio"] for x in runs]
         if a.json:
             print(json.dumps(r))
             return 0
@@ -193,7 +198,8 @@ def _cmd_bench(a: argparse.Namespace) -> int:
             v = r[k]
             print(f"  {k:12s} p50 {v['p50_us']:8.1f} us  p99 {v['p99_us']:8.1f} us  "
                   f"max {v['max_us']:9.1f} us  misses {v['misses']:6d} / {v['ticks']}")
-        print(f"  daemon p99 / C p99 = {r['p99_ratio']:.2f}")
+        print(f"  daemon p99 / C p99 = {r['p99_ratio']:.2f} (median of {len(runs)} runs: "
+              f"{', '.join(f'{x:.2f}' for x in r['p99_ratios'])})")
         print(f"  real-time settings: {r['daemon']['rt']}")
         return 0
     r = bench_core(repeats=a.repeats)
