@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import statistics
 import time
 from typing import Any
@@ -148,30 +147,18 @@ def bench_loop_load(rate: float = 1000.0, seconds: float = 10.0,
     """The daemon (a subprocess) unloaded, then while 4 subscribers read its telemetry and a
     client uploads a 1,000,000-sample trajectory and polls status at 100 Hz.  Period error
     from the daemon's own per-tick lateness record; also the status round trip."""
-    import subprocess
-    import sys
     import tempfile
     import threading
     import time as _time
 
     from piezod.client import Client
+    from piezod.harness import start_daemon
 
     rd = tempfile.mkdtemp(prefix="piezod-bench-")
-    proc = subprocess.Popen([sys.executable, "-m", "piezod.cli", "run", "--sim", "--rate",
-                             str(rate), "--runtime-dir", rd, "--rt-priority", str(rt_priority),
-                             *(["--mlock"] if mlock else []), "--cpu", str(cpu)],
-                            stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, cwd=tempfile.gettempdir())
+    proc = start_daemon(["--sim", "--rate", str(rate), "--runtime-dir", rd, "--rt-priority",
+                         str(rt_priority), *(["--mlock"] if mlock else []), "--cpu", str(cpu)],
+                        rd, quiet=True)
     try:
-        with Client(runtime_dir=rd, timeout=0.5, retries=0) as c:
-            deadline = _time.monotonic() + 20
-            while True:
-                try:
-                    c.hello()
-                    break
-                except TimeoutError:
-                    if _time.monotonic() > deadline:
-                        raise
         main = Client(runtime_dir=rd, timeout=10.0)
         main.enable()
         main.move_to(15e-6)
@@ -247,7 +234,6 @@ def bench_telemetry(rate: float = 10000.0, seconds: float = 60.0, subscribers: i
     more subscribes and stalls (reads nothing after its first block); sequence gaps per
     subscriber, from the batches' sequence numbers."""
     import subprocess
-    import sys
     import tempfile
     import threading
     import time as _time
@@ -255,21 +241,11 @@ def bench_telemetry(rate: float = 10000.0, seconds: float = 60.0, subscribers: i
     import zmq
 
     from piezod.client import Client
+    from piezod.harness import start_daemon
 
     rd = tempfile.mkdtemp(prefix="piezod-bench-tel-")
-    proc = subprocess.Popen([sys.executable, "-m", "piezod.cli", "run", "--sim", "--rate",
-                             str(rate), "--runtime-dir", rd], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, cwd=tempfile.gettempdir())
+    proc = start_daemon(["--sim", "--rate", str(rate), "--runtime-dir", rd], rd, quiet=True)
     try:
-        with Client(runtime_dir=rd, timeout=0.5, retries=0) as c:
-            deadline = _time.monotonic() + 20
-            while True:
-                try:
-                    c.hello()
-                    break
-                except TimeoutError:
-                    if _time.monotonic() > deadline:
-                        raise
         results: list[dict[str, Any]] = [{} for _ in range(subscribers)]
         t_end = _time.monotonic() + seconds
 

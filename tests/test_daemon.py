@@ -1,6 +1,5 @@
 """End to end: a real daemon subprocess on the simulated plant, real ZeroMQ sockets."""
 
-import os
 import signal
 import subprocess
 import sys
@@ -13,37 +12,15 @@ import pytest
 import zmq
 
 from piezod.client import Client, DaemonError
+from piezod.harness import start_daemon as _start, stop_daemon
 from piezod.protocol import Code, encode_request
 
 RATE = 1000.0
 
 
 def start_daemon(runtime_dir, *extra):
-    proc = subprocess.Popen([sys.executable, "-m", "piezod.cli", "run", "--sim", "--rate",
-                             str(RATE), "--runtime-dir", str(runtime_dir), *extra],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            cwd=tempfile.gettempdir())
-    # ready when it answers hello (bounded by a deadline, not a fixed sleep)
-    deadline = time.monotonic() + 20
-    with Client(runtime_dir=runtime_dir, timeout=0.5, retries=0) as c:
-        while True:
-            try:
-                c.hello()
-                return proc
-            except TimeoutError:
-                if proc.poll() is not None or time.monotonic() > deadline:
-                    out, err = proc.communicate(timeout=5)
-                    raise RuntimeError(f"daemon did not come up: {err}")
-
-
-def stop_daemon(proc):
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+    return _start(["--sim", "--rate", str(RATE), "--runtime-dir", str(runtime_dir), *extra],
+                  runtime_dir)
 
 
 @pytest.fixture(scope="module")

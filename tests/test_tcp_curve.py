@@ -5,13 +5,12 @@ import socket
 import subprocess
 import sys
 import tempfile
-import time
 
 import pytest
 import zmq.auth
 
 from piezod.client import Client
-from test_daemon import stop_daemon
+from piezod.harness import start_daemon, stop_daemon
 
 
 def free_port():
@@ -23,18 +22,7 @@ def free_port():
 def start(cfg_text, tmp_path):
     cfg = tmp_path / "piezod.toml"
     cfg.write_text(cfg_text)
-    proc = subprocess.Popen([sys.executable, "-m", "piezod.cli", "run", "--config", str(cfg)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            cwd=tempfile.gettempdir())
-    deadline = time.monotonic() + 20
-    with Client(runtime_dir=tmp_path / "rt", timeout=0.5, retries=0) as c:
-        while True:
-            try:
-                c.hello()
-                return proc
-            except TimeoutError:
-                if proc.poll() is not None or time.monotonic() > deadline:
-                    raise RuntimeError(f"daemon did not come up: {proc.communicate(timeout=5)[1]}")
+    return start_daemon(["--config", str(cfg)], tmp_path / "rt")
 
 
 def test_loopback_tcp_without_keys(tmp_path):

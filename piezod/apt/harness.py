@@ -6,12 +6,11 @@ from __future__ import annotations
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
-from piezod.client import Client
-
 __all__ = ["EmulatorProcess", "apt_config", "start_daemon", "stop_daemon"]
+
+from piezod.harness import start_daemon, stop_daemon  # noqa: E402  (re-exported)
 
 
 class EmulatorProcess:
@@ -58,32 +57,3 @@ def apt_config(dir: Path, emu: EmulatorProcess, rate: float, kpz: str | None = N
     p = dir / "piezod.toml"
     p.write_text(text)
     return p
-
-
-def start_daemon(args: list[str], runtime_dir: str | Path, timeout: float = 30.0) -> subprocess.Popen:
-    """`piezod run ARGS` in a subprocess, returned once it answers hello."""
-    proc = subprocess.Popen([sys.executable, "-m", "piezod.cli", "run", *args],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            cwd=tempfile.gettempdir())
-    deadline = time.monotonic() + timeout
-    with Client(runtime_dir=runtime_dir, timeout=0.5, retries=0) as c:
-        while True:
-            try:
-                c.hello()
-                return proc
-            except TimeoutError:
-                if proc.poll() is not None or time.monotonic() > deadline:
-                    proc.kill()
-                    raise RuntimeError(f"daemon did not come up: {proc.communicate(timeout=5)[1]}")
-
-
-def stop_daemon(proc: subprocess.Popen) -> None:
-    import signal
-
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
