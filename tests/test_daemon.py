@@ -199,6 +199,25 @@ def test_second_daemon_on_the_same_runtime_dir_fails_clearly(daemon):
     assert r.returncode == 2 and "another piezod holds" in r.stderr
 
 
+def sigterm_and_watch_the_ramp(proc, c):
+    """SIGTERM the daemon and return the voltages of its shutdown ramp from telemetry
+    (the rows in PZ_STATE_SHUTDOWN), up to the first 0 V."""
+    sub = c.subscribe(timeout=3.0)
+    next(sub)
+    proc.send_signal(signal.SIGTERM)
+    u, state = [], []
+    try:
+        for b in sub:
+            u.extend(b["u"])
+            state.extend((b["flags"].astype(int) >> 8) & 0xF)
+            if u and u[-1] == 0.0:
+                break
+    except TimeoutError:
+        pass
+    assert u and u[-1] == 0.0, "the output did not reach 0 V in telemetry"
+    return np.array(u)[np.array(state) == 3]
+
+
 def test_sigterm_ramps_the_output_down_and_exits_0(tmp_path):
     proc = start_daemon(tmp_path)
     try:
@@ -206,22 +225,9 @@ def test_sigterm_ramps_the_output_down_and_exits_0(tmp_path):
             c.enable()
             c.move_to(30e-6, wait=True)
             assert c.status()["voltage"] > 60.0
-            sub = c.subscribe(timeout=3.0)
-            next(sub)
-            proc.send_signal(signal.SIGTERM)
-            u, state = [], []
-            try:
-                for b in sub:
-                    u.extend(b["u"])
-                    state.extend((b["flags"].astype(int) >> 8) & 0xF)
-                    if u and u[-1] == 0.0:
-                        break
-            except TimeoutError:
-                pass
+            down = sigterm_and_watch_the_ramp(proc, c)
         assert proc.wait(timeout=10) == 0
-        u, state = np.array(u), np.array(state)
-        down = u[state == 3]                     # PZ_STATE_SHUTDOWN
-        assert u[-1] == 0.0 and down[0] > 60.0
+        assert down[0] > 60.0
         # ramped at the configured 300 V/s, not dropped in one tick
         assert np.max(np.abs(np.diff(down))) <= 300.0 / RATE + 1e-9
         assert len(down) >= 0.2 * RATE

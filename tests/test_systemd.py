@@ -3,7 +3,6 @@ to a real AF_UNIX datagram socket by a real daemon subprocess."""
 
 import os
 import shutil
-import signal
 import socket
 import subprocess
 import sys
@@ -17,6 +16,7 @@ import pytest
 
 from piezod.client import Client
 from piezod.sdnotify import Notifier
+from test_daemon import sigterm_and_watch_the_ramp
 
 ROOT = Path(__file__).resolve().parent.parent
 UNITS = ["piezod.service", "piezod@.service"]
@@ -174,22 +174,10 @@ def test_daemon_speaks_the_notify_protocol(tmp_path):
             c.move_to(25e-6, wait=True)
             assert c.status()["voltage"] > 60.0
 
-            sub = c.subscribe(timeout=3.0)
-            next(sub)
-            proc.send_signal(signal.SIGTERM)
-            u, state = [], []
-            try:
-                for b in sub:
-                    u.extend(b["u"])
-                    state.extend((b["flags"].astype(int) >> 8) & 0xF)
-                    if u[-1] == 0.0:
-                        break
-            except TimeoutError:
-                pass
+            down = sigterm_and_watch_the_ramp(proc, c)
         ns.wait_for("STOPPING=1", 10)
         assert proc.wait(timeout=15) == 0
-        down = np.array(u)[np.array(state) == 3]           # PZ_STATE_SHUTDOWN
-        assert down[0] > 60.0 and u[-1] == 0.0             # ramped down in telemetry
+        assert down[0] > 60.0                               # ramped down in telemetry
         assert np.max(np.abs(np.diff(down))) <= 300.0 / 1000.0 + 1e-9
         # the order of the life cycle
         first = [next(t for t, m in ns.msgs if k in m.splitlines()) for k in ("READY=1", "STOPPING=1")]
