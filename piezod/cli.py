@@ -265,8 +265,8 @@ def _ready(d) -> None:
     rt = rt_settings(d.loop.L.rt_status)   # known once the loop has ticked
     what = (f"{d.cfg.plant} (simulated)" if d.backend.name == "sim" else
             f"KPZ101 {d.backend.kpz.link.path} + KSG101 {d.backend.ksg.link.path}")
-    print(f"piezod: {d.cfg.name}: serving {what} at {d.rate:g} Hz in {d.cfg.runtime_dir}",
-          flush=True)
+    who = "" if d.cfg.name == "piezod" else f"{d.cfg.name}: "
+    print(f"piezod: {who}serving {what} at {d.rate:g} Hz in {d.cfg.runtime_dir}", flush=True)
     for k, v in rt.items():
         if v == "refused":
             print(f"piezod: warning: {k} was refused; running without it", file=sys.stderr,
