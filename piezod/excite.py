@@ -56,4 +56,7 @@ def excite_daemon(c: Client, signal: str, settle: float = 1.0,
     t = data[:, f.index("t")]
     return Record(t - t[0], data[:, f.index("u")].copy(), data[:, f.index("x")].copy(),
                   {"signal": signal, "rate_hz": float(hello["rate_hz"]), "source": "daemon",
-                   "backend": hello["backend"], "plant": hello.get("plant")})
+                   "backend": hello["backend"], "plant": hello.get("plant"),
+                   "daemon": {k: hello[k] for k in ("version", "protocol", "limits", "units")
+                              if k in hello},
+                   "controller_during_run": "open loop, no hysteresis compensation"})

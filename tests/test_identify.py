@@ -167,7 +167,9 @@ def test_excite_through_a_real_daemon_applies_the_signal_in_open_loop(tmp_path):
             while c.call("get_controller")["kind"] != before["kind"]:
                 assert __import__("time").monotonic() < deadline
             p = save_record(rec, tmp_path / "d.npz")
-            assert load_record(p).rate == 1000.0
+            back = load_record(p)
+            assert back.rate == 1000.0 and back.meta["units"] == {"t": "s", "u": "V", "x": "m"}
+            assert back.meta["daemon"]["limits"]["u_max"] == 150.0
     finally:
         stop_daemon(proc)
 
