@@ -83,13 +83,20 @@ double pz_curve_inverse(const pz_curve *c, double x, int *status)
 
 /* ---------------------------------------------------------------- Bouc-Wen */
 
-/* (1 - exp(-c w)) / c, with its limit w at c = 0.  Below |c w| = 0.05 the Taylor series to
- * (c w)^8 is used: its remainder (c w)^9 / 10! is under 1e-17 relative there, and it spares
- * the expm1 call on almost every tick (per-tick voltage steps are millivolts). */
+/* (1 - exp(-c w)) / c, with its limit w at c = 0.  For small x = c w the Taylor series is
+ * cut where its remainder is below 1e-17 relative: x^5/6! at |x| < 1e-3, x^7/8! at
+ * |x| < 0.01, x^9/10! at |x| < 0.05 (per-tick voltage steps are millivolts, so expm1 is
+ * rarely needed, and the short series keeps the tick's dependency chain short). */
 static double one_minus_exp_over(double c, double w)
 {
     double x = c * w;
-    if (fabs(x) < 0.05)
+    double ax = fabs(x);
+    if (ax < 1e-3)
+        return w * (1.0 - x * (1.0 / 2 - x * (1.0 / 6 - x * (1.0 / 24 - x / 120))));
+    if (ax < 0.01)
+        return w * (1.0 - x * (1.0 / 2 - x * (1.0 / 6 - x * (1.0 / 24 - x * (1.0 / 120 -
+                    x * (1.0 / 720 - x / 5040))))));
+    if (ax < 0.05)
         return w * (1.0 - x * (1.0 / 2 - x * (1.0 / 6 - x * (1.0 / 24 - x * (1.0 / 120 -
                     x * (1.0 / 720 - x * (1.0 / 5040 - x * (1.0 / 40320 - x / 362880))))))));
     return -expm1(-x) / c;
