@@ -92,31 +92,26 @@ class AptBackend(Backend):
     def _link(cls, spec: str, model: str, timeout: float) -> AptLink:
         return AptLink(find_port(spec, model), model, cls._expected_serial(spec), timeout)
 
-    def _open_kpz(self) -> Kpz101:
-        link = self._link(self.kpz_spec, "KPZ101", self.timeout)
+    def _open_device(self, spec: str, model: str, make):
+        """Open, check and configure one device; `make(link)` gives its driver."""
+        link = self._link(spec, model, self.timeout)
         link.on_frame = self._other_frame
         try:
             link.open()
-            kpz = Kpz101(link, self.voltage_limit)
-            kpz.configure()
+            dev = make(link)
+            dev.configure()
         except Exception:
             link.close()
             raise
         self.notes = sorted(set(self.notes + link.notes))
-        return kpz
+        return dev
+
+    def _open_kpz(self) -> Kpz101:
+        return self._open_device(self.kpz_spec, "KPZ101",
+                                 lambda link: Kpz101(link, self.voltage_limit))
 
     def _open_ksg(self) -> Ksg101:
-        link = self._link(self.ksg_spec, "KSG101", self.timeout)
-        link.on_frame = self._other_frame
-        try:
-            link.open()
-            ksg = Ksg101(link)
-            ksg.configure()
-        except Exception:
-            link.close()
-            raise
-        self.notes = sorted(set(self.notes + link.notes))
-        return ksg
+        return self._open_device(self.ksg_spec, "KSG101", Ksg101)
 
     def _open(self) -> tuple[Kpz101, Ksg101]:
         kpz = self._open_kpz()
@@ -186,12 +181,9 @@ class AptBackend(Backend):
 
     # ------------------------------------------------------------------ the I/O thread
     def _other_frame(self, f: codec.Frame) -> None:
-        if f.msg_id == MsgId.PZ_GET_INPUTVOLTSSRC:
-            self.counts["unrequested"] += 1        # after an enable (pitfall 1): ignored
-        elif f.msg_id in (MsgId.HW_RESPONSE, MsgId.HW_RICHRESPONSE):
-            self.counts["unrequested"] += 1
-        else:
-            self.counts["unrequested"] += 1
+        """A frame nobody waits for (GET_INPUTVOLTSSRC after an enable, status, device
+        responses, which AptLink logs): counted, never taken for a reply."""
+        self.counts["unrequested"] += 1
 
     def _fail(self, why: str) -> None:
         if self.reason is None:
