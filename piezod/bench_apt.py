@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import random
 import statistics
-import struct
 import tempfile
 import time
 from pathlib import Path
@@ -23,8 +22,7 @@ __all__ = ["bench_apt", "bench_parser"]
 def bench_parser(frames: int = 200_000, repeats: int = 5) -> dict[str, Any]:
     """Frames per second through Parser.feed in 64-byte chunks, and what a burst of garbage
     costs: bytes dropped and frames lost after 10 kB of random bytes."""
-    one = codec.long_(codec.MsgId.PZ_GET_TSG_READING, struct.pack("<HhH", 1, 1234, 0),
-                      dest=1, source=0x50)
+    one = codec.pack(codec.MsgId.PZ_GET_TSG_READING, 1234, 0, to_host=True)
     data = one * frames
     times = []
     for _ in range(repeats):

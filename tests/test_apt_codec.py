@@ -49,6 +49,25 @@ def test_encoders_give_the_documented_bytes(got, want):
     assert got == want
 
 
+def test_data_lengths_are_the_documented_ones():
+    # apt-protocol.md section 3: data packet sizes in bytes
+    documented = {MsgId.HW_GET_INFO: 84, MsgId.HW_RICHRESPONSE: 68, MsgId.PZ_SET_OUTPUTVOLTS: 4,
+                  MsgId.PZ_GET_OUTPUTVOLTS: 4, MsgId.PZ_GET_MAXTRAVEL: 4,
+                  MsgId.PZ_SET_INPUTVOLTSSRC: 4, MsgId.PZ_GET_INPUTVOLTSSRC: 4,
+                  MsgId.PZ_GET_PZSTATUSBITS: 6, MsgId.PZ_GET_PZSTATUSUPDATE: 10,
+                  MsgId.PZ_SET_TPZ_IOSETTINGS: 10, MsgId.PZ_GET_TPZ_IOSETTINGS: 10,
+                  MsgId.PZ_SET_TSG_IOSETTINGS: 14, MsgId.PZ_GET_TSG_IOSETTINGS: 14,
+                  MsgId.PZ_GET_TSG_READING: 6}
+    assert codec.LONG_LENGTHS == documented
+
+
+def test_device_side_frames_round_trip():
+    f = next(Parser().feed(codec.pack(MsgId.PZ_GET_TSG_READING, -77, 3, to_host=True)))
+    assert (f.source, f.dest) == (0x50, 0x01) and codec.decode(f) == codec.TsgReading(-77, 3)
+    f = next(Parser().feed(codec.short_to_host(MsgId.PZ_GET_POSCONTROLMODE, 2)))
+    assert codec.decode(f) == 2
+
+
 def test_device_replies_decode():
     reading = b"\xde\x07\x06\x00\x81\x50" + struct.pack("<HhH", 1, -1234, 0)
     f = next(Parser().feed(reading))

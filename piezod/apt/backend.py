@@ -2,10 +2,10 @@
 
 The C loop never waits on the links.  It reads the newest gauge sample from a mailbox and
 leaves its voltage there (pz_mailbox, csrc/piezod_loop.c).  An I/O thread serves the links
-on the loop's own schedule:
-- just after tick k it sends the voltage tick k computed to the KPZ101, and requests a
-  reading from the KSG101;
-- the reply is posted when it arrives, so tick k+1 uses the sample taken one tick earlier.
+on the loop's own schedule (see _run):
+- 0.1 ms after tick k it sends the voltage tick k computed to the KPZ101;
+- a measured round trip (plus a margin) before tick k+1 it asks the KSG101 for a reading,
+  and posts the reply when it arrives, so tick k+1 reads a fresh sample.
 
 The loop rate must leave room for that round trip (LinkBudget); a faster rate is refused at
 start.  A tick that finds no new sample holds the last one.  `apt.timeout` worth of ticks in
@@ -78,6 +78,7 @@ class AptBackend(Backend):
         self._same = 0
         self.notes: list[str] = []
         self._zero = threading.Event()
+        self._seq = ffi.new("long long *")         # _take's out-parameter, allocated once
 
     # ------------------------------------------------------------------ set-up
     @staticmethod
@@ -86,7 +87,6 @@ class AptBackend(Backend):
         names (/dev/thorlabs/<serial>, as the udev rule makes them)."""
         name = spec.rstrip("/").rsplit("/", 1)[-1]
         return int(name) if len(name) == 8 and name.isdigit() else None
-
 
     @classmethod
     def _link(cls, spec: str, model: str, timeout: float) -> AptLink:
@@ -130,10 +130,8 @@ class AptBackend(Backend):
         if not self.hv_on:
             kpz.link.send(codec.set_output_volts(0))
         x0 = ksg.read()
-        self._last_x = x0
         self.kpz, self.ksg = kpz, ksg
-        lib.pz_mailbox_post(self.mb, x0)
-        self.counts["samples"] += 1
+        self._first_sample(x0)
         for n in self.notes:
             log.info("apt: %s", n)
         return x0, u0
@@ -191,6 +189,14 @@ class AptBackend(Backend):
         self.reason = why
         lib.pz_mailbox_set_error(self.mb, lib.PZ_BACKEND_ERROR)
         # what still works goes on: a lost KSG101 leaves the KPZ101 to ramp down
+
+    def _first_sample(self, x: float) -> None:
+        """A reading (m) from a freshly opened KSG101: posted, and the stuck and jump checks
+        start over from it."""
+        self._last_reading, self._same = None, 0
+        self._last_x, self._prev_x, self._suspect = x, None, None
+        lib.pz_mailbox_post(self.mb, x)
+        self.counts["samples"] += 1
 
     def _sample(self, f: codec.Frame) -> None:
         assert self.ksg is not None
@@ -311,9 +317,8 @@ class AptBackend(Backend):
                 win_t, win_s, win_w = now, self.counts["samples"], self.counts["writes"]
 
     def _take(self) -> tuple[float, int]:
-        seq = ffi.new("long long *")
-        u = lib.pz_mailbox_take(self.mb, seq)
-        return u, int(seq[0])
+        u = lib.pz_mailbox_take(self.mb, self._seq)
+        return u, int(self._seq[0])
 
     def _drive(self, u: float, new: bool) -> None:
         """The voltage out; the high-voltage output on only while running (turned on only
@@ -332,10 +337,11 @@ class AptBackend(Backend):
             self.kpz.enable(False)
             self.hv_on = False
 
-    def _lost(self, exc: Exception) -> None:
+    def _lost(self, exc: AptDeviceError) -> None:
+        """The link `exc` names failed: close it; the other device goes on."""
         for name in ("kpz", "ksg"):
             dev = getattr(self, name)
-            if dev is not None and dev.link.model in str(exc):
+            if dev is not None and dev.link.model == exc.model:
                 dev.link.close()
                 setattr(self, name, None)
                 if name == "kpz":
@@ -355,9 +361,7 @@ class AptBackend(Backend):
                 ksg = self._open_ksg()
                 x = ksg.read()
                 self.ksg = ksg
-                self._last_reading, self._same = None, 0
-                self._last_x, self._prev_x, self._suspect = x, None, None
-                lib.pz_mailbox_post(self.mb, x)
+                self._first_sample(x)
         except (AptDeviceError, OSError) as exc:
             log.debug("apt: reconnect failed: %s", exc)
             return

@@ -20,6 +20,7 @@ from typing import Iterator
 
 __all__ = [
     "HOST", "USB_UNIT", "CHAN", "MsgId", "Frame", "AptError", "AptValueError", "short", "long_",
+    "pack", "short_to_host", "LAYOUTS",
     "Parser", "decode", "volts_to_code", "code_to_volts", "reading_to_metres",
     "metres_to_reading", "VOLTAGE_LIMITS", "HwInfo", "PzStatus", "TsgReading", "RichResponse",
     "HwResponse", "STATUS_BITS",
@@ -77,16 +78,24 @@ class MsgId:
 
 NAMES = {v: k for k, v in vars(MsgId).items() if not k.startswith("_")}
 
-# Long frames and their data lengths: a header claiming another length is garbage.
-LONG_LENGTHS = {
-    MsgId.HW_GET_INFO: 84, MsgId.HW_RICHRESPONSE: 68, MsgId.PZ_SET_OUTPUTVOLTS: 4,
-    MsgId.PZ_GET_OUTPUTVOLTS: 4, MsgId.PZ_GET_MAXTRAVEL: 4, MsgId.PZ_SET_INPUTVOLTSSRC: 4,
-    MsgId.PZ_GET_INPUTVOLTSSRC: 4, MsgId.PZ_GET_PZSTATUSBITS: 6,
-    MsgId.PZ_GET_PZSTATUSUPDATE: 10, MsgId.PZ_SET_TPZ_IOSETTINGS: 10,
-    MsgId.PZ_GET_TPZ_IOSETTINGS: 10, MsgId.PZ_SET_TSG_IOSETTINGS: 14,
-    MsgId.PZ_GET_TSG_IOSETTINGS: 14, MsgId.PZ_GET_TSG_READING: 6,
+# The data packets that start with the channel word: their struct layouts, the one place
+# each is written down (encoders, decode and the emulator all use it).
+LAYOUTS = {
+    MsgId.PZ_SET_OUTPUTVOLTS: "<Hh", MsgId.PZ_GET_OUTPUTVOLTS: "<Hh",            # chan, code
+    MsgId.PZ_GET_MAXTRAVEL: "<HH",                                               # 100 nm units
+    MsgId.PZ_SET_INPUTVOLTSSRC: "<HH", MsgId.PZ_GET_INPUTVOLTSSRC: "<HH",        # flags
+    MsgId.PZ_GET_PZSTATUSBITS: "<HI",
+    MsgId.PZ_GET_PZSTATUSUPDATE: "<HhHI",            # code, position, status bits
+    MsgId.PZ_SET_TPZ_IOSETTINGS: "<HHHHH",           # voltage limit, hub input, 0, 0
+    MsgId.PZ_GET_TPZ_IOSETTINGS: "<HHHHH",
+    MsgId.PZ_SET_TSG_IOSETTINGS: "<HHHIHH",          # hub output, display mode, force cal, 0, 0
+    MsgId.PZ_GET_TSG_IOSETTINGS: "<HHHIHH",
+    MsgId.PZ_GET_TSG_READING: "<HhH",                # reading, smoothed
 }
-CHAN_FIRST = set(LONG_LENGTHS) - {MsgId.HW_GET_INFO, MsgId.HW_RICHRESPONSE}
+# Long frames and their data lengths: a header claiming another length is garbage.
+LONG_LENGTHS = {MsgId.HW_GET_INFO: 84, MsgId.HW_RICHRESPONSE: 68,
+                **{m: struct.calcsize(f) for m, f in LAYOUTS.items()}}
+CHAN_FIRST = set(LAYOUTS)
 SHORT_IDS = {
     MsgId.HW_DISCONNECT, MsgId.HW_REQ_INFO, MsgId.HW_START_UPDATEMSGS, MsgId.HW_STOP_UPDATEMSGS,
     MsgId.HW_YES_FLASH_PROGRAMMING, MsgId.HW_NO_FLASH_PROGRAMMING, MsgId.HW_RESPONSE,
@@ -144,12 +153,28 @@ def long_(msg_id: int, data: bytes, dest: int = USB_UNIT, source: int = HOST) ->
     return Frame(msg_id, dest, source, data=data).encode()
 
 
+def pack(msg_id: int, *values: int, to_host: bool = False) -> bytes:
+    """A long frame of msg_id: channel 1, then `values` in its LAYOUTS order; from the host
+    to the USB unit, or the other way with to_host (the device side, for the emulator)."""
+    data = struct.pack(LAYOUTS[msg_id], CHAN, *values)
+    return long_(msg_id, data, dest=HOST, source=USB_UNIT) if to_host else long_(msg_id, data)
+
+
+def short_to_host(msg_id: int, p2: int = 0) -> bytes:
+    """A short frame from the USB unit to the host, channel 1."""
+    return short(msg_id, CHAN, p2, dest=HOST, source=USB_UNIT)
+
+
+def check_voltage_limit(limit: float) -> None:
+    if limit not in VOLTAGE_LIMITS:
+        raise AptValueError(f"voltage limit {limit:g} V is not one of 75, 100, 150 V")
+
+
 # ---------------------------------------------------------------- units
 
 def volts_to_code(u: float, limit: float) -> int:
     """Output voltage (V) -> PZ_SET_OUTPUTVOLTS code against the device's voltage limit."""
-    if limit not in VOLTAGE_LIMITS:
-        raise AptValueError(f"voltage limit {limit:g} V is not one of 75, 100, 150 V")
+    check_voltage_limit(limit)
     if not 0.0 <= u <= limit:
         raise AptValueError(f"{u:g} V is outside 0 .. {limit:g} V")
     return round(u / limit * CODE_FULL)
@@ -207,7 +232,7 @@ def set_pos_control_mode(mode: int) -> bytes:
 def set_output_volts(code: int) -> bytes:
     if not 0 <= code <= CODE_FULL:
         raise AptValueError(f"voltage code {code} is outside 0 .. {CODE_FULL}")
-    return long_(MsgId.PZ_SET_OUTPUTVOLTS, struct.pack("<Hh", CHAN, code))
+    return pack(MsgId.PZ_SET_OUTPUTVOLTS, code)
 
 
 def req_output_volts() -> bytes:
@@ -215,14 +240,12 @@ def req_output_volts() -> bytes:
 
 
 def set_input_volts_src(flags: int = 0) -> bytes:
-    return long_(MsgId.PZ_SET_INPUTVOLTSSRC, struct.pack("<HH", CHAN, flags))
+    return pack(MsgId.PZ_SET_INPUTVOLTSSRC, flags)
 
 
 def set_tpz_io_settings(limit: float, hub_input: int = 3) -> bytes:
-    if limit not in VOLTAGE_LIMITS:
-        raise AptValueError(f"voltage limit {limit:g} V is not one of 75, 100, 150 V")
-    return long_(MsgId.PZ_SET_TPZ_IOSETTINGS,
-                 struct.pack("<HHHHH", CHAN, VOLTAGE_LIMITS[limit], hub_input, 0, 0))
+    check_voltage_limit(limit)
+    return pack(MsgId.PZ_SET_TPZ_IOSETTINGS, VOLTAGE_LIMITS[limit], hub_input, 0, 0)
 
 
 def req_tpz_io_settings() -> bytes:
@@ -240,8 +263,7 @@ def req_tsg_reading() -> bytes:
 def set_tsg_io_settings(display_mode: int = 1, hub_output: int = 1, force_cal: int = 0) -> bytes:
     if display_mode not in (1, 2, 3):
         raise AptValueError(f"display mode {display_mode} (1 position, 2 voltage, 3 force)")
-    return long_(MsgId.PZ_SET_TSG_IOSETTINGS,
-                 struct.pack("<HHHIHH", CHAN, hub_output, display_mode, force_cal, 0, 0))
+    return pack(MsgId.PZ_SET_TSG_IOSETTINGS, hub_output, display_mode, force_cal, 0, 0)
 
 
 def req_tsg_io_settings() -> bytes:
@@ -325,24 +347,18 @@ def decode(f: Frame):
             hw_version, mod_state, channels = struct.unpack_from("<HHH", d, 78)
             return HwInfo(serial, _cstr(d[4:12]), hw_type, (major, interim, minor),
                           _cstr(d[18:66]), hw_version, mod_state, channels)
-        if m == MsgId.PZ_GET_PZSTATUSUPDATE and d is not None:
-            _, code, pos, bits = struct.unpack("<HhHI", d)
-            return PzStatus(code, pos, bits)
-        if m == MsgId.PZ_GET_TSG_READING and d is not None:
-            _, reading, smoothed = struct.unpack("<HhH", d)
-            return TsgReading(reading, smoothed)
-        if m in (MsgId.PZ_GET_OUTPUTVOLTS, MsgId.PZ_SET_OUTPUTVOLTS) and d is not None:
-            return struct.unpack("<Hh", d)[1]
-        if m in (MsgId.PZ_GET_MAXTRAVEL, MsgId.PZ_GET_INPUTVOLTSSRC,
-                 MsgId.PZ_SET_INPUTVOLTSSRC) and d is not None:
-            return struct.unpack("<HH", d)[1]
-        if m in (MsgId.PZ_GET_TPZ_IOSETTINGS, MsgId.PZ_SET_TPZ_IOSETTINGS) and d is not None:
-            _, vlim, hub, _, _ = struct.unpack("<HHHHH", d)
-            return {"voltage_limit": {v: k for k, v in VOLTAGE_LIMITS.items()}.get(vlim),
-                    "hub_input": hub}
-        if m in (MsgId.PZ_GET_TSG_IOSETTINGS, MsgId.PZ_SET_TSG_IOSETTINGS) and d is not None:
-            _, hub, mode, force, _, _ = struct.unpack("<HHHIHH", d)
-            return {"hub_output": hub, "display_mode": mode, "force_calibration": force}
+        if m in LAYOUTS and d is not None:
+            v = struct.unpack(LAYOUTS[m], d)[1:]          # after the channel word
+            if m == MsgId.PZ_GET_PZSTATUSUPDATE:
+                return PzStatus(*v)
+            if m == MsgId.PZ_GET_TSG_READING:
+                return TsgReading(*v)
+            if m in (MsgId.PZ_GET_TPZ_IOSETTINGS, MsgId.PZ_SET_TPZ_IOSETTINGS):
+                return {"voltage_limit": {c: k for k, c in VOLTAGE_LIMITS.items()}.get(v[0]),
+                        "hub_input": v[1]}
+            if m in (MsgId.PZ_GET_TSG_IOSETTINGS, MsgId.PZ_SET_TSG_IOSETTINGS):
+                return {"hub_output": v[0], "display_mode": v[1], "force_calibration": v[2]}
+            return v[0] if len(v) == 1 else v
         if m == MsgId.HW_RICHRESPONSE and d is not None:
             mid, code = struct.unpack_from("<HH", d, 0)
             return RichResponse(mid, code, _cstr(d[4:68]))

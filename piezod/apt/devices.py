@@ -28,7 +28,12 @@ MODELS = {"29": "KPZ101", "59": "KSG101"}
 
 
 class AptDeviceError(AptError):
-    """A device that cannot be opened, is not the one configured, or does not answer."""
+    """A device that cannot be opened, is not the one configured, or does not answer;
+    `model` names the device whose link failed, when one did."""
+
+    def __init__(self, message: str, model: str | None = None) -> None:
+        super().__init__(message)
+        self.model = model
 
 
 def find_port(spec: str, model: str) -> str:
@@ -100,6 +105,9 @@ class AptLink:
     notes: list[str] = field(default_factory=list)
     on_frame: Callable[[Frame], None] | None = None    # frames not awaited
 
+    def _error(self, what: str) -> AptDeviceError:
+        return AptDeviceError(f"{self.model} at {self.path}{what}", model=self.model)
+
     def open(self) -> "AptLink":
         """The documented start-up: 115200 8N1 RTS/CTS, RTS cycle and purge, no flash
         programming, update messages off, purge, then HW_GET_INFO checked against the
@@ -108,7 +116,7 @@ class AptLink:
             self.port = serial.Serial(self.path, 115200, bytesize=8, parity="N", stopbits=1,
                                       rtscts=True, timeout=0, write_timeout=self.timeout)
         except (serial.SerialException, OSError) as exc:
-            raise AptDeviceError(f"{self.model} at {self.path}: {exc}") from None
+            raise self._error(f": {exc}") from None
         try:
             self.port.rts = True
             time.sleep(0.05)
@@ -117,7 +125,7 @@ class AptLink:
             self.port.rts = False
         except OSError as exc:
             if exc.errno != errno.ENOTTY:
-                raise AptDeviceError(f"{self.model} at {self.path}: {exc}") from None
+                raise self._error(f": {exc}") from None
             self.notes.append("no modem-control lines (a pseudo-terminal?): RTS/CTS not cycled")
             self.port.reset_input_buffer()
         self.notes.append(self._low_latency())
@@ -168,24 +176,24 @@ class AptLink:
 
     def send(self, data: bytes) -> None:
         if self.port is None:
-            raise AptDeviceError(f"{self.model} at {self.path} is not open")
+            raise self._error(" is not open")
         try:
             self.port.write(data)
         except (serial.SerialException, OSError) as exc:
-            raise AptDeviceError(f"{self.model} at {self.path}: write failed ({exc})") from None
+            raise self._error(f": write failed ({exc})") from None
 
     def read_frames(self) -> list[Frame]:
         """Whatever whole frames have arrived (non-blocking)."""
         if self.port is None:
-            raise AptDeviceError(f"{self.model} at {self.path} is not open")
+            raise self._error(" is not open")
         try:
             data = os.read(self.fd, 4096)
         except BlockingIOError:
             return []
         except OSError as exc:
-            raise AptDeviceError(f"{self.model} at {self.path}: read failed ({exc.strerror})") from None
+            raise self._error(f": read failed ({exc.strerror})") from None
         if not data:
-            raise AptDeviceError(f"{self.model} at {self.path}: the device went away")
+            raise self._error(": the device went away")
         return list(self.parser.feed(data))
 
     def request(self, data: bytes, want: int, timeout: float | None = None) -> Frame:
@@ -198,8 +206,8 @@ class AptLink:
         while True:
             left = deadline - time.monotonic()
             if left <= 0:
-                raise AptDeviceError(f"{self.model} at {self.path}: no {codec.NAMES.get(want)} "
-                                     f"reply within {(self.timeout if timeout is None else timeout) * 1e3:.0f} ms")
+                wait = self.timeout if timeout is None else timeout
+                raise self._error(f": no {codec.NAMES.get(want)} reply within {wait * 1e3:.0f} ms")
             r, _, _ = select.select([self.fd], [], [], left)
             if not r:
                 continue
@@ -219,8 +227,7 @@ class Kpz101:
     """The piezo driver: voltage limit, open loop, software-only input, enable, set volts."""
 
     def __init__(self, link: AptLink, voltage_limit: float) -> None:
-        if voltage_limit not in codec.VOLTAGE_LIMITS:
-            raise AptDeviceError(f"voltage limit {voltage_limit:g} V is not 75, 100 or 150 V")
+        codec.check_voltage_limit(voltage_limit)
         self.link, self.voltage_limit = link, voltage_limit
 
     def configure(self) -> None:

@@ -21,7 +21,6 @@ import heapq
 import os
 import random
 import select
-import struct
 import sys
 import threading
 import time
@@ -33,7 +32,7 @@ import numpy as np
 
 from piezod import core
 from piezod.apt import codec
-from piezod.apt.codec import HOST, USB_UNIT, CHAN, MsgId, Frame, Parser
+from piezod.apt.codec import USB_UNIT, MsgId, Frame, Parser
 from piezod.params import PlantOptions, load_preset
 
 __all__ = ["LinkOptions", "Emulator", "main"]
@@ -192,14 +191,13 @@ class Emulator:
         pos = 0
         if d is self.ksg:
             pos = max(0, min(65535, int(self.position(time.monotonic()) / self.max_travel * 65535)))
-        return codec.long_(MsgId.PZ_GET_PZSTATUSUPDATE,
-                           struct.pack("<HhHI", CHAN, self.code if d is self.kpz else 0, pos, bits),
-                           dest=HOST, source=USB_UNIT)
+        return codec.pack(MsgId.PZ_GET_PZSTATUSUPDATE, self.code if d is self.kpz else 0, pos,
+                          bits, to_host=True)
 
     def _handle(self, d: Device, f: Frame, now: float) -> None:
         d.requests += 1
         m = f.msg_id
-        if f.dest not in (USB_UNIT, 0x11) :
+        if f.dest not in (USB_UNIT, 0x11):
             return                                   # not addressed to us
         def rep(b: bytes) -> None:
             d.replies += 1
@@ -229,38 +227,33 @@ class Emulator:
             self._advance(now)
             self.enabled = f.param2 == 1
             if self.enabled and self.kpz.opts.unrequested:   # pitfall 1 of the notes
-                self._schedule(now + 0.05, self.kpz, codec.long_(
-                    MsgId.PZ_GET_INPUTVOLTSSRC, struct.pack("<HH", CHAN, self.input_src),
-                    dest=HOST, source=USB_UNIT))
+                self._schedule(now + 0.05, self.kpz, codec.pack(
+                    MsgId.PZ_GET_INPUTVOLTSSRC, self.input_src, to_host=True))
         elif m == MsgId.MOD_REQ_CHANENABLESTATE:
-            rep(codec.short(MsgId.MOD_GET_CHANENABLESTATE, CHAN, 1, dest=HOST, source=USB_UNIT))
+            rep(codec.short_to_host(MsgId.MOD_GET_CHANENABLESTATE, 1))
         elif m == MsgId.PZ_SET_POSCONTROLMODE:
             self.mode = f.param2
         elif m == MsgId.PZ_REQ_POSCONTROLMODE:
-            rep(codec.short(MsgId.PZ_GET_POSCONTROLMODE, CHAN, self.mode, dest=HOST, source=USB_UNIT))
+            rep(codec.short_to_host(MsgId.PZ_GET_POSCONTROLMODE, self.mode))
         elif m == MsgId.PZ_SET_OUTPUTVOLTS and f.data is not None:
-            code = struct.unpack("<Hh", f.data)[1]
+            code = codec.decode(f)
             if 0 <= code <= 32767 and self.mode in (1, 3):
                 self._advance(now)
                 self.code = code
         elif m == MsgId.PZ_REQ_OUTPUTVOLTS:
-            rep(codec.long_(MsgId.PZ_GET_OUTPUTVOLTS, struct.pack("<Hh", CHAN, self.code),
-                            dest=HOST, source=USB_UNIT))
+            rep(codec.pack(MsgId.PZ_GET_OUTPUTVOLTS, self.code, to_host=True))
         elif m == MsgId.PZ_SET_INPUTVOLTSSRC and f.data is not None:
-            self.input_src = struct.unpack("<HH", f.data)[1]
+            self.input_src = codec.decode(f)
         elif m == MsgId.PZ_REQ_INPUTVOLTSSRC:
-            rep(codec.long_(MsgId.PZ_GET_INPUTVOLTSSRC, struct.pack("<HH", CHAN, self.input_src),
-                            dest=HOST, source=USB_UNIT))
+            rep(codec.pack(MsgId.PZ_GET_INPUTVOLTSSRC, self.input_src, to_host=True))
         elif m == MsgId.PZ_SET_TPZ_IOSETTINGS and f.data is not None:
-            lim = struct.unpack("<HHHHH", f.data)[1]
-            inv = {v: k for k, v in codec.VOLTAGE_LIMITS.items()}
-            if lim in inv:
+            lim = codec.decode(f)["voltage_limit"]
+            if lim is not None:
                 self._advance(now)
-                self.voltage_limit = inv[lim]
+                self.voltage_limit = lim
         elif m == MsgId.PZ_REQ_TPZ_IOSETTINGS:
-            rep(codec.long_(MsgId.PZ_GET_TPZ_IOSETTINGS, struct.pack(
-                "<HHHHH", CHAN, codec.VOLTAGE_LIMITS[self.voltage_limit], 3, 0, 0),
-                dest=HOST, source=USB_UNIT))
+            rep(codec.pack(MsgId.PZ_GET_TPZ_IOSETTINGS, codec.VOLTAGE_LIMITS[self.voltage_limit],
+                           3, 0, 0, to_host=True))
 
     def _handle_ksg(self, f: Frame, rep, now: float) -> None:
         m = f.msg_id
@@ -272,18 +265,14 @@ class Emulator:
             else:
                 self.stuck_reading = None
                 r = self._reading(now)
-            rep(codec.long_(MsgId.PZ_GET_TSG_READING, struct.pack("<HhH", CHAN, r, 0),
-                            dest=HOST, source=USB_UNIT))
+            rep(codec.pack(MsgId.PZ_GET_TSG_READING, r, 0, to_host=True))
         elif m == MsgId.PZ_REQ_MAXTRAVEL:
-            rep(codec.long_(MsgId.PZ_GET_MAXTRAVEL,
-                            struct.pack("<HH", CHAN, round(self.max_travel / 100e-9)),
-                            dest=HOST, source=USB_UNIT))
+            rep(codec.pack(MsgId.PZ_GET_MAXTRAVEL, round(self.max_travel / 100e-9), to_host=True))
         elif m == MsgId.PZ_SET_TSG_IOSETTINGS and f.data is not None:
-            self.display_mode = struct.unpack("<HHHIHH", f.data)[2]
+            self.display_mode = codec.decode(f)["display_mode"]
         elif m == MsgId.PZ_REQ_TSG_IOSETTINGS:
-            rep(codec.long_(MsgId.PZ_GET_TSG_IOSETTINGS,
-                            struct.pack("<HHHIHH", CHAN, 1, self.display_mode, 0, 0, 0),
-                            dest=HOST, source=USB_UNIT))
+            rep(codec.pack(MsgId.PZ_GET_TSG_IOSETTINGS, 1, self.display_mode, 0, 0, 0,
+                           to_host=True))
         elif m == MsgId.PZ_SET_ZERO:
             self.zero_offset += self.position(now)
 
