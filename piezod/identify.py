@@ -323,17 +323,15 @@ def identify(records: list[Record], verify: list[Record] | None = None, k: float
     hy = model.hysteresis
     vals = {"m/k": model.m / k, "b/k": model.b / k, "alpha": hy.alpha, "beta": hy.beta,
             "gamma": hy.gamma}
+    # beta = (q + r)/2, gamma = (q - r)/2: their variances carry the covariance of q and r
+    vq, vr, cqr = cov[3, 3], cov[4, 4], cov[3, 4]
     sds = {"m/k": vals["m/k"] * sd[0], "b/k": vals["b/k"] * sd[1], "alpha": sd[2],
-           "beta": 0.5 * math.hypot(sd[3], sd[4]), "gamma": 0.5 * math.hypot(sd[3], sd[4])}
-    if refine_curve:
-        sc = _curve_scales(curve0)
-        for j, name in enumerate(("p1", "p2", "p3", "p4")):
-            vals[name] = getattr(model.curve, name)
-            sds[name] = sd[5 + j] * sc[j]
-    else:
-        for name in ("p1", "p2", "p3", "p4"):
-            vals[name] = getattr(model.curve, name)
-            sds[name] = float("nan")
+           "beta": 0.5 * math.sqrt(abs(vq + vr + 2 * cqr)),
+           "gamma": 0.5 * math.sqrt(abs(vq + vr - 2 * cqr))}
+    sc = _curve_scales(curve0)
+    for j, name in enumerate(("p1", "p2", "p3", "p4")):
+        vals[name] = getattr(model.curve, name)
+        sds[name] = sd[5 + j] * sc[j] if refine_curve else float("nan")
     params = {n: {"value": float(vals[n]), "ci95": float(1.96 * sds[n]), "unit": UNITS[n]}
               for n in NAMES}
     params.update({"m": {"value": model.m, "ci95": 1.96 * sds["m/k"] * k, "unit": "kg"},

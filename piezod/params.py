@@ -50,6 +50,7 @@ class Curve:
         return 3 * self.p1 * u * u + 2 * self.p2 * u + self.p3
 
     def __call__(self, u: float) -> float:
+        """x (m) at u (V); u may be a numpy array."""
         return ((self.p1 * u + self.p2) * u + self.p3) * u + self.p4
 
     def validate(self, where: str = "curve") -> None:

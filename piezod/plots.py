@@ -51,8 +51,8 @@ def plot_identification(fit, records, verify, out_dir: str | Path) -> list[Path]
     u = np.linspace(fit.model.curve.u_min, fit.model.curve.u_max, 300)
     slow = records[0]
     a.plot(slow.u, slow.x * um, lw=0.6, color="0.6", label=f"{slow.name} (measured)")
-    a.plot(u, np.array([fit.curve0(v) for v in u]) * um, "k:", label="loop average fit (2.2.1)")
-    a.plot(u, np.array([fit.model.curve(v) for v in u]) * um, lw=1.4, label="identified curve")
+    a.plot(u, fit.curve0(u) * um, "k:", label="loop average fit (2.2.1)")
+    a.plot(u, fit.model.curve(u) * um, lw=1.4, label="identified curve")
     a.set(xlabel="voltage (V)", ylabel="position (µm)", title="voltage–displacement curve")
     a.grid(alpha=0.3)
     a.legend()

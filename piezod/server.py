@@ -124,13 +124,12 @@ class Daemon:
                                       voltage_limit=a["voltage_limit"], timeout=a["timeout"],
                                       latency_timer=a["latency_timer"], safe_u=cfg.safe_u,
                                       stuck_samples=a["stuck_samples"], max_jump=a["max_jump"])
-            self.plant = None
         else:
             # the simulated actuator starts at rest at the safe voltage, output disabled
             x0 = core.curve_eval(preset.plant.curve, cfg.safe_u)
-            self.plant = core.Plant(preset.plant, PlantOptions(noise_rms=cfg.noise), cfg.rate,
-                                    x0=x0, seed=cfg.seed)
-            self.backend = SimBackend(self.plant)
+            plant = core.Plant(preset.plant, PlantOptions(noise_rms=cfg.noise), cfg.rate,
+                               x0=x0, seed=cfg.seed)
+            self.backend = SimBackend(plant)
         x0, u0 = self.backend.configure()
         try:
             self.ctrl = core.Controller(self.cp, model, cfg.rate, x0, u0)
@@ -547,11 +546,10 @@ class Daemon:
         ref = references.make(SIGNALS[sig])
         n = int(round(ref.duration * self.rate))
         u = ref.volts(np.arange(n) / self.rate)[0]
-        u = np.where(np.abs(u - self.cp.u_min) < 1e-9, self.cp.u_min, u)   # rounding at the ends
-        u = np.where(np.abs(u - self.cp.u_max) < 1e-9, self.cp.u_max, u)
-        if u.min() < self.cp.u_min or u.max() > self.cp.u_max:
+        if u.min() < self.cp.u_min - 1e-9 or u.max() > self.cp.u_max + 1e-9:
             raise ProtocolError(Code.LIMIT, f"{sig} spans {u.min():g}-{u.max():g} V, outside the "
                                             f"voltage limits {self.cp.u_min:g}-{self.cp.u_max:g} V")
+        u = np.clip(u, self.cp.u_min, self.cp.u_max)      # the signals' ends round to 1e-17 V
         curve = self.ctrl.model.curve
         # from the voltage the open law will hold (the model inverse of the held setpoint)
         # to the signal's first voltage at 50 V/s, then `settle` s at rest there
@@ -560,7 +558,7 @@ class Daemon:
         n_ramp = max(1, int(abs(u[0] - u_hold) / 50.0 * self.rate))
         pre = np.concatenate([np.linspace(u_hold, u[0], n_ramp), np.full(int(hold * self.rate), u[0])])
         volts = np.concatenate([pre, u])
-        x = np.array([curve(v) for v in volts])
+        x = curve(volts)                          # the cubic, evaluated on the whole array
         zeros = np.zeros_like(x)
         old = self.cp
         open_cp = dataclasses.replace(old, kind="open", hysteresis_compensation=False)

@@ -12,6 +12,7 @@ import pytest
 
 from piezod.apt.harness import EmulatorProcess, apt_config, start_daemon, stop_daemon
 from piezod.client import Client, DaemonError
+from piezod.protocol import Code
 
 RATE = 250.0      # Hz: below the 390 Hz the links carry, with room for a loaded CI machine
 
@@ -51,6 +52,24 @@ def wait_for(pred, timeout, what):
         time.sleep(0.02)
 
 
+def hold_at(c, x):
+    """Output enabled, moved to x (m) and holding there."""
+    c.enable()
+    c.move_to(x, wait=True)
+
+
+def fault_within(c, timeout, what):
+    """The status once the loop is in fault."""
+    return wait_for(lambda: (s := c.status())["state"] == "fault" and s, timeout, what)
+
+
+def clear_and_move(c, x):
+    """Clear the fault, enable, move to x (m), and check it gets there."""
+    c.call("clear_fault")
+    hold_at(c, x)
+    assert abs(c.status()["position"] - x) < 1e-6
+
+
 def test_paper_sine_and_ramp_track_over_the_apt_links(rig):
     emu, c, _ = rig
     hello = c.hello()
@@ -71,8 +90,7 @@ def test_paper_sine_and_ramp_track_over_the_apt_links(rig):
 
 def test_garbage_and_dropped_replies_are_absorbed(rig):
     emu, c, _ = rig
-    c.enable()
-    c.move_to(20e-6, wait=True)
+    hold_at(c, 20e-6)
     before = c.status()["backend"]
     emu.inject("garbage", "ksg", 500)
     emu.inject("drop", "ksg", 0.2)
@@ -88,46 +106,40 @@ def test_garbage_and_dropped_replies_are_absorbed(rig):
 
 def test_a_silent_device_is_a_stale_sensor_fault_and_recovers_after_clear(rig):
     emu, c, _ = rig
-    c.enable()
-    c.move_to(25e-6, wait=True)
+    hold_at(c, 25e-6)
     emu.inject("silent", "ksg", 1)
-    st = wait_for(lambda: (s := c.status())["state"] == "fault" and s, 2.0, "stale fault")
+    st = fault_within(c, 2.0, "stale fault")
     assert "stale sensor" in st["fault"]
     # the output goes to the safe voltage on the device still reachable, then is disabled
     wait_for(lambda: c.status()["voltage"] == 0.0, 3.0, "ramp to 0 V")
     wait_for(lambda: not c.status()["backend"]["output_enabled"], 2.0, "output disabled")
-    with pytest.raises(DaemonError):
+    with pytest.raises(DaemonError) as ei:
         c.move_to(20e-6)                   # refused while in fault
+    assert ei.value.code == Code.FAULT
     s0 = c.status()["backend"]["samples"]
     emu.inject("silent", "ksg", 0)
     wait_for(lambda: c.status()["backend"]["samples"] > s0 + 50, 4.0, "samples again")
     assert c.status()["state"] == "fault"      # stays until cleared
-    c.call("clear_fault")
-    c.enable()
-    c.move_to(15e-6, wait=True)
-    assert abs(c.status()["position"] - 15e-6) < 1e-6
+    clear_and_move(c, 15e-6)
 
 
 def test_a_stuck_reading_faults(rig):
     emu, c, _ = rig
-    c.enable()
-    c.move_to(18e-6, wait=True)
+    hold_at(c, 18e-6)
     emu.inject("stuck", "ksg", 1)
-    st = wait_for(lambda: (s := c.status())["state"] == "fault" and s, 5.0, "stuck fault")
+    st = fault_within(c, 5.0, "stuck fault")
     assert "stuck" in st["fault"]
     emu.inject("stuck", "ksg", 0)
     wait_for(lambda: c.status()["backend"]["error"] is None, 3.0, "reading moves again")
-    c.call("clear_fault")
-    c.enable()
+    clear_and_move(c, 19e-6)
     assert c.status()["state"] == "running"
 
 
 def test_unplug_and_replug_recover_without_a_restart(rig):
     emu, c, proc = rig
-    c.enable()
-    c.move_to(22e-6, wait=True)
+    hold_at(c, 22e-6)
     emu.inject("unplug", "ksg")
-    st = wait_for(lambda: (s := c.status())["state"] == "fault" and s, 2.0, "fault on unplug")
+    st = fault_within(c, 2.0, "fault on unplug")
     assert "KSG101" in st["fault"] and not st["backend"]["connected"]
     wait_for(lambda: c.status()["voltage"] == 0.0, 3.0, "ramp to 0 V on the KPZ101")
     emu.inject("replug", "ksg")
@@ -135,10 +147,7 @@ def test_unplug_and_replug_recover_without_a_restart(rig):
     st = c.status()
     assert st["state"] == "fault" and not st["backend"]["output_enabled"]   # not re-enabled
     assert st["backend"]["reconnects"] == 1 and proc.poll() is None
-    c.call("clear_fault")
-    c.enable()
-    c.move_to(12e-6, wait=True)
-    assert abs(c.status()["position"] - 12e-6) < 1e-6
+    clear_and_move(c, 12e-6)
 
 
 def test_a_wrong_serial_number_is_refused_at_start(tmp_path):
@@ -198,8 +207,7 @@ def test_safe_off_after_a_crash_ramps_the_kpz101_down_and_disables_it(tmp_path):
 
 def test_zero_sensor_only_while_holding_the_output_off(rig):
     emu, c, _ = rig
-    c.enable()
-    c.move_to(10e-6, wait=True)
+    hold_at(c, 10e-6)
     with pytest.raises(DaemonError) as ei:
         c.call("zero_sensor")
     assert ei.value.code == 6                      # BUSY while running
@@ -219,8 +227,7 @@ def test_zero_sensor_only_while_holding_the_output_off(rig):
 
 def test_corrupted_replies_neither_fault_nor_reach_the_loop_as_gross_jumps(rig):
     emu, c, _ = rig
-    c.enable()
-    c.move_to(20e-6, wait=True)
+    hold_at(c, 20e-6)
     sub = c.subscribe(timeout=2.0)
     next(sub)
     emu.inject("corrupt", "ksg", 0.05)              # one flipped bit in 5 % of the replies
@@ -267,19 +274,15 @@ def test_a_third_party_apt_client_works_against_the_emulator(tmp_path):
 
 def test_replies_later_than_the_timeout_are_a_stale_fault(rig):
     emu, c, _ = rig
-    c.enable()
-    c.move_to(15e-6, wait=True)
+    hold_at(c, 15e-6)
     emu.inject("delay", "ksg", 0.004)               # 4 ms late: samples still come, late
     s0 = c.status()["backend"]["samples"]
     wait_for(lambda: c.status()["backend"]["samples"] > s0 + 100, 5.0, "late samples")
     assert c.status()["state"] == "running"         # late but within apt.timeout: held
     emu.inject("delay", "ksg", 0.2)                 # beyond the 50 ms timeout
-    st = wait_for(lambda: (s := c.status())["state"] == "fault" and s, 3.0, "stale fault")
+    st = fault_within(c, 3.0, "stale fault")
     assert "stale sensor" in st["fault"]
     emu.inject("delay", "ksg", 0)
     s0 = c.status()["backend"]["samples"]
     wait_for(lambda: c.status()["backend"]["samples"] > s0 + 50, 5.0, "samples again")
-    c.call("clear_fault")
-    c.enable()
-    c.move_to(16e-6, wait=True)
-    assert abs(c.status()["position"] - 16e-6) < 1e-6
+    clear_and_move(c, 16e-6)

@@ -145,8 +145,7 @@ def test_daemon_speaks_the_notify_protocol(tmp_path):
             ready_msg = next(m for _, m in ns.msgs if "READY=1" in m.splitlines())
             assert "STATUS=idle, 1000 Hz" in ready_msg
             ns.wait_for("WATCHDOG=1", 2 * wd)
-            t_status = ns.wait_for("STATUS=idle, 1000 Hz", 2.0, after=time.monotonic())
-            assert t_status > 0
+            ns.wait_for("STATUS=idle, 1000 Hz", 2.0, after=time.monotonic())   # more arrive
             status = [m for _, m in ns.msgs if m.startswith("STATUS=")]
             assert all("jitter p99" in m and "smcpe-pid" in m and "fault:" in m for m in status)
 
