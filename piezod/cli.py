@@ -98,120 +98,116 @@ def _cmd_experiments(a: argparse.Namespace) -> int:
     return 0
 
 
+def _period_line(name: str, v: dict, width: int) -> str:
+    return (f"  {name:{width}s} p50 {v['p50_us']:8.1f} us  p99 {v['p99_us']:8.1f} us  "
+            f"max {v['max_us']:9.1f} us  misses {v['misses']:6d} / {v['ticks']}")
+
+
+def _show_core(r: dict) -> None:
+    print(f"C controller step      {r['step_ns']:8.1f} ns   (target <= 500 ns)")
+    print(f"pure-Python step       {r['python_step_ns']:8.1f} ns")
+    print(f"speed-up C / Python    {r['speedup']:8.1f} x  (target >= 50 x)")
+    print(f"batch plant+controller {r['batch_ns_per_tick']:8.1f} ns/tick, "
+          f"{r['realtime_factor']:.0f} x real time at {r['rate_hz']:g} Hz (target >= 1000 x)")
+    print(f"medians of {r['repeats']} runs of {r['ticks']} ticks; {r['substeps']} plant substeps/tick")
+
+
+def _show_loop(r: dict) -> None:
+    print(f"period error at {r['rate_hz']:g} Hz over {r['seconds']:g} s "
+          f"(|interval between wake-ups - period|):")
+    for k in ("daemon", "c_reference", "naive"):
+        print(_period_line(k, r[k], 12))
+    print(f"  daemon p99 / C p99 = {r['p99_ratio']:.2f} (median of {len(r['p99_ratios'])} runs: "
+          f"{', '.join(f'{x:.2f}' for x in r['p99_ratios'])})")
+    print(f"  real-time settings: {r['daemon']['rt']}")
+
+
+def _show_loop_load(r: dict) -> None:
+    print(f"daemon at {r['rate_hz']:g} Hz, {r['seconds']:g} s each, period error:")
+    for k in ("unloaded", "loaded"):
+        print(_period_line(k, r[k], 9))
+    print(f"  loaded p99 / unloaded p99 = {r['p99_ratio']:.2f}  (4 subscribers, "
+          f"1e6-sample uploads, status at 100 Hz)")
+    q = r["status_rtt_ms"]
+    print(f"  status round trip: median {q['p50']:.2f} ms, p99 {q['p99']:.2f} ms ({q['n']} calls)")
+    print(f"  real-time settings: {r['rt']}")
+
+
+def _show_apt(r: dict) -> None:
+    print(f"APT emulator, 115200 baud, {r['latency_timer_s'] * 1e3:g} ms latency timer; "
+          f"{r['seconds_per_rate']:g} s held at each rate:")
+    for t in r["trials"]:
+        print(f"  {t['rate_hz']:6.0f} Hz  misses {t['misses']:4d}  lost replies "
+              f"{t['no_reply']:4d}  samples/ticks {t['samples'] / max(1, t['ticks']):.3f}  "
+              f"{'held' if t['held'] else 'NOT held'}"
+              + (f"  sine IAE {t['iae_sine']:.2e} m s, max |e| {t['max_abs_sine'] * 1e6:.2f} um"
+                 if "iae_sine" in t else ""))
+    print(f"highest rate held {r['max_rate_hz']:.0f} Hz, bound from the wire and latency "
+          f"{r['bound_hz']:.0f} Hz: ratio {r['ratio']:.2f} (target >= 0.8)")
+    if r["iae_sine"] is not None:
+        print(f"paper's sine at {r['max_rate_hz']:.0f} Hz over APT: IAE {r['iae_sine']:.3e} m s, "
+              f"max |e| {r['max_abs_sine'] * 1e6:.3f} um; simulated plant at 1 kHz: "
+              f"IAE {r['iae_sim_1khz']:.3e} m s")
+    q = r["parser"]
+    print(f"parser: {q['frames_per_s']:.0f} frames/s; after {q['garbage_bytes']} random bytes: "
+          f"{q['dropped_bytes']} dropped, {q['frames_after_garbage']}/{q['frames_sent_after']} "
+          f"frames recovered, {q['spurious_frames']} spurious")
+
+
+def _show_identify(r: dict) -> None:
+    print("recovery from three 15 s records at 1 kHz, 2 nm noise (error %, true k given):")
+    print("  " + " ".join(f"{n:>8s}" for n in r["parameters"]) + "   fit%    verify%   seconds")
+    for key in ("pk4fyc2", "paper_passive", "paper_non_passive"):
+        v = r[key]
+        print(f"  {key}\n  " + " ".join(f"{v['error_pct'][n]:8.2f}" for n in r["parameters"])
+              + f"  {v['fit_nrmse_pct']:.4f}  {v['verify_nrmse_pct']:.4f}  {v['seconds']:6.1f}")
+    for c in r["closed_loop"]:
+        print(f"  SMCPE-PID on pk4fyc2, sine at {c['rate_hz']:g} Hz: IAE nominal model "
+              f"{c['iae_nominal']:.3e}, identified {c['iae_identified']:.3e} m s "
+              f"(ratio {c['ratio']:.2f})")
+
+
+def _show_telemetry(r: dict) -> None:
+    print(f"telemetry at {r['rate_hz']:g} Hz for {r['seconds']:g} s, "
+          f"{len(r['subscribers'])} subscribers reading, 1 stalled:")
+    for k, v in enumerate(r["subscribers"]):
+        print(f"  subscriber {k}: {v['rows']} rows in {v['blocks']} batches, "
+              f"{v['gap_rows']} rows missed")
+    print(f"  every sample to every reader: {'yes' if r['complete'] else 'NO'}; the stalled "
+          f"one kept {r['stalled_messages_kept']} batches (its high-water mark), the loop "
+          f"missed {r['loop_misses']} ticks")
+
+
+def _bench_loop_repeated(a: argparse.Namespace) -> dict:
+    """Repeated runs on a noisy machine: the run with the median ratio, and every ratio."""
+    from piezod.bench import bench_loop
+
+    runs = sorted((bench_loop(rate=a.rate or 1000.0, seconds=a.seconds or 5.0,
+                              rt_priority=a.rt_priority) for _ in range(a.repeats or 3)),
+                  key=lambda r: r["p99_ratio"])
+    return {**runs[len(runs) // 2], "p99_ratios": [x["p99_ratio"] for x in runs]}
+
+
 def _cmd_bench(a: argparse.Namespace) -> int:
-    from piezod.bench import bench_core, bench_loop
+    from piezod import bench, bench_apt, bench_identify
 
-    if a.what == "telemetry":
-        from piezod.bench import bench_telemetry
-
-        r = bench_telemetry(rate=a.rate if a.rate != 1000.0 else 10000.0,
-                            seconds=a.seconds if a.seconds != 5.0 else 60.0)
-        if a.json:
-            print(json.dumps(r))
-            return 0
-        print(f"telemetry at {r['rate_hz']:g} Hz for {r['seconds']:g} s, "
-              f"{len(r['subscribers'])} subscribers reading, 1 stalled:")
-        for k, v in enumerate(r["subscribers"]):
-            print(f"  subscriber {k}: {v['rows']} rows in {v['blocks']} batches, "
-                  f"{v['gap_rows']} rows missed")
-        print(f"  every sample to every reader: {'yes' if r['complete'] else 'NO'}; the stalled "
-              f"one kept {r['stalled_messages_kept']} batches (its high-water mark), the loop "
-              f"missed {r['loop_misses']} ticks")
-        return 0
-    if a.what == "identify":
-        from piezod.bench_identify import bench_identify
-
-        r = bench_identify()
-        if a.json:
-            print(json.dumps(r))
-            return 0
-        print("recovery from three 15 s records at 1 kHz, 2 nm noise (error %, true k given):")
-        print("  " + " ".join(f"{n:>8s}" for n in r["parameters"]) + "   fit%    verify%   seconds")
-        for key in ("pk4fyc2", "paper_passive", "paper_non_passive"):
-            v = r[key]
-            print(f"  {key}\n  " + " ".join(f"{v['error_pct'][n]:8.2f}" for n in r["parameters"])
-                  + f"  {v['fit_nrmse_pct']:.4f}  {v['verify_nrmse_pct']:.4f}  {v['seconds']:6.1f}")
-        for c in r["closed_loop"]:
-            print(f"  SMCPE-PID on pk4fyc2, sine at {c['rate_hz']:g} Hz: IAE nominal model "
-                  f"{c['iae_nominal']:.3e}, identified {c['iae_identified']:.3e} m s "
-                  f"(ratio {c['ratio']:.2f})")
-        return 0
-    if a.what == "apt":
-        from piezod.bench_apt import bench_apt
-
-        r = bench_apt(seconds=min(a.seconds, 30.0))
-        if a.json:
-            print(json.dumps(r))
-            return 0
-        print(f"APT emulator, 115200 baud, {r['latency_timer_s'] * 1e3:g} ms latency timer; "
-              f"{r['seconds_per_rate']:g} s held at each rate:")
-        for t in r["trials"]:
-            print(f"  {t['rate_hz']:6.0f} Hz  misses {t['misses']:4d}  lost replies "
-                  f"{t['no_reply']:4d}  samples/ticks {t['samples'] / max(1, t['ticks']):.3f}  "
-                  f"{'held' if t['held'] else 'NOT held'}"
-                  + (f"  sine IAE {t['iae_sine']:.2e} m s, max |e| {t['max_abs_sine'] * 1e6:.2f} um"
-                     if "iae_sine" in t else ""))
-        print(f"highest rate held {r['max_rate_hz']:.0f} Hz, bound from the wire and latency "
-              f"{r['bound_hz']:.0f} Hz: ratio {r['ratio']:.2f} (target >= 0.8)")
-        if r["iae_sine"] is not None:
-            print(f"paper's sine at {r['max_rate_hz']:.0f} Hz over APT: IAE {r['iae_sine']:.3e} m s, "
-                  f"max |e| {r['max_abs_sine'] * 1e6:.3f} um; simulated plant at 1 kHz: "
-                  f"IAE {r['iae_sim_1khz']:.3e} m s")
-        q = r["parser"]
-        print(f"parser: {q['frames_per_s']:.0f} frames/s; after {q['garbage_bytes']} random bytes: "
-              f"{q['dropped_bytes']} dropped, {q['frames_after_garbage']}/{q['frames_sent_after']} "
-              f"frames recovered, {q['spurious_frames']} spurious")
-        return 0
-
-    if a.what == "loop" and a.load:
-        from piezod.bench import bench_loop_load
-
-        r = bench_loop_load(rate=a.rate, seconds=a.seconds, rt_priority=a.rt_priority,
-                            mlock=a.mlock, cpu=a.cpu)
-        if a.json:
-            print(json.dumps(r))
-            return 0
-        print(f"daemon at {r['rate_hz']:g} Hz, {r['seconds']:g} s each, period error:")
-        for k in ("unloaded", "loaded"):
-            v = r[k]
-            print(f"  {k:9s} p50 {v['p50_us']:8.1f} us  p99 {v['p99_us']:8.1f} us  "
-                  f"max {v['max_us']:9.1f} us  misses {v['misses']:6d} / {v['ticks']}")
-        print(f"  loaded p99 / unloaded p99 = {r['p99_ratio']:.2f}  (4 subscribers, "
-              f"1e6-sample uploads, status at 100 Hz)")
-        q = r["status_rtt_ms"]
-        print(f"  status round trip: median {q['p50']:.2f} ms, p99 {q['p99']:.2f} ms ({q['n']} calls)")
-        print(f"  real-time settings: {r['rt']}")
-        return 0
-    if a.what == "loop":
-        # repeated runs on a noisy machine: the run with the median ratio is shown
-        n = min(a.repeats, 5) if a.repeats != 7 else 3
-        runs = sorted((bench_loop(rate=a.rate, seconds=a.seconds, rt_priority=a.rt_priority)
-                       for _ in range(n)), key=lambda r: r["p99_ratio"])
-        r = dict(runs[len(runs) // 2])
-        r["p99_ratios"] = [x["p99_ratio"] for x in runs]
-        if a.json:
-            print(json.dumps(r))
-            return 0
-        print(f"period error at {r['rate_hz']:g} Hz over {r['seconds']:g} s "
-              f"(|interval between wake-ups - period|):")
-        for k in ("daemon", "c_reference", "naive"):
-            v = r[k]
-            print(f"  {k:12s} p50 {v['p50_us']:8.1f} us  p99 {v['p99_us']:8.1f} us  "
-                  f"max {v['max_us']:9.1f} us  misses {v['misses']:6d} / {v['ticks']}")
-        print(f"  daemon p99 / C p99 = {r['p99_ratio']:.2f} (median of {len(runs)} runs: "
-              f"{', '.join(f'{x:.2f}' for x in r['p99_ratios'])})")
-        print(f"  real-time settings: {r['daemon']['rt']}")
-        return 0
-    r = bench_core(repeats=a.repeats)
+    what = "loop-load" if a.what == "loop" and a.load else a.what
+    run, show = {
+        "core": (lambda: bench.bench_core(repeats=a.repeats or 7), _show_core),
+        "loop": (lambda: _bench_loop_repeated(a), _show_loop),
+        "loop-load": (lambda: bench.bench_loop_load(
+            rate=a.rate or 1000.0, seconds=a.seconds or 5.0, rt_priority=a.rt_priority,
+            mlock=a.mlock, cpu=a.cpu), _show_loop_load),
+        "apt": (lambda: bench_apt.bench_apt(seconds=min(a.seconds or 5.0, 30.0)), _show_apt),
+        "identify": (bench_identify.bench_identify, _show_identify),
+        "telemetry": (lambda: bench.bench_telemetry(rate=a.rate or 10000.0,
+                                                    seconds=a.seconds or 60.0), _show_telemetry),
+    }[what]
+    r = run()
     if a.json:
         print(json.dumps(r))
     else:
-        print(f"C controller step      {r['step_ns']:8.1f} ns   (target <= 500 ns)")
-        print(f"pure-Python step       {r['python_step_ns']:8.1f} ns")
-        print(f"speed-up C / Python    {r['speedup']:8.1f} x  (target >= 50 x)")
-        print(f"batch plant+controller {r['batch_ns_per_tick']:8.1f} ns/tick, "
-              f"{r['realtime_factor']:.0f} x real time at {r['rate_hz']:g} Hz (target >= 1000 x)")
-        print(f"medians of {r['repeats']} runs of {r['ticks']} ticks; {r['substeps']} plant substeps/tick")
+        show(r)
     return 0
 
 
@@ -648,14 +644,17 @@ def _parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("bench", help="benchmarks that print figures")
     b.add_argument("what", choices=["core", "loop", "apt", "identify", "telemetry"])
-    b.add_argument("--rate", type=_positive(float, "--rate"), default=1000.0, help="loop, Hz")
-    b.add_argument("--seconds", type=_positive(float, "--seconds"), default=5.0, help="loop, s")
+    b.add_argument("--rate", type=_positive(float, "--rate"),
+                   help="loop: Hz (default 1000); telemetry: Hz (default 10000)")
+    b.add_argument("--seconds", type=_positive(float, "--seconds"),
+                   help="loop: s per run (default 5); apt: s per rate (5); telemetry: s (60)")
     b.add_argument("--rt-priority", type=int, default=0, help="loop: SCHED_FIFO priority to ask for")
     b.add_argument("--mlock", action="store_true", help="loop --load: the daemon does mlockall")
     b.add_argument("--cpu", type=int, default=-1, help="loop --load: pin the daemon's loop thread")
     b.add_argument("--load", action="store_true",
                    help="loop: a daemon subprocess, unloaded and under client load")
-    b.add_argument("--repeats", type=_positive(int, "--repeats"), default=7)
+    b.add_argument("--repeats", type=_positive(int, "--repeats"),
+                   help="core: runs (default 7); loop: runs (default 3)")
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=_cmd_bench)
     return p
