@@ -166,11 +166,12 @@ class Config:
                 continue
             t, k = dotted.split(".")
             opt = SCHEMA[t][k]
-            if opt.kind not in ("str", "bool", "choice", "int"):
-                v = float(v)
-                if opt.lo is not None and v < opt.lo or opt.hi is not None and v > opt.hi:
-                    problems.append(Problem(None, dotted, f"{v:g} {opt.kind} is outside "
-                                                          f"{opt.lo:g} .. {opt.hi:g} {opt.kind}"))
+            if opt.kind not in ("str", "bool", "choice"):     # SI numbers from the flags
+                v = v if opt.kind == "int" else float(v)
+                try:
+                    _check_number(opt, v)
+                except ValueError as exc:
+                    problems.append(Problem(None, dotted, str(exc)))
             values[t][k] = v
             given[t].add(k)
         return _finish(values, given, self.path + " + command line", {}, problems)
@@ -261,6 +262,11 @@ def _value(opt: Opt, dotted: str, raw: Any) -> Any:
             v = parse_quantity(dotted, raw, opt.kind)
         except UnitError as exc:
             raise ValueError(str(exc).removeprefix(f"{dotted}: ")) from None
+    return _check_number(opt, v)
+
+
+def _check_number(opt: Opt, v: Any) -> Any:
+    """A number (SI) against the option's choices and bounds, or ValueError saying why."""
     unit = "" if opt.kind == "int" else f" {opt.kind}"
     if opt.choices and v not in opt.choices:
         raise ValueError(f"{v:g}{unit} is not one of {', '.join(f'{c:g}' for c in opt.choices)}{unit}")
@@ -312,16 +318,16 @@ def _finish(values: dict[str, dict[str, Any]], given: dict[str, set[str]], path:
             lines: dict[tuple[str, ...], int], problems: list[Problem]) -> Config:
     cfg = Config(values=values, path=path, given=given)
     bad = {p.key for p in problems if not p.message.startswith("unknown")}
-    _cross_checks(cfg, given, _adder(problems, lines), bad)
+    _cross_checks(cfg, _adder(problems, lines), bad)
     if problems:
         problems.sort(key=lambda p: p.line or 1 << 30)
         raise ConfigError(path, problems)
     return cfg
 
 
-def _cross_checks(cfg: Config, given: dict[str, set[str]], add, bad: set[str]) -> None:
+def _cross_checks(cfg: Config, add, bad: set[str]) -> None:
     """What single values cannot say: files that load, limits that agree, gains that work."""
-    v = cfg.values
+    v, given = cfg.values, cfg.given
     d = v["daemon"]
     if d["backend"] == "apt":
         for dev, prefix in (("kpz101", "29"), ("ksg101", "59")):

@@ -126,6 +126,9 @@ def test_flags_override_the_file_and_are_checked_again():
     with pytest.raises(ConfigError) as ei:
         cfg.override(**{"daemon.rate": 50.0})
     assert "daemon.rate" in str(ei.value)
+    with pytest.raises(ConfigError) as ei:               # integer flags are checked too
+        cfg.override(**{"realtime.priority": 120})
+    assert "realtime.priority: 120 is outside 0 .. 99" in str(ei.value)
 
 
 def _cli(*args):
