@@ -212,32 +212,51 @@ class Client:
         gets a line about once a second."""
         info = self.load_trajectory(name, x=x, **params)
         sub = self.subscribe(timeout=max(2.0, self.timeout))
-        started = self.call("start_trajectory", {"id": info["id"], "approach": approach})
-        deadline = time.monotonic() + started["duration"] + timeout
-        rows, fields, state, check = [], None, "queued", 0.0
-        next_say, total = time.monotonic() + 1.0, started["duration"]
-        # the daemon's own telemetry, filtered by trajectory id, is the record of the run
-        for block in sub:
-            fields = block.fields
-            rows.append(block.data[block["traj"] == info["id"]])
-            if time.monotonic() >= check:
-                state = self.call("trajectory_status", {"id": info["id"]})["state"]
-                check = time.monotonic() + 0.2
-            if state in ("done", "cancelled") and not len(rows[-1]):
-                break
-            if progress and time.monotonic() >= next_say:
-                got = sum(len(r) for r in rows) / float(started["samples"]) * total
-                progress(f"trajectory {info['id']}: {state}, {got:.1f} of {total:.1f} s")
-                next_say = time.monotonic() + 1.0
-            if time.monotonic() > deadline:
-                sub.close()
-                raise DaemonTimeout(f"trajectory {info['id']} still {state} after its deadline")
-        sub.close()
-        data = np.concatenate(rows)[int(started.get("approach", 0) or 0):]
-        f = fields or []
+        try:
+            started = self.call("start_trajectory", {"id": info["id"], "approach": approach})
+            data, f, state, _ = self.collect(sub, info["id"], started["samples"],
+                                             started["duration"], timeout, progress,
+                                             f"trajectory {info['id']}")
+        finally:
+            sub.close()
+        data = data[int(started.get("approach", 0) or 0):]
         return TrajectoryResult(id=info["id"], state=state, t=data[:, f.index("t")],
                                 x=data[:, f.index("x")], x_d=data[:, f.index("x_d")],
                                 u=data[:, f.index("u")])
+
+    def collect(self, sub: Iterator[TelemetryBlock], tid: int, samples: int, duration: float,
+                timeout: float = 60.0, progress: Callable[[str], None] | None = None,
+                label: str = "") -> tuple[np.ndarray, list[str], str, int]:
+        """The telemetry rows of trajectory `tid` (the daemon's own record of the run) from the
+        subscription `sub`, until its `samples` rows are in or it ended: rows, field names,
+        its state, and the rows lost to gaps.  `progress` gets a line about once a second."""
+        rows: list[np.ndarray] = []
+        fields: list[str] = []
+        state, gaps, got = "queued", 0, 0
+        now = time.monotonic()
+        deadline, check, say = now + duration + timeout, now, now + 1.0
+        for block in sub:
+            fields = block.fields
+            gaps += block.gap
+            mine = block.data[block["traj"] == tid]
+            rows.append(mine)
+            got += len(mine)
+            if got >= samples:
+                state = "done"
+                break
+            now = time.monotonic()
+            if now >= check:
+                state = self.call("trajectory_status", {"id": tid})["state"]
+                check = now + 0.2
+            if state in ("done", "cancelled") and not len(mine):
+                break
+            if progress and now >= say:
+                progress(f"{label}: {state}, {got / samples * duration:.1f} of {duration:.1f} s")
+                say = now + 1.0
+            if now > deadline:
+                raise DaemonTimeout(f"{label or f'trajectory {tid}'} still {state} after its deadline")
+        data = np.concatenate(rows) if rows else np.empty((0, len(fields)))
+        return data, fields, state, gaps
 
     # ------------------------------------------------------------------ telemetry
     def subscribe(self, topic: bytes = b"telemetry/", timeout: float | None = None

@@ -3,10 +3,7 @@ open loop, and the applied voltage and measured position recorded at the loop ra
 
 from __future__ import annotations
 
-import time
 from typing import Callable
-
-import numpy as np
 
 from piezod.client import Client, DaemonTimeout
 from piezod.identify import Record
@@ -22,37 +19,20 @@ def excite_daemon(c: Client, signal: str, settle: float = 1.0,
     if c.status()["state"] != "running":
         c.enable()
     sub = c.subscribe(timeout=max(2.0, c.timeout))
-    info = c.call("excite", {"signal": signal, "settle": settle})
-    tid, n_pre, total = info["id"], info["prefix"], info["samples"]
-    rows, fields = [], None
-    got = 0
-    next_say = time.monotonic()
-    deadline = time.monotonic() + info["duration"] + 30.0
     try:
-        for block in sub:
-            fields = block.fields
-            if block.gap:
-                raise DaemonTimeout(f"telemetry lost {block.gap} samples: the record would have "
-                                    f"a hole (is the machine overloaded?)")
-            mine = block.data[block["traj"] == tid]
-            rows.append(mine)
-            got += len(mine)
-            if time.monotonic() >= next_say:
-                say(f"{signal}: {100.0 * got / total:5.1f} % ({got / hello['rate_hz']:.1f} of "
-                    f"{total / hello['rate_hz']:.1f} s)")
-                next_say = time.monotonic() + 1.0
-            if got >= total:
-                break
-            if time.monotonic() > deadline:
-                raise DaemonTimeout(f"excitation {tid} did not finish in time")
+        info = c.call("excite", {"signal": signal, "settle": settle})
+        data, f, _, gaps = c.collect(sub, info["id"], info["samples"], info["duration"], 30.0,
+                                     say, signal)
     except KeyboardInterrupt:
         c.disable()                       # ramps the output to the safe voltage
         say("interrupted: output disabled, ramping down")
         raise
     finally:
         sub.close()
-    data = np.concatenate(rows)[n_pre:]
-    f = fields or []
+    if gaps:
+        raise DaemonTimeout(f"telemetry lost {gaps} samples: the record would have a hole "
+                            f"(is the machine overloaded?)")
+    data = data[info["prefix"]:]
     t = data[:, f.index("t")]
     return Record(t - t[0], data[:, f.index("u")].copy(), data[:, f.index("x")].copy(),
                   {"signal": signal, "rate_hz": float(hello["rate_hz"]), "source": "daemon",
