@@ -13,7 +13,8 @@ from typing import Any
 
 from piezod.apt import codec
 from piezod.apt.devices import LinkBudget
-from piezod.apt.harness import EmulatorProcess, apt_config, start_daemon, stop_daemon
+from piezod.apt.harness import EmulatorProcess, apt_config
+from piezod.harness import start_daemon, stop_daemon
 from piezod.client import Client
 
 __all__ = ["bench_apt", "bench_parser"]

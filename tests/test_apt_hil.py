@@ -10,7 +10,8 @@ import time
 
 import pytest
 
-from piezod.apt.harness import EmulatorProcess, apt_config, start_daemon, stop_daemon
+from piezod.apt.harness import EmulatorProcess, apt_config
+from piezod.harness import start_daemon, stop_daemon
 from piezod.client import Client, DaemonError
 from piezod.protocol import Code
 

@@ -1,5 +1,6 @@
-"""Subprocesses for hardware-in-the-loop runs: `piezod emulate` and a daemon on its ptys.
-Used by `piezod bench apt` and the HIL tests."""
+"""Hardware-in-the-loop runs: `piezod emulate` in a subprocess, and a daemon configuration
+for its ptys (the daemon itself: piezod.harness).  Used by `piezod bench apt` and the HIL
+tests."""
 
 from __future__ import annotations
 
@@ -8,9 +9,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-__all__ = ["EmulatorProcess", "apt_config", "start_daemon", "stop_daemon"]
-
-from piezod.harness import start_daemon, stop_daemon  # noqa: E402  (re-exported)
+__all__ = ["EmulatorProcess", "apt_config"]
 
 
 class EmulatorProcess:
