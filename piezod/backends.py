@@ -3,7 +3,8 @@
 A backend gives the C loop a read and a write function with their context (cffi pointers:
 `c_read`, `c_write`, `c_ctx`) and has a life cycle around the loop's:
 configure() -> (x0 m, u0 V) before the loop exists; activate() once it runs; deactivate() when
-it has stopped; close().  `status()` reports what the backend knows (rates, link, errors).
+it has stopped; close().  `status()` reports what the backend knows (rates, link, errors);
+`request_zero()` zeroes the sensor where it has one (`has_zero`).
 """
 
 from __future__ import annotations
@@ -36,6 +37,12 @@ class Backend:
 
     def status(self) -> dict[str, Any]:
         return {"name": self.name}
+
+    has_zero = False
+
+    def request_zero(self) -> None:
+        """Zero the position sensor where the actuator is now (backends with has_zero)."""
+        raise NotImplementedError
 
     def fault_reason(self) -> str | None:
         """Why the backend failed, when the loop reports a backend fault."""

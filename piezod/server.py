@@ -25,6 +25,7 @@ import zmq
 from piezod import __version__, core, references
 from piezod._core import lib
 from piezod.gains import default_gains
+from piezod.apt.devices import AptDeviceError
 from piezod.backends import SimBackend
 from piezod.loop import RECORD_FIELDS, LoopConfig, RtLoop
 from piezod.params import CONTROLLER_KINDS, ControllerParams, ParamError, PlantOptions, load_preset
@@ -579,14 +580,14 @@ class Daemon:
                     t["restore"] = None
 
     def c_zero_sensor(self, p, frames):
-        if not hasattr(self.backend, "request_zero"):
+        if not self.backend.has_zero:
             raise ProtocolError(Code.BAD_PARAMS, f"the {self.backend.name} backend has no "
                                                  f"sensor to zero")
         if self.loop.state == "running":
             raise ProtocolError(Code.BUSY, "disable the output before zeroing the sensor")
         try:
             self.backend.request_zero()
-        except Exception as exc:
+        except AptDeviceError as exc:                 # the sensor is not connected
             raise ProtocolError(Code.FAULT, str(exc)) from None
         return {"zeroing": True}
 

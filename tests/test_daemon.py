@@ -277,3 +277,9 @@ def test_a_client_reconnects_to_a_restarted_daemon(tmp_path):
             assert abs(c.status()["position"] - 12e-6) < 0.2e-6
     finally:
         stop_daemon(proc)
+
+
+def test_zero_sensor_is_refused_on_the_simulated_plant(client):
+    with pytest.raises(DaemonError) as ei:
+        client.call("zero_sensor")
+    assert ei.value.code == Code.BAD_PARAMS and "has no sensor to zero" in str(ei.value)

@@ -44,6 +44,7 @@ log = logging.getLogger("piezod.apt")
 
 class AptBackend(Backend):
     name = "apt"
+    has_zero = True
 
     def __init__(self, kpz: str, ksg: str, rate: float, voltage_limit: float = 150.0,
                  timeout: float = 0.05, latency_timer: float = 1e-3, safe_u: float = 0.0,
