@@ -57,7 +57,10 @@ def _hold(c: Client, seconds: float) -> dict[str, Any]:
             "state": s1["state"]}
 
 
-def bench_apt(seconds: float = 3.0, latency: float = 1e-3) -> dict[str, Any]:
+def bench_apt(seconds: float = 3.0, latency: float = 1e-3, rt_priority: int = 50
+              ) -> dict[str, Any]:
+    """The link is what is measured, so the daemon's loop asks for SCHED_FIFO at
+    `rt_priority` (refused -> it runs without, and `rt` in the result says so)."""
     from piezod.simulate import simulate
 
     budget = LinkBudget(latency_timer=latency)
@@ -65,19 +68,22 @@ def bench_apt(seconds: float = 3.0, latency: float = 1e-3) -> dict[str, Any]:
     fractions = (0.6, 0.7, 0.8, 0.85, 0.9, 0.95, 1.0)
     trials = []
     best = None
+    rt: dict[str, str] = {}
     with tempfile.TemporaryDirectory(prefix="piezod-bench-apt-") as tmp:
         tmp_p = Path(tmp)
         emu = EmulatorProcess(tmp_p / "dev", "--latency", str(latency))
         try:
             for f in fractions:
                 rate = float(int(bound * f))
-                cfg = apt_config(tmp_p, emu, rate)
+                cfg = apt_config(tmp_p, emu, rate,
+                                 extra=f"[realtime]\npriority = {rt_priority}\n")
                 proc = start_daemon(["--config", str(cfg)], tmp_p / "rt")
                 try:
                     with Client(runtime_dir=tmp_p / "rt", timeout=5.0) as c:
                         c.enable()
                         c.move_to(20e-6, wait=True)
                         h = _hold(c, seconds)
+                        rt = c.status()["timing"]["rt"]
                         ok = (h["misses"] == 0 and h["no_reply"] == 0 and h["state"] == "running"
                               and h["samples"] >= 0.99 * h["ticks"])
                         h.update(rate_hz=rate, held=ok)
@@ -98,4 +104,4 @@ def bench_apt(seconds: float = 3.0, latency: float = 1e-3) -> dict[str, Any]:
             "iae_sine": best.get("iae_sine") if best else None,
             "max_abs_sine": best.get("max_abs_sine") if best else None,
             "iae_sim_1khz": sim.metrics["iae"], "latency_timer_s": latency,
-            "seconds_per_rate": seconds, "trials": trials, "parser": bench_parser()}
+            "seconds_per_rate": seconds, "trials": trials, "rt": rt, "parser": bench_parser()}

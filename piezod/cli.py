@@ -148,6 +148,7 @@ def _show_apt(r: dict) -> None:
         print(f"paper's sine at {r['max_rate_hz']:.0f} Hz over APT: IAE {r['iae_sine']:.3e} m s, "
               f"max |e| {r['max_abs_sine'] * 1e6:.3f} um; simulated plant at 1 kHz: "
               f"IAE {r['iae_sim_1khz']:.3e} m s")
+    print(f"real-time settings of the daemon's loop: {r['rt']}")
     q = r["parser"]
     print(f"parser: {q['frames_per_s']:.0f} frames/s; after {q['garbage_bytes']} random bytes: "
           f"{q['dropped_bytes']} dropped, {q['frames_after_garbage']}/{q['frames_sent_after']} "
@@ -198,7 +199,8 @@ def _cmd_bench(a: argparse.Namespace) -> int:
         "loop-load": (lambda: bench.bench_loop_load(
             rate=a.rate or 1000.0, seconds=a.seconds or 5.0, rt_priority=a.rt_priority,
             mlock=a.mlock, cpu=a.cpu), _show_loop_load),
-        "apt": (lambda: bench_apt.bench_apt(seconds=min(a.seconds or 5.0, 30.0)), _show_apt),
+        "apt": (lambda: bench_apt.bench_apt(seconds=min(a.seconds or 5.0, 30.0),
+                                            rt_priority=a.rt_priority or 50), _show_apt),
         "identify": (bench_identify.bench_identify, _show_identify),
         "telemetry": (lambda: bench.bench_telemetry(rate=a.rate or 10000.0,
                                                     seconds=a.seconds or 60.0), _show_telemetry),
@@ -648,7 +650,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="loop: Hz (default 1000); telemetry: Hz (default 10000)")
     b.add_argument("--seconds", type=_positive(float, "--seconds"),
                    help="loop: s per run (default 5); apt: s per rate (5); telemetry: s (60)")
-    b.add_argument("--rt-priority", type=int, default=0, help="loop: SCHED_FIFO priority to ask for")
+    b.add_argument("--rt-priority", type=int, default=0,
+                   help="loop: SCHED_FIFO priority to ask for (default none); apt: (default 50)")
     b.add_argument("--mlock", action="store_true", help="loop --load: the daemon does mlockall")
     b.add_argument("--cpu", type=int, default=-1, help="loop --load: pin the daemon's loop thread")
     b.add_argument("--load", action="store_true",
