@@ -108,6 +108,10 @@ int pz_plant_init(pz_plant *pl, const pz_plant_params *p, double T, double u0,
 /* The rest voltage that puts the virgin plant at position x; *status as for the inverse. */
 double pz_plant_rest_voltage(const pz_plant_params *p, double x, int *status);
 double pz_plant_measure(pz_plant *pl);     /* position with noise and quantisation, m */
+/* The next n sensor-noise samples of the plant's seeded stream, m (what n measures would
+ * add), and the measurement of the present position with a given noise sample, m. */
+void pz_plant_noise(pz_plant *pl, double *out, int n);
+double pz_plant_measure_with(const pz_plant *pl, double noise);
 double pz_plant_quantize(const pz_plant *pl, double u); /* what the DAC makes of u, V */
 void pz_plant_step(pz_plant *pl, double u_cmd);          /* one tick with u_cmd held */
 
@@ -141,6 +145,7 @@ typedef struct {
     double e, e1, s, p_est;  /* m, m/s, m/s, N (last step) */
     double u_raw;            /* law output before the clamps, V */
     double u_prev, h_prev;   /* applied voltage and model h one tick before, V, m */
+    double u_sol;            /* last inverse the law solved for (in the drive range), V */
     double x_last;           /* last measured position, m */
     int flags;               /* PZ_FLAG_* of the last step */
 } pz_ctrl;

@@ -81,6 +81,7 @@ int pz_ctrl_init(pz_ctrl *c, const pz_ctrl_params *p, double T, double x0, doubl
     c->integ = (p->kind == PZ_CTRL_PI) ? c->u : 0.0;
     c->e = c->e1 = c->s = c->p_est = 0.0;
     c->u_raw = c->u;
+    c->u_sol = c->u;
     c->x_last = x0;
     c->flags = 0;
     return PZ_OK;
@@ -93,18 +94,54 @@ double pz_switching(int kind, double s, double delta)
     return clampd(s / delta, -1.0, 1.0);
 }
 
+/* The inverse of the cubic near u_p, the last tick's answer (targets move little from tick
+ * to tick), whose curve value f_p and slope s1 do not wait on this tick's measurement.
+ * With y = (x - f_p) / s1 the curve reads y = d + a d^2 + b d^3 in the step d = u - u_p
+ * (a = curve''(u_p) / (2 s1), b = p1 / s1), and the reversion of that series,
+ *     d = y - a y^2 + (2a^2 - b) y^3 + (5ab - 5a^3) y^4 + O(y^5),
+ * is used while |a y| <= 1e-3 and |b| y^2 <= 1e-6: the next term is then below 4e-11 |y|
+ * (y is millivolts per tick: far below a picovolt).  Larger steps, and answers beyond the
+ * drive range, take the safeguarded Newton iteration.  The series has no division and a
+ * short dependency chain, which is what each tick waits on.  *inv_slope: 1 / slope(u). */
+static double inverse_step(const pz_curve *c, double x, double u_p, double f_p, double inv_s1,
+                           double *inv_slope)
+{
+    double a = (3.0 * c->p1 * u_p + c->p2) * inv_s1, b = c->p1 * inv_s1;
+    double y = (x - f_p) * inv_s1;
+    double ay = a * y, y2 = y * y;
+    if (fabs(ay) <= 1e-3 && fabs(b) * y2 <= 1e-6) {
+        double c3 = 2.0 * a * a - b, c4 = 5.0 * a * (b - a * a);
+        double d = y + y2 * ((c3 * y - a) + c4 * y2);
+        double u = u_p + d;
+        if (u >= c->u_min && u <= c->u_max) {
+            /* 1 / slope(u) from 1 / s1: slope(u) = s1 (1 + 2a d + 3b d^2) */
+            double ad = a * d;
+            *inv_slope = inv_s1 * (1.0 - 2.0 * ad + (4.0 * ad * ad - 3.0 * b * d * d));
+            return u;
+        }
+    }
+    double u = inverse_ext(c, x, u_p);
+    *inv_slope = 1.0 / pz_curve_slope(c, clampd(u, c->u_min, c->u_max));
+    return u;
+}
+
 /* the voltage whose curve value minus the model's h (after moving there) is w: the
  * inverse with h as it is, then one Newton correction for the change of h on the way
  * (second order in that change, i.e. far below a nanovolt per tick) */
-static double solve_with_h(const pz_ctrl *c, double w)
+static double solve_with_h(pz_ctrl *c, double w)
 {
     const pz_ctrl_params *p = &c->p;
-    double u0 = inverse_ext(&p->curve, w + (p->hyst_comp ? c->h : 0.0), c->u);
+    double inv_slope;
+    double us = c->u_sol;
+    double u0 = inverse_step(&p->curve, w + (p->hyst_comp ? c->h : 0.0), us,
+                             pz_curve_eval(&p->curve, us), 1.0 / pz_curve_slope(&p->curve, us),
+                             &inv_slope);
+    c->u_sol = clampd(u0, p->curve.u_min, p->curve.u_max);
     if (!p->hyst_comp)
         return u0;
     double u0c = clampd(u0, p->curve.u_min, p->curve.u_max);
     double hp = pz_bw_advance(&p->bw, c->h, u0c - c->u);
-    return u0 + (hp - c->h) / pz_curve_slope(&p->curve, u0c);
+    return u0 + (hp - c->h) * inv_slope;
 }
 
 double pz_ctrl_step(pz_ctrl *c, double x, double xd, double xd1, double xd2)
@@ -144,8 +181,9 @@ double pz_ctrl_step(pz_ctrl *c, double x, double xd, double xd1, double xd2)
             ad = xd2 - p->lambda1 * e1 - p->lambda2 * e;
         }
         c->s = s;
-        /* (1/d)[(b/k) x' + x - p_est/k + (m/k) a_d] + h/d, with the curve for d */
-        double w = xf + (p->b / p->k) * xf1 - c->p_est / p->k + (p->m / p->k) * ad;
+        /* (1/d)[(b/k) x' + x - p_est/k + (m/k) a_d] + h/d, with the curve for d; with
+         * p_est written out, x and x' cancel: w = F[curve(u) - h] + (m/k)(a_d - F[x]'') */
+        double w = c->fv.z[0] + (p->m / p->k) * (ad - xf2);
         u_raw = solve_with_h(c, w) - p->eta * pz_switching(p->switching, s, p->delta);
         break;
     }
@@ -231,6 +269,8 @@ int pz_ctrl_retune(pz_ctrl *c, const pz_ctrl_params *p, double x, double xd)
     }
     if (!p->hyst_comp)
         c->h = 0.0;
+    /* the series inverse starts from a voltage where the (new) curve is increasing */
+    c->u_sol = clampd(c->u_sol, p->curve.u_min, p->curve.u_max);
     /* bumpless: the PI integrator takes the present voltage; the PID surface restarts */
     if (p->kind == PZ_CTRL_PI)
         c->integ = c->u + p->kp * (x - xd);
@@ -244,20 +284,29 @@ int pz_run(pz_plant *pl, pz_ctrl *c, const double *xd, const double *xd1,
 {
     if (n < 0 || xd == NULL || xd1 == NULL || xd2 == NULL || out == NULL)
         return PZ_EINVAL;
-    for (long i = 0; i < n; i++) {
-        double y = pz_plant_measure(pl);
-        double u = pz_ctrl_step(c, y, xd[i], xd1[i], xd2[i]);
-        double uq = pz_plant_quantize(pl, u);
-        if (uq != u)
-            pz_ctrl_set_applied(c, uq);
-        if (out->x) out->x[i] = y;
-        if (out->x_true) out->x_true[i] = pl->x;
-        if (out->e) out->e[i] = c->e;
-        if (out->s) out->s[i] = c->s;
-        if (out->u) out->u[i] = c->u;
-        if (out->h) out->h[i] = c->h;
-        if (out->p_est) out->p_est[i] = c->p_est;
-        pz_plant_step(pl, c->u);
+    /* the sensor noise is drawn a block ahead (the same stream, in the same order): its
+     * generator then runs beside the closed loop's chain of dependent steps, not in it */
+    enum { BLOCK = 64 };
+    double noise[BLOCK];
+    for (long i0 = 0; i0 < n; i0 += BLOCK) {
+        int nb = (n - i0 < BLOCK) ? (int)(n - i0) : BLOCK;
+        pz_plant_noise(pl, noise, nb);
+        for (int j = 0; j < nb; j++) {
+            long i = i0 + j;
+            double y = pz_plant_measure_with(pl, noise[j]);
+            double u = pz_ctrl_step(c, y, xd[i], xd1[i], xd2[i]);
+            double uq = pz_plant_quantize(pl, u);
+            if (uq != u)
+                pz_ctrl_set_applied(c, uq);
+            if (out->x) out->x[i] = y;
+            if (out->x_true) out->x_true[i] = pl->x;
+            if (out->e) out->e[i] = c->e;
+            if (out->s) out->s[i] = c->s;
+            if (out->u) out->u[i] = c->u;
+            if (out->h) out->h[i] = c->h;
+            if (out->p_est) out->p_est[i] = c->p_est;
+            pz_plant_step(pl, c->u);
+        }
     }
     return PZ_OK;
 }

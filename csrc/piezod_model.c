@@ -83,22 +83,19 @@ double pz_curve_inverse(const pz_curve *c, double x, int *status)
 
 /* ---------------------------------------------------------------- Bouc-Wen */
 
-/* (1 - exp(-c w)) / c, with its limit w at c = 0.  For small x = c w the Taylor series is
- * cut where its remainder is below 1e-17 relative: x^5/6! at |x| < 1e-3, x^7/8! at
- * |x| < 0.01, x^9/10! at |x| < 0.05 (per-tick voltage steps are millivolts, so expm1 is
- * rarely needed, and the short series keeps the tick's dependency chain short). */
+/* (1 - exp(-c w)) / c, with its limit w at c = 0.  For |x| = |c w| < 0.05 (every per-tick
+ * step of the drive: millivolts to a volt) the Taylor series to x^8, whose remainder
+ * x^9/10! is below 6e-19 relative, evaluated by Estrin's scheme so that its dependency chain
+ * is three multiplies deep; one branch, taken the same way tick after tick. */
 static double one_minus_exp_over(double c, double w)
 {
     double x = c * w;
-    double ax = fabs(x);
-    if (ax < 1e-3)
-        return w * (1.0 - x * (1.0 / 2 - x * (1.0 / 6 - x * (1.0 / 24 - x / 120))));
-    if (ax < 0.01)
-        return w * (1.0 - x * (1.0 / 2 - x * (1.0 / 6 - x * (1.0 / 24 - x * (1.0 / 120 -
-                    x * (1.0 / 720 - x / 5040))))));
-    if (ax < 0.05)
-        return w * (1.0 - x * (1.0 / 2 - x * (1.0 / 6 - x * (1.0 / 24 - x * (1.0 / 120 -
-                    x * (1.0 / 720 - x * (1.0 / 5040 - x * (1.0 / 40320 - x / 362880))))))));
+    if (fabs(x) < 0.05) {
+        double x2 = x * x, x4 = x2 * x2;
+        return w * (((1.0 - x / 2) + x2 * (1.0 / 6 - x / 24)) +
+                    x4 * (((1.0 / 120 - x / 720) + x2 * (1.0 / 5040 - x / 40320)) +
+                          x4 * (1.0 / 362880)));
+    }
     return -expm1(-x) / c;
 }
 
@@ -106,8 +103,8 @@ static double one_minus_exp_over(double c, double w)
 static double bw_advance_n1(const pz_bw *p, double h, double du)
 {
     double ad = p->alpha * p->d;
-    double sig = du > 0.0 ? 1.0 : -1.0;
     double w = fabs(du);                  /* progress along u, V */
+    double sig = du > 0.0 ? 1.0 : -1.0;
     for (int pass = 0; pass < 3 && w > 0.0; pass++) {
         int pos = h > 0.0 || (h == 0.0 && ad * sig > 0.0);
         double c = p->beta + (pos ? p->gamma : -p->gamma) * sig;
@@ -389,14 +386,26 @@ static double gauss(pz_plant *pl)
     return a * f;
 }
 
-double pz_plant_measure(pz_plant *pl)
+void pz_plant_noise(pz_plant *pl, double *out, int n)
 {
-    double y = pl->x;
-    if (pl->p.noise_rms > 0.0)
-        y += pl->p.noise_rms * gauss(pl);
+    const double rms = pl->p.noise_rms;
+    for (int i = 0; i < n; i++)
+        out[i] = rms > 0.0 ? rms * gauss(pl) : 0.0;
+}
+
+double pz_plant_measure_with(const pz_plant *pl, double noise)
+{
+    double y = pl->x + noise;
     if (pl->p.sensor_lsb > 0.0)
         y = nearbyint(y / pl->p.sensor_lsb) * pl->p.sensor_lsb;
     return y;
+}
+
+double pz_plant_measure(pz_plant *pl)
+{
+    double noise;
+    pz_plant_noise(pl, &noise, 1);
+    return pz_plant_measure_with(pl, noise);
 }
 
 void pz_plant_step(pz_plant *pl, double u_cmd)
