@@ -242,6 +242,7 @@ typedef struct {
     double ramp_rate;            /* V/s towards the safe voltage */
     int rt_priority;             /* SCHED_FIFO priority, 0 = do not ask */
     int rt_mlock, rt_cpu;        /* mlockall if 1; CPU to pin to, -1 = none */
+    long long spin_ns;           /* busy-wait this long before each deadline, 0 = sleep to it */
     long long stall_ns;          /* test hook: how long PZ_REQ_STALL stalls the loop */
     pz_backend backend;
     pz_ctrl *ctrl;
@@ -303,6 +304,7 @@ double pz_mailbox_take(pz_mailbox *mb, long long *seq);
 int pz_mailbox_read(void *mb, double *x);
 int pz_mailbox_write(void *mb, double u);
 /* C reference loop for the benchmark: n absolute-deadline waits with the loop's timer
- * slack (and SCHED_FIFO at rt_priority if > 0) on the calling thread; lateness (ns) out.
- * Returns the PZ_RT_* bits in force. */
-int pz_ref_loop(long long period_ns, long n, long long *late_ns, int rt_priority);
+ * slack and spin (and SCHED_FIFO at rt_priority if > 0) on the calling thread; lateness (ns)
+ * out.  Returns the PZ_RT_* bits in force. */
+int pz_ref_loop(long long period_ns, long long spin_ns, long n, long long *late_ns,
+                int rt_priority);

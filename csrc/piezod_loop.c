@@ -26,6 +26,25 @@ static void sleep_until(long long t_ns)
     }
 }
 
+/* Sleep to spin_ns before the deadline, then busy-wait on the clock.  The wake-up's latency
+ * (a kernel that cannot preempt the task running there, a halted virtual CPU the host must
+ * schedule again) then falls inside the spin instead of on the tick, as long as it is
+ * shorter; the price is spin_ns per period of one CPU. */
+static void wait_until(long long t_ns, long long spin_ns)
+{
+    if (spin_ns <= 0) {
+        sleep_until(t_ns);
+        return;
+    }
+    if (pz_now_ns() < t_ns - spin_ns)
+        sleep_until(t_ns - spin_ns);
+    while (pz_now_ns() < t_ns) {
+#if defined(__x86_64__) || defined(__i386__)
+        __builtin_ia32_pause();
+#endif
+    }
+}
+
 int pz_sim_read(void *plant, double *x)
 {
     *x = pz_plant_measure((pz_plant *)plant);
@@ -86,7 +105,8 @@ int pz_mailbox_write(void *ctx, double u)
 int pz_loop_init(pz_loop *L)
 {
     if (L->period_ns <= 0 || !L->ctrl || !L->ring || L->cap < 2 || !L->backend.read ||
-        !L->backend.write || L->overrun_limit < 1 || !(L->ramp_rate > 0.0))
+        !L->backend.write || L->overrun_limit < 1 || !(L->ramp_rate > 0.0) ||
+        L->spin_ns < 0 || L->spin_ns >= L->period_ns)
         return PZ_EINVAL;
     L->seq = L->tick = 0;
     L->state = PZ_STATE_IDLE;
@@ -225,7 +245,7 @@ long long pz_loop_run(pz_loop *L)
     long long next = pz_now_ns() + L->period_ns;
     L->t0_ns = next;
     while (L->state != PZ_STATE_DONE) {
-        sleep_until(next);
+        wait_until(next, L->spin_ns);
         long long wake = pz_now_ns();
         long long late = wake - next;
         if (late < 0)
@@ -304,9 +324,10 @@ long long pz_loop_run(pz_loop *L)
     return L->tick;
 }
 
-int pz_ref_loop(long long period_ns, long n, long long *late_ns, int rt_priority)
+int pz_ref_loop(long long period_ns, long long spin_ns, long n, long long *late_ns,
+                int rt_priority)
 {
-    if (period_ns <= 0 || n < 0 || !late_ns)
+    if (period_ns <= 0 || n < 0 || !late_ns || spin_ns < 0 || spin_ns >= period_ns)
         return PZ_EINVAL;
     pz_loop cfg;
     memset(&cfg, 0, sizeof cfg);
@@ -315,7 +336,7 @@ int pz_ref_loop(long long period_ns, long n, long long *late_ns, int rt_priority
     int st = rt_setup(&cfg);
     long long next = pz_now_ns() + period_ns;
     for (long i = 0; i < n; i++) {
-        sleep_until(next);
+        wait_until(next, spin_ns);
         long long l = pz_now_ns() - next;
         late_ns[i] = l > 0 ? l : 0;
         next += period_ns;

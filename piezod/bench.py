@@ -86,7 +86,8 @@ def _period_stats(wake_s: np.ndarray, period: float) -> dict[str, Any]:
             "max_us": float(err.max()), "ticks": int(len(wake_s))}
 
 
-def bench_loop(rate: float = 1000.0, seconds: float = 5.0, rt_priority: int = 0) -> dict[str, Any]:
+def bench_loop(rate: float = 1000.0, seconds: float = 5.0, rt_priority: int = 0,
+               spin: float = 0.0) -> dict[str, Any]:
     """Period error (lateness of each wake-up past its deadline) of the daemon's loop on the
     simulated plant, beside a C loop doing only the same absolute-deadline waits and a naive
     Python `time.sleep(period)` loop, run one after the other in this process."""
@@ -104,7 +105,7 @@ def bench_loop(rate: float = 1000.0, seconds: float = 5.0, rt_priority: int = 0)
     out: dict[str, Any] = {}
 
     def ref() -> None:
-        out["rt"] = lib.pz_ref_loop(int(round(1e9 / rate)), n,
+        out["rt"] = lib.pz_ref_loop(int(round(1e9 / rate)), int(round(spin * 1e9)), n,
                                     ffi.cast("long long *", ffi.from_buffer(late)), rt_priority)
 
     th = threading.Thread(target=ref)
@@ -118,7 +119,7 @@ def bench_loop(rate: float = 1000.0, seconds: float = 5.0, rt_priority: int = 0)
     pl = core.Plant(preset.plant, PlantOptions(noise_rms=2e-9), rate, x0=x0)
     ct = core.Controller(default_gains("smcpe-pid"), preset.model, rate, x0, pl.u0)
     loop = RtLoop(LoopConfig(rate=rate, ring_seconds=seconds + 1, rt_priority=rt_priority,
-                             safe_u=pl.u0), SimBackend(pl), ct)
+                             safe_u=pl.u0, spin=spin), SimBackend(pl), ct)
     loop.start()
     loop.request(lib.PZ_REQ_ENABLE)
     while loop.seq < n:
@@ -138,25 +139,33 @@ def bench_loop(rate: float = 1000.0, seconds: float = 5.0, rt_priority: int = 0)
     naive = _period_stats(wake, period)
     naive["misses"] = int(np.sum(np.diff(wake) > 2 * period))
     return {"rate_hz": rate, "seconds": seconds, "daemon": daemon, "c_reference": c_ref,
-            "naive": naive, "c_reference_rt": rt_settings(out.get("rt", 0)),
+            "naive": naive,
+            "c_reference_rt": {**rt_settings(out.get("rt", 0)), "spin_us": spin * 1e6},
             "p99_ratio": daemon["p99_us"] / max(c_ref["p99_us"], 1e-3)}
 
 
 def bench_loop_load(rate: float = 1000.0, seconds: float = 10.0,
-                    rt_priority: int = 0, mlock: bool = False, cpu: int = -1) -> dict[str, Any]:
+                    rt_priority: int = 0, mlock: bool = False, cpu: int = -1,
+                    spin: float = 0.0) -> dict[str, Any]:
     """The daemon (a subprocess) unloaded, then while 4 subscribers read its telemetry and a
     client uploads a 1,000,000-sample trajectory and polls status at 100 Hz.  Period error
-    from the daemon's own per-tick lateness record; also the status round trip."""
+    from the daemon's own per-tick lateness record; also the status round trip.  With `cpu`
+    set the daemon keeps that CPU for its loop, and the clients stay off it as well (as a
+    lab would keep other work off the loop's CPU)."""
     import tempfile
     import threading
     import time as _time
 
     from piezod.client import Client
     from piezod.harness import start_daemon
+    from piezod.loop import keep_cpu_for_loop
+
+    clients_off = keep_cpu_for_loop(cpu)
 
     rd = tempfile.mkdtemp(prefix="piezod-bench-")
     proc = start_daemon(["--sim", "--rate", str(rate), "--runtime-dir", rd, "--rt-priority",
-                         str(rt_priority), *(["--mlock"] if mlock else []), "--cpu", str(cpu)],
+                         str(rt_priority), *(["--mlock"] if mlock else []), "--cpu", str(cpu),
+                         "--spin", repr(spin)],
                         rd, quiet=True)
     try:
         main = Client(runtime_dir=rd, timeout=10.0)
@@ -218,7 +227,8 @@ def bench_loop_load(rate: float = 1000.0, seconds: float = 10.0,
         main.close()
         proc.wait(timeout=20)
         r = np.array(rtt) * 1e3
-        return {"rate_hz": rate, "seconds": seconds, "unloaded": unloaded, "loaded": loaded, "rt": rt,
+        return {"rate_hz": rate, "seconds": seconds, "unloaded": unloaded, "loaded": loaded,
+                "rt": {**rt, "clients_off_cpu": clients_off},
                 "p99_ratio": loaded["p99_us"] / max(unloaded["p99_us"], 1e-3),
                 "status_rtt_ms": {"p50": float(np.median(r)), "p99": float(np.percentile(r, 99)),
                                   "n": int(len(r))},

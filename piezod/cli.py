@@ -184,7 +184,8 @@ def _bench_loop_repeated(a: argparse.Namespace) -> dict:
     from piezod.bench import bench_loop
 
     runs = sorted((bench_loop(rate=a.rate or 1000.0, seconds=a.seconds or 5.0,
-                              rt_priority=a.rt_priority) for _ in range(a.repeats or 3)),
+                              rt_priority=a.rt_priority, spin=a.spin)
+                   for _ in range(a.repeats or 3)),
                   key=lambda r: r["p99_ratio"])
     return {**runs[len(runs) // 2], "p99_ratios": [x["p99_ratio"] for x in runs]}
 
@@ -198,7 +199,7 @@ def _cmd_bench(a: argparse.Namespace) -> int:
         "loop": (lambda: _bench_loop_repeated(a), _show_loop),
         "loop-load": (lambda: bench.bench_loop_load(
             rate=a.rate or 1000.0, seconds=a.seconds or 5.0, rt_priority=a.rt_priority,
-            mlock=a.mlock, cpu=a.cpu), _show_loop_load),
+            mlock=a.mlock, cpu=a.cpu, spin=a.spin), _show_loop_load),
         "apt": (lambda: bench_apt.bench_apt(seconds=min(a.seconds or 5.0, 30.0),
                                             rt_priority=a.rt_priority or 50), _show_apt),
         "identify": (bench_identify.bench_identify, _show_identify),
@@ -232,7 +233,8 @@ def _run_config(a: argparse.Namespace):
         "daemon.backend": "sim" if a.sim else None, "daemon.rate": a.rate,
         "daemon.runtime_dir": a.runtime_dir, "sim.plant": a.plant, "sim.noise": a.noise,
         "sim.seed": a.seed, "controller.kind": a.controller, "realtime.priority": a.rt_priority,
-        "realtime.mlock": True if a.mlock else None, "realtime.cpu": a.cpu})
+        "realtime.mlock": True if a.mlock else None, "realtime.cpu": a.cpu,
+        "realtime.spin": a.spin})
 
 
 def _cmd_run(a: argparse.Namespace) -> int:
@@ -567,6 +569,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="SCHED_FIFO priority for the loop thread (0: do not ask); refused -> warning")
     r.add_argument("--mlock", action="store_true", help="mlockall (refused -> warning)")
     r.add_argument("--cpu", type=int, help="pin the loop thread to this CPU")
+    r.add_argument("--spin", type=_nonneg_float, metavar="SECONDS",
+                   help="busy-wait this long before each deadline (e.g. 2e-4)")
     r.set_defaults(func=_cmd_run)
 
     ex = sub.add_parser("excite", help="record an identification signal (open loop)")
@@ -654,6 +658,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="loop: SCHED_FIFO priority to ask for (default none); apt: (default 50)")
     b.add_argument("--mlock", action="store_true", help="loop --load: the daemon does mlockall")
     b.add_argument("--cpu", type=int, default=-1, help="loop --load: pin the daemon's loop thread")
+    b.add_argument("--spin", type=_nonneg_float, default=0.0, metavar="SECONDS",
+                   help="loop: busy-wait this long before each deadline, in every loop but "
+                        "the naive one (default 0)")
     b.add_argument("--load", action="store_true",
                    help="loop: a daemon subprocess, unloaded and under client load")
     b.add_argument("--repeats", type=_positive(int, "--repeats"),

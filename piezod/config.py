@@ -131,6 +131,10 @@ SCHEMA: dict[str, dict[str, Opt]] = {
         "priority": Opt("int", 0, 0, 99, help="SCHED_FIFO priority, 0 = do not ask"),
         "mlock": Opt("bool", False),
         "cpu": Opt("int", -1, -1, 4095, help="pin the loop thread, -1 = no"),
+        "spin": Opt("s", 0.0, 0.0, 0.01, help="busy-wait this long before each deadline: "
+                                              "wake-up latency shorter than this leaves the tick "
+                                              "on time; costs this share of each period of one "
+                                              "CPU; below the period"),
     },
     "telemetry": {
         "rate": Opt("Hz", 20.0, 1.0, 1000.0, help="telemetry batches per second"),
@@ -347,6 +351,11 @@ def _cross_checks(cfg: Config, add, bad: set[str]) -> None:
                 add(("daemon", "rate"), f"{d['rate']:g} Hz is more than the APT links carry: "
                                         f"{budget.max_rate:.0f} Hz at 115200 baud with a "
                                         f"{v['apt']['latency_timer'] * 1e3:g} ms latency timer")
+    rt = v["realtime"]
+    if ("daemon.rate" not in bad and "realtime.spin" not in bad
+            and round(rt["spin"] * 1e9) >= round(1e9 / d["rate"])):   # in ns, as the loop has it
+        add(("realtime", "spin"), f"{rt['spin'] * 1e6:g} us is not shorter than the loop's "
+                                  f"period ({1e6 / d['rate']:g} us at {d['rate']:g} Hz)")
     # presets and model files
     try:
         cfg.plant = load_preset(v["sim"]["plant"])

@@ -6,6 +6,8 @@ per-tick records from a preallocated ring (`PZ_REC_FIELDS` doubles a tick).
 
 from __future__ import annotations
 
+import logging
+import os
 import threading
 import time
 from dataclasses import dataclass
@@ -17,7 +19,10 @@ from piezod._core import ffi, lib
 from piezod.backends import Backend
 from piezod.core import Controller
 
-__all__ = ["LoopConfig", "RtLoop", "STATES", "FAULTS", "RECORD_FIELDS", "rt_settings"]
+__all__ = ["LoopConfig", "RtLoop", "STATES", "FAULTS", "RECORD_FIELDS", "rt_settings",
+           "keep_cpu_for_loop"]
+
+log = logging.getLogger("piezod.loop")
 
 STATES = {lib.PZ_STATE_IDLE: "idle", lib.PZ_STATE_RUNNING: "running",
           lib.PZ_STATE_FAULT: "fault", lib.PZ_STATE_SHUTDOWN: "shutdown",
@@ -44,6 +49,28 @@ def rt_settings(bits: int) -> dict[str, str]:
     return out
 
 
+def keep_cpu_for_loop(cpu: int) -> str:
+    """Move every thread of this process off `cpu` (threads started later inherit the
+    starting thread's mask), so that nothing of the daemon's own (ZeroMQ's I/O threads
+    copying megabytes in one system call, which a non-preemptible kernel does not interrupt)
+    runs where the loop wakes up.  "in force", "refused" (with a warning), or "not asked"."""
+    if cpu < 0:
+        return "not asked"
+    try:
+        others = os.sched_getaffinity(0) - {cpu}
+        if not others:
+            raise OSError(f"CPU {cpu} is the only one this process may use")
+        for tid in os.listdir("/proc/self/task"):
+            try:
+                os.sched_setaffinity(int(tid), others)
+            except ProcessLookupError:   # a thread that has just ended
+                pass
+    except OSError as exc:
+        log.warning("cannot keep CPU %d for the loop: %s", cpu, exc)
+        return "refused"
+    return "in force"
+
+
 @dataclass(frozen=True)
 class LoopConfig:
     rate: float = 1000.0            # Hz
@@ -56,6 +83,7 @@ class LoopConfig:
     rt_priority: int = 0            # SCHED_FIFO priority, 0 = do not ask
     rt_mlock: bool = False
     rt_cpu: int = -1
+    spin: float = 0.0               # busy-wait before each deadline, s (0 = sleep to it)
 
 
 class RtLoop:
@@ -64,6 +92,9 @@ class RtLoop:
     def __init__(self, cfg: LoopConfig, backend: Backend, ctrl: Controller) -> None:
         if not 100.0 <= cfg.rate <= 20000.0:
             raise ValueError(f"rate {cfg.rate:g} Hz is outside 100-20000 Hz")
+        if not (cfg.spin >= 0.0 and round(cfg.spin * 1e9) < round(1e9 / cfg.rate)):
+            raise ValueError(f"spin {cfg.spin * 1e6:g} us must be >= 0 and shorter than the "
+                             f"period ({1e6 / cfg.rate:g} us)")
         self.cfg, self.backend, self.ctrl = cfg, backend, ctrl
         cap = max(1024, int(cfg.ring_seconds * cfg.rate))
         self.ring = np.zeros((cap, lib.PZ_REC_FIELDS))
@@ -73,6 +104,7 @@ class RtLoop:
         L.x_min, L.x_max = cfg.x_min, cfg.x_max
         L.safe_u, L.ramp_rate = cfg.safe_u, cfg.ramp_rate
         L.rt_priority, L.rt_mlock, L.rt_cpu = cfg.rt_priority, int(cfg.rt_mlock), cfg.rt_cpu
+        L.spin_ns = int(round(cfg.spin * 1e9))
         L.backend.read = backend.c_read
         L.backend.write = backend.c_write
         L.backend.ctx = backend.c_ctx
@@ -85,9 +117,13 @@ class RtLoop:
         self._keep: list[Any] = []     # trajectory arrays the loop may still read
         self._thread: threading.Thread | None = None
         self.ticks_run = 0
+        self.others_off_cpu = "not asked"
 
     # -- life cycle
     def start(self) -> None:
+        """Start the loop thread; with rt_cpu set, the rest of the process leaves that CPU."""
+        self.others_off_cpu = keep_cpu_for_loop(self.cfg.rt_cpu)
+
         def run() -> None:
             self.ticks_run = lib.pz_loop_run(self.L)   # cffi releases the GIL here
 
@@ -173,7 +209,9 @@ class RtLoop:
         out: dict[str, Any] = {"ticks": n, "misses": int(self.L.misses),
                                "max_us": self.L.late_max_ns / 1e3,
                                "compute_max_us": self.L.compute_max_ns / 1e3,
-                               "rt": rt_settings(self.L.rt_status)}
+                               "rt": {**rt_settings(self.L.rt_status),
+                                      "others_off_cpu": self.others_off_cpu,
+                                      "spin_us": self.L.spin_ns / 1e3}}
         if n:
             c = np.cumsum(hist)
             out["p50_us"] = float(np.searchsorted(c, 0.5 * n) + 0.5)

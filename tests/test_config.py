@@ -79,6 +79,8 @@ CORPUS = [
      [(4, "safety.safe_voltage", "outside limits.u_min")]),
     ('[safety]\noverrun_limit = 2.5\n', [(2, "safety.overrun_limit", "integer")]),
     ('[realtime]\npriority = 120\n', [(2, "realtime.priority", "outside 0 .. 99")]),
+    ('[daemon]\nrate = "5 kHz"\n[realtime]\nspin = "200 us"\n',
+     [(4, "realtime.spin", "not shorter than the loop's period (200 us at 5000 Hz)")]),
     ('[daemon]\nbackend = "apt"\n', [(2, "apt.kpz101", "required"), (2, "apt.ksg101", "required")]),
     ('[daemon]\nbackend = "apt"\n[apt]\nkpz101 = "59000001"\nksg101 = "/dev/ttyUSB1"\n',
      [(4, "apt.kpz101", "starting with 29")]),

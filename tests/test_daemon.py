@@ -1,5 +1,6 @@
 """End to end: a real daemon subprocess on the simulated plant, real ZeroMQ sockets."""
 
+import os
 import signal
 import subprocess
 import sys
@@ -283,3 +284,45 @@ def test_zero_sensor_is_refused_on_the_simulated_plant(client):
     with pytest.raises(DaemonError) as ei:
         client.call("zero_sensor")
     assert ei.value.code == Code.BAD_PARAMS and "has no sensor to zero" in str(ei.value)
+
+
+def _allowed_cpus(pid, tid):
+    with open(f"/proc/{pid}/task/{tid}/status") as f:
+        text = next(x for x in f if x.startswith("Cpus_allowed_list")).split(":")[1].strip()
+    cpus = set()
+    for part in text.split(","):
+        lo, _, hi = part.partition("-")
+        cpus.update(range(int(lo), int(hi or lo) + 1))
+    return cpus
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs")
+def test_a_pinned_loop_has_its_cpu_to_itself_and_spins_to_its_deadlines(tmp_path):
+    cpu = max(os.sched_getaffinity(0))
+    proc = start_daemon(tmp_path, "--cpu", str(cpu), "--spin", "2e-4")
+    try:
+        with Client(runtime_dir=tmp_path) as c:
+            rt = c.status()["timing"]["rt"]
+            assert rt["affinity"] == "in force" and rt["others_off_cpu"] == "in force"
+            assert rt["spin_us"] == pytest.approx(200.0)
+            masks = [_allowed_cpus(proc.pid, tid) for tid in os.listdir(f"/proc/{proc.pid}/task")]
+            # the loop thread alone on its CPU; the main thread, ZeroMQ's I/O threads and the
+            # rest elsewhere
+            assert len(masks) >= 3
+            assert masks.count({cpu}) == 1
+            assert all(cpu not in m for m in masks if m != {cpu})
+            # the loop still ticks on schedule: the records' times step by exactly one period
+            c.enable()
+            c.move_to(12e-6, wait=True)
+            b = next(iter(c.subscribe(timeout=5.0)))
+            assert np.allclose(np.diff(b["t"]), 1.0 / RATE, rtol=0, atol=1e-9)
+    finally:
+        stop_daemon(proc)
+
+
+def test_a_spin_as_long_as_the_period_is_refused(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "piezod.cli", "run", "--sim", "--rate", "1000",
+                        "--runtime-dir", str(tmp_path), "--spin", "1e-3"],
+                       capture_output=True, text=True, timeout=30, cwd=tempfile.gettempdir())
+    assert r.returncode != 0
+    assert "realtime.spin" in r.stderr and "shorter than the loop's period" in r.stderr
