@@ -107,3 +107,31 @@ def test_periodic_input_gives_a_closed_loop_after_the_first_cycle(pk4, amp, freq
     _, x, _ = core.run_open_loop(pl, u)
     np.testing.assert_allclose(x[2 * n:3 * n], x[n:2 * n], atol=38.5e-9, rtol=0)
     assert np.max(np.abs(x[:n] - x[n:2 * n])) > 10 * 38.5e-9
+
+
+# voltage steps of 5 mV to 5 V either way (the series), or anywhere in +-150 V (Newton)
+small_steps = st.builds(lambda decades, sign: sign * 5.0 * 10.0 ** -decades,
+                        st.floats(0.0, 3.0), st.sampled_from([-1.0, 1.0]))
+steps_v = st.lists(small_steps | st.floats(-150.0, 150.0), min_size=1, max_size=40)
+
+
+@settings(max_examples=150, deadline=None)
+@given(volts, steps_v)
+def test_the_laws_inverse_is_the_curves_inverse(pk4, u0, steps):
+    """The law's inverse (a series about the last answer for small steps, Newton for large
+    ones and off the range) against the plain Newton inverse: voltage steps from 5 mV to the
+    whole range, targets inside and beyond the drive range."""
+    import dataclasses
+
+    from piezod.gains import default_gains
+
+    c = pk4.model.curve
+    cp = dataclasses.replace(default_gains("open"), hysteresis_compensation=False, slew=1e9)
+    x0 = c(u0)
+    ct = core.Controller(cp, pk4.model, 1000.0, x0, u0)
+    u = u0
+    for du in steps:
+        u = min(max(u + du, -20.0), 170.0)   # targets a little beyond the range as well
+        want = min(max(u, c.u_min), c.u_max)
+        got = ct.step(x0, c(u), 0.0, 0.0)
+        assert got == pytest.approx(want, abs=1e-9)
