@@ -57,7 +57,10 @@ def keep_cpu_for_loop(cpu: int) -> str:
     if cpu < 0:
         return "not asked"
     try:
-        others = os.sched_getaffinity(0) - {cpu}
+        allowed = os.sched_getaffinity(0)
+        if cpu not in allowed:
+            raise OSError(f"CPU {cpu} is not one this process may use ({sorted(allowed)})")
+        others = allowed - {cpu}
         if not others:
             raise OSError(f"CPU {cpu} is the only one this process may use")
         for tid in os.listdir("/proc/self/task"):

@@ -326,3 +326,13 @@ def test_a_spin_as_long_as_the_period_is_refused(tmp_path):
                        capture_output=True, text=True, timeout=30, cwd=tempfile.gettempdir())
     assert r.returncode != 0
     assert "realtime.spin" in r.stderr and "shorter than the loop's period" in r.stderr
+
+
+def test_keeping_a_cpu_this_process_may_not_use_is_refused_and_changes_nothing(caplog):
+    from piezod.loop import keep_cpu_for_loop
+
+    before = os.sched_getaffinity(0)
+    assert keep_cpu_for_loop(-1) == "not asked"
+    assert keep_cpu_for_loop(max(before) + 1000) == "refused"
+    assert "is not one this process may use" in caplog.text
+    assert os.sched_getaffinity(0) == before
