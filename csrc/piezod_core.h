@@ -109,7 +109,9 @@ int pz_plant_init(pz_plant *pl, const pz_plant_params *p, double T, double u0,
 double pz_plant_rest_voltage(const pz_plant_params *p, double x, int *status);
 double pz_plant_measure(pz_plant *pl);     /* position with noise and quantisation, m */
 /* The next n sensor-noise samples of the plant's seeded stream, m (what n measures would
- * add), and the measurement of the present position with a given noise sample, m. */
+ * add), and the measurement of the present position with a given noise sample, m.  The
+ * batch runners draw them PZ_NOISE_BLOCK ticks ahead: the same stream in the same order. */
+#define PZ_NOISE_BLOCK 64
 void pz_plant_noise(pz_plant *pl, double *out, int n);
 double pz_plant_measure_with(const pz_plant *pl, double noise);
 double pz_plant_quantize(const pz_plant *pl, double u); /* what the DAC makes of u, V */

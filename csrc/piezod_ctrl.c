@@ -136,10 +136,10 @@ static double solve_with_h(pz_ctrl *c, double w)
     double u0 = inverse_step(&p->curve, w + (p->hyst_comp ? c->h : 0.0), us,
                              pz_curve_eval(&p->curve, us), 1.0 / pz_curve_slope(&p->curve, us),
                              &inv_slope);
-    c->u_sol = clampd(u0, p->curve.u_min, p->curve.u_max);
+    double u0c = clampd(u0, p->curve.u_min, p->curve.u_max);
+    c->u_sol = u0c;
     if (!p->hyst_comp)
         return u0;
-    double u0c = clampd(u0, p->curve.u_min, p->curve.u_max);
     double hp = pz_bw_advance(&p->bw, c->h, u0c - c->u);
     return u0 + (hp - c->h) * inv_slope;
 }
@@ -286,10 +286,9 @@ int pz_run(pz_plant *pl, pz_ctrl *c, const double *xd, const double *xd1,
         return PZ_EINVAL;
     /* the sensor noise is drawn a block ahead (the same stream, in the same order): its
      * generator then runs beside the closed loop's chain of dependent steps, not in it */
-    enum { BLOCK = 64 };
-    double noise[BLOCK];
-    for (long i0 = 0; i0 < n; i0 += BLOCK) {
-        int nb = (n - i0 < BLOCK) ? (int)(n - i0) : BLOCK;
+    double noise[PZ_NOISE_BLOCK];
+    for (long i0 = 0; i0 < n; i0 += PZ_NOISE_BLOCK) {
+        int nb = (n - i0 < PZ_NOISE_BLOCK) ? (int)(n - i0) : PZ_NOISE_BLOCK;
         pz_plant_noise(pl, noise, nb);
         for (int j = 0; j < nb; j++) {
             long i = i0 + j;

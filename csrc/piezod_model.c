@@ -447,12 +447,18 @@ int pz_run_open(pz_plant *pl, const double *u, long n, double *x_meas, double *x
 {
     if (n < 0 || u == NULL)
         return PZ_EINVAL;
-    for (long i = 0; i < n; i++) {
-        double y = pz_plant_measure(pl);
-        if (x_meas) x_meas[i] = y;
-        if (x_true) x_true[i] = pl->x;
-        if (h) h[i] = pl->h;
-        pz_plant_step(pl, u[i]);
+    double noise[PZ_NOISE_BLOCK];   /* drawn a block ahead, as in pz_run */
+    for (long i0 = 0; i0 < n; i0 += PZ_NOISE_BLOCK) {
+        int nb = (n - i0 < PZ_NOISE_BLOCK) ? (int)(n - i0) : PZ_NOISE_BLOCK;
+        pz_plant_noise(pl, noise, nb);
+        for (int j = 0; j < nb; j++) {
+            long i = i0 + j;
+            double y = pz_plant_measure_with(pl, noise[j]);
+            if (x_meas) x_meas[i] = y;
+            if (x_true) x_true[i] = pl->x;
+            if (h) h[i] = pl->h;
+            pz_plant_step(pl, u[i]);
+        }
     }
     return PZ_OK;
 }

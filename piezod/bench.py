@@ -38,11 +38,16 @@ def bench_core(repeats: int = 7, plant: str = "pk4fyc2", rate: float = 10000.0,
     # recorded positions for the controller-only timings: a closed-loop run's measurements
     pl = core.Plant(preset.plant, opts, rate, x0=float(xd[0]), seed=1)
     ctrl = core.Controller(cp, preset.model, rate, float(xd[0]), pl.u0)
-    x_meas = core.run_closed_loop(pl, ctrl, xd, xd1, xd2).x
+    closed = core.run_closed_loop(pl, ctrl, xd, xd1, xd2)
+    x_meas, u_applied = closed.x, closed.u
 
     def c_steps() -> None:
         c = core.Controller(cp, preset.model, rate, float(xd[0]), pl.u0)
         core.run_controller(c, x_meas, xd, xd1, xd2)
+
+    def plant_only() -> None:   # the same voltages, open loop: the batch's plant share
+        p = core.Plant(preset.plant, opts, rate, x0=float(xd[0]), seed=1)
+        core.run_open_loop(p, u_applied)
 
     def batch() -> None:
         p = core.Plant(preset.plant, opts, rate, x0=float(xd[0]), seed=1)
@@ -60,6 +65,7 @@ def bench_core(repeats: int = 7, plant: str = "pk4fyc2", rate: float = 10000.0,
 
     c_s = _median_time(c_steps, repeats)
     b_s = _median_time(batch, repeats)
+    pl_s = _median_time(plant_only, repeats)
     p_s = _median_time(py_steps, max(3, repeats // 2))
     step_ns = c_s / n * 1e9
     python_step_ns = p_s / m * 1e9
@@ -68,6 +74,7 @@ def bench_core(repeats: int = 7, plant: str = "pk4fyc2", rate: float = 10000.0,
         "python_step_ns": python_step_ns,
         "speedup": python_step_ns / step_ns,
         "batch_ns_per_tick": b_s / n * 1e9,
+        "plant_ns_per_tick": pl_s / n * 1e9,
         "realtime_factor": (n / rate) / b_s,
         "rate_hz": rate,
         "ticks": n,

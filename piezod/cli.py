@@ -109,6 +109,8 @@ def _show_core(r: dict) -> None:
     print(f"speed-up C / Python    {r['speedup']:8.1f} x  (target >= 50 x)")
     print(f"batch plant+controller {r['batch_ns_per_tick']:8.1f} ns/tick, "
           f"{r['realtime_factor']:.0f} x real time at {r['rate_hz']:g} Hz (target >= 1000 x)")
+    print(f"  of which the plant    {r['plant_ns_per_tick']:8.1f} ns/tick (with its sensor noise; "
+          f"the same voltages open loop)")
     print(f"medians of {r['repeats']} runs of {r['ticks']} ticks; {r['substeps']} plant substeps/tick")
 
 

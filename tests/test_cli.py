@@ -66,6 +66,7 @@ def test_bench_core_json():
     r = json.loads(piezod("bench", "core", "--repeats", "1", "--json").stdout)
     assert {"step_ns", "python_step_ns", "speedup", "realtime_factor"} <= set(r)
     assert r["step_ns"] > 0 and r["speedup"] > 1 and r["realtime_factor"] > 1
+    assert 0 < r["plant_ns_per_tick"] < r["batch_ns_per_tick"]
 
 
 def test_plot_cli_draws_a_recorded_file_and_refuses_others(tmp_path):
