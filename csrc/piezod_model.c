@@ -103,8 +103,8 @@ static double one_minus_exp_over(double c, double w)
 static double bw_advance_n1(const pz_bw *p, double h, double du)
 {
     double ad = p->alpha * p->d;
-    double w = fabs(du);                  /* progress along u, V */
     double sig = du > 0.0 ? 1.0 : -1.0;
+    double w = fabs(du);                  /* progress along u, V */
     for (int pass = 0; pass < 3 && w > 0.0; pass++) {
         int pos = h > 0.0 || (h == 0.0 && ad * sig > 0.0);
         double c = p->beta + (pos ? p->gamma : -p->gamma) * sig;
