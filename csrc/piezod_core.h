@@ -97,6 +97,8 @@ typedef struct {
     unsigned long long rng;
     int has_spare;
     double spare;
+    double ahead[64];         /* sensor noise drawn ahead, m (PZ_NOISE_BLOCK) */
+    int ahead_n, ahead_i;     /* samples in it, next one */
 } pz_plant;
 
 /* PZ_OK for positive finite m, b, k, a monotonic curve and a Bouc-Wen model with n >= 1. */
@@ -107,13 +109,11 @@ int pz_plant_init(pz_plant *pl, const pz_plant_params *p, double T, double u0,
                   unsigned long long seed);
 /* The rest voltage that puts the virgin plant at position x; *status as for the inverse. */
 double pz_plant_rest_voltage(const pz_plant_params *p, double x, int *status);
-double pz_plant_measure(pz_plant *pl);     /* position with noise and quantisation, m */
-/* The next n sensor-noise samples of the plant's seeded stream, m (what n measures would
- * add), and the measurement of the present position with a given noise sample, m.  The
- * batch runners draw them PZ_NOISE_BLOCK ticks ahead: the same stream in the same order. */
+/* Position with noise and quantisation, m.  The seeded noise stream is drawn PZ_NOISE_BLOCK
+ * samples at a time (the same stream in the same order), so that in a batch run its
+ * generator runs apart from the closed loop's chain of dependent steps. */
 #define PZ_NOISE_BLOCK 64
-void pz_plant_noise(pz_plant *pl, double *out, int n);
-double pz_plant_measure_with(const pz_plant *pl, double noise);
+double pz_plant_measure(pz_plant *pl);
 double pz_plant_quantize(const pz_plant *pl, double u); /* what the DAC makes of u, V */
 void pz_plant_step(pz_plant *pl, double u_cmd);          /* one tick with u_cmd held */
 

@@ -284,28 +284,20 @@ int pz_run(pz_plant *pl, pz_ctrl *c, const double *xd, const double *xd1,
 {
     if (n < 0 || xd == NULL || xd1 == NULL || xd2 == NULL || out == NULL)
         return PZ_EINVAL;
-    /* the sensor noise is drawn a block ahead (the same stream, in the same order): its
-     * generator then runs beside the closed loop's chain of dependent steps, not in it */
-    double noise[PZ_NOISE_BLOCK];
-    for (long i0 = 0; i0 < n; i0 += PZ_NOISE_BLOCK) {
-        int nb = (n - i0 < PZ_NOISE_BLOCK) ? (int)(n - i0) : PZ_NOISE_BLOCK;
-        pz_plant_noise(pl, noise, nb);
-        for (int j = 0; j < nb; j++) {
-            long i = i0 + j;
-            double y = pz_plant_measure_with(pl, noise[j]);
-            double u = pz_ctrl_step(c, y, xd[i], xd1[i], xd2[i]);
-            double uq = pz_plant_quantize(pl, u);
-            if (uq != u)
-                pz_ctrl_set_applied(c, uq);
-            if (out->x) out->x[i] = y;
-            if (out->x_true) out->x_true[i] = pl->x;
-            if (out->e) out->e[i] = c->e;
-            if (out->s) out->s[i] = c->s;
-            if (out->u) out->u[i] = c->u;
-            if (out->h) out->h[i] = c->h;
-            if (out->p_est) out->p_est[i] = c->p_est;
-            pz_plant_step(pl, c->u);
-        }
+    for (long i = 0; i < n; i++) {
+        double y = pz_plant_measure(pl);
+        double u = pz_ctrl_step(c, y, xd[i], xd1[i], xd2[i]);
+        double uq = pz_plant_quantize(pl, u);
+        if (uq != u)
+            pz_ctrl_set_applied(c, uq);
+        if (out->x) out->x[i] = y;
+        if (out->x_true) out->x_true[i] = pl->x;
+        if (out->e) out->e[i] = c->e;
+        if (out->s) out->s[i] = c->s;
+        if (out->u) out->u[i] = c->u;
+        if (out->h) out->h[i] = c->h;
+        if (out->p_est) out->p_est[i] = c->p_est;
+        pz_plant_step(pl, c->u);
     }
     return PZ_OK;
 }

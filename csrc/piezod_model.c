@@ -356,6 +356,7 @@ int pz_plant_init(pz_plant *pl, const pz_plant_params *p, double T, double u0,
     pl->rng = seed ^ 0x9E3779B97F4A7C15ULL;
     pl->has_spare = 0;
     pl->spare = 0.0;
+    pl->ahead_n = pl->ahead_i = 0;
     return PZ_OK;
 }
 
@@ -386,26 +387,21 @@ static double gauss(pz_plant *pl)
     return a * f;
 }
 
-void pz_plant_noise(pz_plant *pl, double *out, int n)
+double pz_plant_measure(pz_plant *pl)
 {
-    const double rms = pl->p.noise_rms;
-    for (int i = 0; i < n; i++)
-        out[i] = rms > 0.0 ? rms * gauss(pl) : 0.0;
-}
-
-double pz_plant_measure_with(const pz_plant *pl, double noise)
-{
-    double y = pl->x + noise;
+    double y = pl->x;
+    if (pl->p.noise_rms > 0.0) {
+        if (pl->ahead_i == pl->ahead_n) {
+            for (int i = 0; i < PZ_NOISE_BLOCK; i++)
+                pl->ahead[i] = pl->p.noise_rms * gauss(pl);
+            pl->ahead_n = PZ_NOISE_BLOCK;
+            pl->ahead_i = 0;
+        }
+        y += pl->ahead[pl->ahead_i++];
+    }
     if (pl->p.sensor_lsb > 0.0)
         y = nearbyint(y / pl->p.sensor_lsb) * pl->p.sensor_lsb;
     return y;
-}
-
-double pz_plant_measure(pz_plant *pl)
-{
-    double noise;
-    pz_plant_noise(pl, &noise, 1);
-    return pz_plant_measure_with(pl, noise);
 }
 
 void pz_plant_step(pz_plant *pl, double u_cmd)
@@ -447,18 +443,12 @@ int pz_run_open(pz_plant *pl, const double *u, long n, double *x_meas, double *x
 {
     if (n < 0 || u == NULL)
         return PZ_EINVAL;
-    double noise[PZ_NOISE_BLOCK];   /* drawn a block ahead, as in pz_run */
-    for (long i0 = 0; i0 < n; i0 += PZ_NOISE_BLOCK) {
-        int nb = (n - i0 < PZ_NOISE_BLOCK) ? (int)(n - i0) : PZ_NOISE_BLOCK;
-        pz_plant_noise(pl, noise, nb);
-        for (int j = 0; j < nb; j++) {
-            long i = i0 + j;
-            double y = pz_plant_measure_with(pl, noise[j]);
-            if (x_meas) x_meas[i] = y;
-            if (x_true) x_true[i] = pl->x;
-            if (h) h[i] = pl->h;
-            pz_plant_step(pl, u[i]);
-        }
+    for (long i = 0; i < n; i++) {
+        double y = pz_plant_measure(pl);
+        if (x_meas) x_meas[i] = y;
+        if (x_true) x_true[i] = pl->x;
+        if (h) h[i] = pl->h;
+        pz_plant_step(pl, u[i]);
     }
     return PZ_OK;
 }

@@ -34,8 +34,8 @@ def test_closed_loop_trajectory_matches_python(pk4, kind, ref):
     np.testing.assert_allclose(tr.h, out["h"], rtol=0, atol=1e-12)
     np.testing.assert_allclose(tr.s, out["s"], rtol=0, atol=1e-9)
     np.testing.assert_allclose(tr.p_est, out["p_est"], rtol=1e-6, atol=1e-9)
-    # the batch draws its noise in blocks of 64 ticks (3000 is not a multiple): the stream
-    # goes on where the run stopped
+    # the plant draws its noise 64 samples ahead (3000 is not a multiple): the stream goes
+    # on where the run stopped
     assert pl.measure() == pytest.approx(ppl.measure(), abs=1e-12)
 
 
