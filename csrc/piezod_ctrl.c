@@ -103,9 +103,9 @@ double pz_switching(int kind, double s, double delta)
  * (y is millivolts per tick: far below a picovolt).  Larger steps, and answers beyond the
  * drive range, take the safeguarded Newton iteration.  The series has no division and a
  * short dependency chain, which is what each tick waits on.  *inv_slope: 1 / slope(u). */
-static double inverse_step(const pz_curve *c, double x, double u_p, double f_p, double inv_s1,
-                           double *inv_slope)
+static double inverse_step(const pz_curve *c, double x, double u_p, double *inv_slope)
 {
+    double f_p = pz_curve_eval(c, u_p), inv_s1 = 1.0 / pz_curve_slope(c, u_p);
     double a = (3.0 * c->p1 * u_p + c->p2) * inv_s1, b = c->p1 * inv_s1;
     double y = (x - f_p) * inv_s1;
     double ay = a * y, y2 = y * y;
@@ -132,10 +132,7 @@ static double solve_with_h(pz_ctrl *c, double w)
 {
     const pz_ctrl_params *p = &c->p;
     double inv_slope;
-    double us = c->u_sol;
-    double u0 = inverse_step(&p->curve, w + (p->hyst_comp ? c->h : 0.0), us,
-                             pz_curve_eval(&p->curve, us), 1.0 / pz_curve_slope(&p->curve, us),
-                             &inv_slope);
+    double u0 = inverse_step(&p->curve, w + (p->hyst_comp ? c->h : 0.0), c->u_sol, &inv_slope);
     double u0c = clampd(u0, p->curve.u_min, p->curve.u_max);
     c->u_sol = u0c;
     if (!p->hyst_comp)
