@@ -296,6 +296,12 @@ def _allowed_cpus(pid, tid):
     return cpus
 
 
+def _cpu_seconds(pid, tid):
+    with open(f"/proc/{pid}/task/{tid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")   # utime + stime
+
+
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs")
 def test_a_pinned_loop_has_its_cpu_to_itself_and_spins_to_its_deadlines(tmp_path):
     cpu = max(os.sched_getaffinity(0))
@@ -311,11 +317,16 @@ def test_a_pinned_loop_has_its_cpu_to_itself_and_spins_to_its_deadlines(tmp_path
             assert len(masks) >= 3
             assert masks.count({cpu}) == 1
             assert all(cpu not in m for m in masks if m != {cpu})
-            # the loop still ticks on schedule: the records' times step by exactly one period
+            # it controls, and it spins: 200 us of each 1 ms period on the clock, i.e. about
+            # 20 % of a CPU for the loop thread (sleeping to each deadline it uses ~1 %)
             c.enable()
             c.move_to(12e-6, wait=True)
-            b = next(iter(c.subscribe(timeout=5.0)))
-            assert np.allclose(np.diff(b["t"]), 1.0 / RATE, rtol=0, atol=1e-9)
+            loop_tid = next(t for t in os.listdir(f"/proc/{proc.pid}/task")
+                            if _allowed_cpus(proc.pid, t) == {cpu})
+            t0, cpu0 = time.monotonic(), _cpu_seconds(proc.pid, loop_tid)
+            time.sleep(1.0)   # the measuring window, not a wait for something to happen
+            share = (_cpu_seconds(proc.pid, loop_tid) - cpu0) / (time.monotonic() - t0)
+            assert 0.05 < share < 0.9
     finally:
         stop_daemon(proc)
 
