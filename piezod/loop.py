@@ -57,10 +57,12 @@ def keep_cpu_for_loop(cpu: int) -> str:
     if cpu < 0:
         return "not asked"
     try:
-        allowed = os.sched_getaffinity(0)
-        if cpu not in allowed:
-            raise OSError(f"CPU {cpu} is not one this process may use ({sorted(allowed)})")
-        others = allowed - {cpu}
+        # The mask this process inherited may already leave `cpu` out (a parent that keeps
+        # it for the loop too): that is no reason to refuse, only a CPU that does not exist is.
+        ncpu = os.cpu_count() or 1
+        if not 0 <= cpu < ncpu:
+            raise OSError(f"there is no CPU {cpu} (this machine has CPUs 0-{ncpu - 1})")
+        others = os.sched_getaffinity(0) - {cpu}
         if not others:
             raise OSError(f"CPU {cpu} is the only one this process may use")
         for tid in os.listdir("/proc/self/task"):

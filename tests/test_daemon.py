@@ -339,11 +339,25 @@ def test_a_spin_as_long_as_the_period_is_refused(tmp_path):
     assert "realtime.spin" in r.stderr and "shorter than the loop's period" in r.stderr
 
 
-def test_keeping_a_cpu_this_process_may_not_use_is_refused_and_changes_nothing(caplog):
+def test_keeping_a_cpu_that_does_not_exist_is_refused_and_changes_nothing(caplog):
     from piezod.loop import keep_cpu_for_loop
 
     before = os.sched_getaffinity(0)
     assert keep_cpu_for_loop(-1) == "not asked"
-    assert keep_cpu_for_loop(max(before) + 1000) == "refused"
-    assert "is not one this process may use" in caplog.text
+    assert keep_cpu_for_loop((os.cpu_count() or 1) + 1000) == "refused"
+    assert "there is no CPU" in caplog.text
     assert os.sched_getaffinity(0) == before
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs")
+def test_a_process_already_kept_off_the_loop_cpu_reports_it_in_force():
+    # A parent (the load benchmark, a lab's launcher) that keeps the CPU for the loop hands
+    # down a mask without it; the daemon's threads are off that CPU, so that is "in force".
+    a, b = sorted(os.sched_getaffinity(0))[:2]
+    code = ("import os; from piezod.loop import keep_cpu_for_loop; "
+            f"os.sched_setaffinity(0, {{{a}}}); "
+            f"print(keep_cpu_for_loop({b}), sorted(os.sched_getaffinity(0)))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       timeout=30, cwd=tempfile.gettempdir())
+    assert r.returncode == 0, r.stderr
+    assert r.stdout == f"in force [{a}]\n"
