@@ -153,12 +153,14 @@ def bench_loop(rate: float = 1000.0, seconds: float = 5.0, rt_priority: int = 0,
 
 def bench_loop_load(rate: float = 1000.0, seconds: float = 10.0,
                     rt_priority: int = 0, mlock: bool = False, cpu: int = -1,
-                    spin: float = 0.0) -> dict[str, Any]:
+                    spin: float = 0.0, rounds: int = 3) -> dict[str, Any]:
     """The daemon (a subprocess) unloaded, then while 4 subscribers read its telemetry and a
-    client uploads a 1,000,000-sample trajectory and polls status at 100 Hz.  Period error
-    from the daemon's own per-tick lateness record; also the status round trip.  With `cpu`
-    set the daemon keeps that CPU for its loop, and the clients stay off it as well (as a
-    lab would keep other work off the loop's CPU)."""
+    client uploads 1,000,000-sample trajectories and polls status at 100 Hz; `rounds` times
+    in turn, `seconds` each, so that a drift of this shared machine falls on both conditions.
+    Period error from the daemon's own per-tick lateness record; the p99 of each condition is
+    the median of its rounds' p99s.  Also the status round trip under load.  With `cpu` set
+    the daemon keeps that CPU for its loop, and the clients stay off it as well (as a lab
+    would keep other work off the loop's CPU)."""
     import tempfile
     import threading
     import time as _time
@@ -194,47 +196,65 @@ def bench_loop_load(rate: float = 1000.0, seconds: float = 10.0,
                     "max_us": float(err.max()), "misses": int(np.sum(late > 1.0 / rate)),
                     "ticks": int(len(late))}
 
-        rt = main.status()["timing"]["rt"]
-        unloaded = stats(late_over(seconds))
-        stop = threading.Event()
-        got = [0] * 4
         rtt: list[float] = []
+        got = [0] * 4
+        x = 15e-6 + 1e-6 * np.sin(np.arange(1_000_000) / rate * 2 * np.pi * 0.5)
 
-        def subscriber(k: int) -> None:
-            with Client(runtime_dir=rd) as s:
-                for b in s.subscribe(timeout=5.0):
-                    got[k] += len(b.data)
-                    if stop.is_set():
-                        break
+        def loaded_round() -> dict[str, Any]:
+            stop = threading.Event()
 
-        def uploader() -> None:
-            with Client(runtime_dir=rd, timeout=60.0) as u:
-                x = 15e-6 + 1e-6 * np.sin(np.arange(1_000_000) / rate * 2 * np.pi * 0.5)
-                while not stop.is_set():
-                    u.load_trajectory(x=x)
+            def subscriber(k: int) -> None:
+                with Client(runtime_dir=rd) as s:
+                    for b in s.subscribe(timeout=5.0):
+                        got[k] += len(b.data)
+                        if stop.is_set():
+                            break
 
-        def poller() -> None:
-            with Client(runtime_dir=rd) as p:
-                while not stop.is_set():
-                    t0 = _time.perf_counter()
-                    p.status()
-                    rtt.append(_time.perf_counter() - t0)
-                    _time.sleep(0.01)
+            def uploader() -> None:
+                with Client(runtime_dir=rd, timeout=60.0) as u:
+                    while not stop.is_set():
+                        u.load_trajectory(x=x)
 
-        threads = [threading.Thread(target=subscriber, args=(k,)) for k in range(4)]
-        threads += [threading.Thread(target=uploader), threading.Thread(target=poller)]
-        for t in threads:
-            t.start()
-        _time.sleep(0.5)
-        loaded = stats(late_over(seconds))
-        stop.set()
-        for t in threads:
-            t.join(30)
+            def poller() -> None:
+                with Client(runtime_dir=rd) as p:
+                    while not stop.is_set():
+                        t0 = _time.perf_counter()
+                        p.status()
+                        rtt.append(_time.perf_counter() - t0)
+                        _time.sleep(0.01)
+
+            threads = [threading.Thread(target=subscriber, args=(k,)) for k in range(4)]
+            threads += [threading.Thread(target=uploader), threading.Thread(target=poller)]
+            for t in threads:
+                t.start()
+            _time.sleep(0.5)
+            st = stats(late_over(seconds))
+            stop.set()
+            for t in threads:
+                t.join(60)
+            _time.sleep(0.5)     # the daemon's queues drain before the next unloaded round
+            return st
+
+        rt = main.status()["timing"]["rt"]
+        per: dict[str, list[dict[str, Any]]] = {"unloaded": [], "loaded": []}
+        for _ in range(rounds):
+            per["unloaded"].append(stats(late_over(seconds)))
+            per["loaded"].append(loaded_round())
         main.call("shutdown")
         main.close()
         proc.wait(timeout=20)
+
+        def combined(rs: list[dict[str, Any]]) -> dict[str, Any]:
+            return {"p50_us": float(np.median([r["p50_us"] for r in rs])),
+                    "p99_us": float(np.median([r["p99_us"] for r in rs])),
+                    "max_us": max(r["max_us"] for r in rs),
+                    "misses": sum(r["misses"] for r in rs), "ticks": sum(r["ticks"] for r in rs),
+                    "p99_us_per_round": [r["p99_us"] for r in rs]}
+
+        unloaded, loaded = combined(per["unloaded"]), combined(per["loaded"])
         r = np.array(rtt) * 1e3
-        return {"rate_hz": rate, "seconds": seconds, "unloaded": unloaded, "loaded": loaded,
+        return {"rate_hz": rate, "seconds": seconds, "rounds": rounds,
+                "unloaded": unloaded, "loaded": loaded,
                 "rt": {**rt, "clients_off_cpu": clients_off},
                 "p99_ratio": loaded["p99_us"] / max(unloaded["p99_us"], 1e-3),
                 "status_rtt_ms": {"p50": float(np.median(r)), "p99": float(np.percentile(r, 99)),

@@ -99,7 +99,7 @@ def _cmd_experiments(a: argparse.Namespace) -> int:
 
 
 def _period_line(name: str, v: dict, width: int) -> str:
-    return (f"  {name:{width}s} p50 {v['p50_us']:8.1f} us  p99 {v['p99_us']:8.1f} us  "
+    return (f"  {name:{width}s} p50 {v['p50_us']:8.3g} us  p99 {v['p99_us']:8.3g} us  "
             f"max {v['max_us']:9.1f} us  misses {v['misses']:6d} / {v['ticks']}")
 
 
@@ -125,9 +125,11 @@ def _show_loop(r: dict) -> None:
 
 
 def _show_loop_load(r: dict) -> None:
-    print(f"daemon at {r['rate_hz']:g} Hz, {r['seconds']:g} s each, period error:")
+    print(f"daemon at {r['rate_hz']:g} Hz, {r['rounds']} rounds of {r['seconds']:g} s unloaded "
+          f"then loaded, period error (p50, p99: median of the rounds; max, misses: all):")
     for k in ("unloaded", "loaded"):
-        print(_period_line(k, r[k], 9))
+        print(_period_line(k, r[k], 9) + "   p99 per round: "
+              + ", ".join(f"{v:.3g}" for v in r[k]["p99_us_per_round"]) + " us")
     print(f"  loaded p99 / unloaded p99 = {r['p99_ratio']:.2f}  (4 subscribers, "
           f"1e6-sample uploads, status at 100 Hz)")
     q = r["status_rtt_ms"]
@@ -201,7 +203,7 @@ def _cmd_bench(a: argparse.Namespace) -> int:
         "loop": (lambda: _bench_loop_repeated(a), _show_loop),
         "loop-load": (lambda: bench.bench_loop_load(
             rate=a.rate or 1000.0, seconds=a.seconds or 5.0, rt_priority=a.rt_priority,
-            mlock=a.mlock, cpu=a.cpu, spin=a.spin), _show_loop_load),
+            mlock=a.mlock, cpu=a.cpu, spin=a.spin, rounds=a.repeats or 3), _show_loop_load),
         "apt": (lambda: bench_apt.bench_apt(seconds=min(a.seconds or 5.0, 30.0),
                                             rt_priority=a.rt_priority or 50), _show_apt),
         "identify": (bench_identify.bench_identify, _show_identify),
@@ -666,7 +668,8 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--load", action="store_true",
                    help="loop: a daemon subprocess, unloaded and under client load")
     b.add_argument("--repeats", type=_positive(int, "--repeats"),
-                   help="core: runs (default 7); loop: runs (default 3)")
+                   help="core: runs (default 7); loop: runs (default 3); loop --load: "
+                        "rounds of unloaded then loaded (default 3)")
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=_cmd_bench)
     return p

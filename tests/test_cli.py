@@ -6,6 +6,7 @@ import sys
 import tempfile
 
 import numpy as np
+import pytest
 
 
 def piezod(*args, check=True):
@@ -67,6 +68,19 @@ def test_bench_core_json():
     assert {"step_ns", "python_step_ns", "speedup", "realtime_factor"} <= set(r)
     assert r["step_ns"] > 0 and r["speedup"] > 1 and r["realtime_factor"] > 1
     assert 0 < r["plant_ns_per_tick"] < r["batch_ns_per_tick"]
+
+
+def test_bench_loop_load_alternates_rounds_and_takes_the_median_p99():
+    r = json.loads(piezod("bench", "loop", "--load", "--seconds", "0.3", "--repeats", "2",
+                          "--json").stdout)
+    assert r["rounds"] == 2
+    for k in ("unloaded", "loaded"):
+        per = r[k]["p99_us_per_round"]
+        assert len(per) == 2 and r[k]["ticks"] == 2 * 300
+        assert r[k]["p99_us"] == pytest.approx(float(np.median(per)))
+        assert 0 <= r[k]["p50_us"] <= r[k]["max_us"] and max(per) <= r[k]["max_us"]
+    assert r["p99_ratio"] == pytest.approx(r["loaded"]["p99_us"] / r["unloaded"]["p99_us"])
+    assert min(r["subscriber_rows"]) > 0 and r["status_rtt_ms"]["n"] > 0
 
 
 def test_plot_cli_draws_a_recorded_file_and_refuses_others(tmp_path):
