@@ -76,6 +76,24 @@ def keep_cpu_for_loop(cpu: int) -> str:
     return "in force"
 
 
+def numpy_hugepages_off() -> str:
+    """Stop numpy advising the kernel to back its large arrays (4 MB and up) with huge pages.
+    The kernel's khugepaged then collapses them, on any CPU, the loop's too, and a
+    non-preemptible kernel lets it hold that CPU for milliseconds (seen in ftrace under a
+    stream of 1e6-sample uploads).  The documented switch is NUMPY_MADVISE_HUGEPAGE=0, read
+    when numpy is imported, which the daemon is past; this is the function it sets."""
+    try:
+        from numpy._core import multiarray
+    except ImportError:          # numpy 1.x
+        from numpy.core import multiarray  # type: ignore[no-redef]
+    setter = getattr(multiarray, "_set_madvise_hugepage", None)
+    if setter is None:
+        log.warning("cannot stop numpy's huge-page advice: this numpy has no switch for it")
+        return "refused"
+    setter(False)
+    return "in force"
+
+
 @dataclass(frozen=True)
 class LoopConfig:
     rate: float = 1000.0            # Hz
@@ -123,11 +141,15 @@ class RtLoop:
         self._thread: threading.Thread | None = None
         self.ticks_run = 0
         self.others_off_cpu = "not asked"
+        self.numpy_hugepages_off = "not asked"
 
     # -- life cycle
     def start(self) -> None:
-        """Start the loop thread; with rt_cpu set, the rest of the process leaves that CPU."""
+        """Start the loop thread; with rt_cpu set, the rest of the process leaves that CPU;
+        asked for real time, numpy stops advising huge pages (see numpy_hugepages_off)."""
         self.others_off_cpu = keep_cpu_for_loop(self.cfg.rt_cpu)
+        if self.cfg.rt_cpu >= 0 or self.cfg.rt_priority > 0:
+            self.numpy_hugepages_off = numpy_hugepages_off()
 
         def run() -> None:
             self.ticks_run = lib.pz_loop_run(self.L)   # cffi releases the GIL here
@@ -216,6 +238,7 @@ class RtLoop:
                                "compute_max_us": self.L.compute_max_ns / 1e3,
                                "rt": {**rt_settings(self.L.rt_status),
                                       "others_off_cpu": self.others_off_cpu,
+                                      "numpy_hugepages_off": self.numpy_hugepages_off,
                                       "spin_us": self.L.spin_ns / 1e3}}
         if n:
             c = np.cumsum(hist)

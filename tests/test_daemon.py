@@ -327,6 +327,14 @@ def test_a_pinned_loop_has_its_cpu_to_itself_and_spins_to_its_deadlines(tmp_path
             time.sleep(1.0)   # the measuring window, not a wait for something to happen
             share = (_cpu_seconds(proc.pid, loop_tid) - cpu0) / (time.monotonic() - t0)
             assert 0.05 < share < 0.9
+            # numpy no longer advises huge pages for the daemon's large arrays (a stored
+            # 600,000-sample trajectory is 3 x 4.8 MB), so khugepaged has none of its memory
+            # to collapse on the loop's CPU: no mapping carries the kernel's "hg" flag
+            assert rt["numpy_hugepages_off"] == "in force"
+            c.load_trajectory(x=np.full(600_000, 12e-6))
+            with open(f"/proc/{proc.pid}/smaps") as f:
+                flags = [x.split()[1:] for x in f if x.startswith("VmFlags:")]
+            assert flags and not any("hg" in fl for fl in flags)
     finally:
         stop_daemon(proc)
 
