@@ -257,7 +257,13 @@ def run_closed_loop(plant: Plant, ctrl: Controller, xd: np.ndarray, xd1: np.ndar
     n = len(xd)
     if not (len(xd1) == n and len(xd2) == n):
         raise ValueError("x_d, x_d' and x_d'' must have the same length")
-    bufs = {k: np.empty(n) for k in ("x", "x_true", "e", "s", "u", "h", "p_est")}
+    # one block for the seven signals (rows of it): a fresh array is paid for in page faults
+    # as C first writes it, and one large block is eligible for huge pages (numpy asks for
+    # them from 4 MB), where seven 1 MB arrays are not.  The paper's 15 s sine at 10 kHz
+    # here: 197 ns per tick with seven arrays, 166 with the block, 158 into reused arrays.
+    names = ("x", "x_true", "e", "s", "u", "h", "p_est")
+    block = np.empty((len(names), n))
+    bufs = dict(zip(names, block))
     tr = ffi.new("pz_trace *")
     for k, a in bufs.items():
         setattr(tr, k, _ptr(a))
