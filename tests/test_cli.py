@@ -29,7 +29,8 @@ def test_simulate_json_and_files(tmp_path):
     d = np.load(out)
     assert len(d["e"]) == round(m["duration"] * 2000) and float(d["rate"]) == 2000.0
     assert json.loads(str(d["units"]))["u"] == "V"
-    assert np.sum(np.abs(d["e"])) / 2000.0 == m["iae"]
+    # the same sum, to rounding (numpy's pairwise sum follows the array's alignment)
+    assert np.sum(np.abs(d["e"])) / 2000.0 == pytest.approx(m["iae"], rel=1e-12)
     assert png.stat().st_size > 10000
 
 
