@@ -95,8 +95,8 @@ typedef struct {
     double phi[9], gam[9];    /* exact step of one substep: states (x, v, creep), inputs
                                  (curve(u), h, force), row-major */
     unsigned long long rng;
-    int has_spare;
-    double spare;
+    double zig_x[129];        /* ziggurat of the sensor noise: layer widths (standard */
+    double zig_r[128];        /* deviates) and the inner share of each layer */
     double ahead[64];         /* sensor noise drawn ahead, m (PZ_NOISE_BLOCK) */
     int ahead_n, ahead_i;     /* samples in it, next one */
 } pz_plant;

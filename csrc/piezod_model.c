@@ -335,6 +335,8 @@ static void plant_transition(pz_plant *pl)
         }
 }
 
+static void zig_init(pz_plant *pl);   /* the noise generator's tables, below */
+
 int pz_plant_init(pz_plant *pl, const pz_plant_params *p, double T, double u0,
                   unsigned long long seed)
 {
@@ -354,8 +356,7 @@ int pz_plant_init(pz_plant *pl, const pz_plant_params *p, double T, double u0,
     pl->head = 0;
     plant_transition(pl);
     pl->rng = seed ^ 0x9E3779B97F4A7C15ULL;
-    pl->has_spare = 0;
-    pl->spare = 0.0;
+    zig_init(pl);
     pl->ahead_n = pl->ahead_i = 0;
     return PZ_OK;
 }
@@ -368,23 +369,59 @@ static unsigned long long splitmix(unsigned long long *s)
     return z ^ (z >> 31);
 }
 
-/* standard normal deviates by Marsaglia's polar method (no trigonometry), two per draw */
+/* Standard normal deviates by the ziggurat method (Marsaglia and Tsang, 2000) in the form
+ * of Doornik (2005), with 128 layers of equal area V under exp(-x^2/2): layer 0 is the
+ * base with the tail beyond R, layer i >= 1 spans |x| < zig_x[i] and lies wholly under the
+ * curve for |x| < zig_x[i + 1].  One 64-bit draw gives the layer (its low 7 bits) and a
+ * uniform u in [-1, 1) (its top 53 bits); u zig_x[i] is accepted at once with probability
+ * zig_r[i] = zig_x[i + 1] / zig_x[i] (98.8 % of draws overall), else the wedge or the
+ * tail is sampled exactly.  The polar method it replaces spent a logarithm, a square root
+ * and a division on each pair: 30 of the batch's 150 ns per tick. */
+#define ZIG_R 3.442619855899          /* start of the tail */
+#define ZIG_V 9.91256303526217e-3     /* area of each layer */
+
+static void zig_init(pz_plant *pl)
+{
+    double f = exp(-0.5 * ZIG_R * ZIG_R);
+    pl->zig_x[0] = ZIG_V / f;         /* the base: its rectangle and the tail's area */
+    pl->zig_x[1] = ZIG_R;
+    pl->zig_x[128] = 0.0;
+    for (int i = 2; i < 128; i++) {
+        pl->zig_x[i] = sqrt(-2.0 * log(ZIG_V / pl->zig_x[i - 1] + f));
+        f = exp(-0.5 * pl->zig_x[i] * pl->zig_x[i]);
+    }
+    for (int i = 0; i < 128; i++)
+        pl->zig_r[i] = pl->zig_x[i + 1] / pl->zig_x[i];
+}
+
+static double uniform01(pz_plant *pl)     /* in (0, 1]: fit for a logarithm */
+{
+    return ((splitmix(&pl->rng) >> 11) + 1) * (1.0 / 9007199254740992.0);
+}
+
 static double gauss(pz_plant *pl)
 {
-    if (pl->has_spare) {
-        pl->has_spare = 0;
-        return pl->spare;
+    for (;;) {
+        unsigned long long z = splitmix(&pl->rng);
+        int i = (int)(z & 0x7F);
+        double u = (z >> 11) * (2.0 / 9007199254740992.0) - 1.0;
+        if (fabs(u) < pl->zig_r[i])
+            return u * pl->zig_x[i];
+        if (i == 0) {                  /* the tail beyond R (Marsaglia, 1964) */
+            double x, y;
+            do {
+                x = log(uniform01(pl)) / ZIG_R;
+                y = log(uniform01(pl));
+            } while (-2.0 * y < x * x);
+            return u < 0.0 ? x - ZIG_R : ZIG_R - x;
+        }
+        /* the wedge between layers i and i + 1: accept under the curve */
+        double x = u * pl->zig_x[i];
+        double f0 = exp(-0.5 * (pl->zig_x[i] * pl->zig_x[i] - x * x));
+        double f1 = exp(-0.5 * (pl->zig_x[i + 1] * pl->zig_x[i + 1] - x * x));
+        if (f1 + uniform01(pl) * (f0 - f1) < 1.0)
+            return x;
     }
-    double a, b, r;
-    do {
-        a = (splitmix(&pl->rng) >> 11) * (2.0 / 9007199254740992.0) - 1.0;
-        b = (splitmix(&pl->rng) >> 11) * (2.0 / 9007199254740992.0) - 1.0;
-        r = a * a + b * b;
-    } while (r >= 1.0 || r == 0.0);
-    double f = sqrt(-2.0 * log(r) / r);
-    pl->spare = b * f;
-    pl->has_spare = 1;
-    return a * f;
 }
 
 double pz_plant_measure(pz_plant *pl)

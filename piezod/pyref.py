@@ -206,7 +206,7 @@ class PyPlant:
         self.line = [self.u] * opts.delay_ticks
         self._transition(model, opts)
         self.rng = (seed ^ 0x9E3779B97F4A7C15) & _MASK
-        self.spare: float | None = None
+        self._zig_init()
 
     def _transition(self, m: ModelParams, o: PlantOptions) -> None:
         """Exact step of one substep (scipy's Pade expm, not the C core's Taylor series)."""
@@ -237,20 +237,42 @@ class PyPlant:
         z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & _MASK
         return z ^ (z >> 31)
 
+    _ZIG_R, _ZIG_V = 3.442619855899, 9.91256303526217e-3
+
+    def _zig_init(self) -> None:
+        """The ziggurat's 128 layers of equal area under exp(-x^2/2) (Doornik, 2005)."""
+        R, V = self._ZIG_R, self._ZIG_V
+        f = math.exp(-0.5 * R * R)
+        x = [V / f, R] + [0.0] * 127
+        for i in range(2, 128):
+            x[i] = math.sqrt(-2.0 * math.log(V / x[i - 1] + f))
+            f = math.exp(-0.5 * x[i] * x[i])
+        self.zig_x = x
+        self.zig_r = [x[i + 1] / x[i] for i in range(128)]
+
+    def _uniform01(self) -> float:
+        return ((self._next() >> 11) + 1) * (1.0 / 9007199254740992.0)
+
     def _gauss(self) -> float:
-        # Marsaglia's polar method, as in the C plant
-        if self.spare is not None:
-            g, self.spare = self.spare, None
-            return g
+        # the ziggurat method, as in the C plant
+        X, Rt, R = self.zig_x, self.zig_r, self._ZIG_R
         while True:
-            a = (self._next() >> 11) * (2.0 / 9007199254740992.0) - 1.0
-            b = (self._next() >> 11) * (2.0 / 9007199254740992.0) - 1.0
-            r = a * a + b * b
-            if 0.0 < r < 1.0:
-                break
-        f = math.sqrt(-2.0 * math.log(r) / r)
-        self.spare = b * f
-        return a * f
+            z = self._next()
+            i = z & 0x7F
+            u = (z >> 11) * (2.0 / 9007199254740992.0) - 1.0
+            if abs(u) < Rt[i]:
+                return u * X[i]
+            if i == 0:
+                while True:
+                    x = math.log(self._uniform01()) / R
+                    y = math.log(self._uniform01())
+                    if not -2.0 * y < x * x:
+                        return x - R if u < 0.0 else R - x
+            x = u * X[i]
+            f0 = math.exp(-0.5 * (X[i] * X[i] - x * x))
+            f1 = math.exp(-0.5 * (X[i + 1] * X[i + 1] - x * x))
+            if f1 + self._uniform01() * (f0 - f1) < 1.0:
+                return x
 
     def measure(self) -> float:
         y = self.x

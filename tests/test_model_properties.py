@@ -135,3 +135,24 @@ def test_the_laws_inverse_is_the_curves_inverse(pk4, u0, steps):
         want = min(max(u, c.u_min), c.u_max)
         got = ct.step(x0, c(u), 0.0, 0.0)
         assert got == pytest.approx(want, abs=1e-9)
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_sensor_noise_is_normal_with_the_rms_asked_for(pk4, seed):
+    # the plant at rest, open loop: the measurements minus the true position are the noise.
+    # 2e6 samples: an error of the ziggurat's wedges that adds 0.6 % of mass (accepting every
+    # wedge draw) moves the std by 0.5 % and the excess kurtosis by 0.03, which fail here
+    from scipy import stats
+
+    rms, n = 2e-9, 2_000_000
+    pl = core.Plant(pk4.plant, PlantOptions(noise_rms=rms), 10000.0, x0=10e-6, seed=seed)
+    x_meas, x_true, _ = core.run_open_loop(pl, np.full(n, pl.u0))
+    z = (x_meas - x_true) / rms
+    assert abs(z.mean()) < 5 / math.sqrt(n)              # 5 standard errors
+    assert z.std() == pytest.approx(1.0, abs=4 / math.sqrt(2 * n))
+    assert abs(stats.kurtosis(z)) < 6 * math.sqrt(24 / n)
+    assert stats.kstest(z, "norm").pvalue > 1e-3
+    # the tail beyond the ziggurat's base (R = 3.4426), drawn by its own method
+    beyond = np.mean(np.abs(z) > 3.442619855899)
+    assert beyond == pytest.approx(2 * stats.norm.sf(3.442619855899), rel=0.15)
+    assert np.mean(z > 0) == pytest.approx(0.5, abs=5 * 0.5 / math.sqrt(n))
