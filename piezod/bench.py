@@ -240,6 +240,11 @@ def bench_loop_load(rate: float = 1000.0, seconds: float = 10.0,
         for _ in range(rounds):
             per["unloaded"].append(stats(late_over(seconds)))
             per["loaded"].append(loaded_round())
+        rtt0: list[float] = []        # the status round trip without the load, back to back
+        for _ in range(500):
+            t0 = _time.perf_counter()
+            main.status()
+            rtt0.append(_time.perf_counter() - t0)
         main.call("shutdown")
         main.close()
         proc.wait(timeout=20)
@@ -252,13 +257,15 @@ def bench_loop_load(rate: float = 1000.0, seconds: float = 10.0,
                     "p99_us_per_round": [r["p99_us"] for r in rs]}
 
         unloaded, loaded = combined(per["unloaded"]), combined(per["loaded"])
-        r = np.array(rtt) * 1e3
+        def rtt_ms(v: list[float]) -> dict[str, Any]:
+            r = np.array(v) * 1e3
+            return {"p50": float(np.median(r)), "p99": float(np.percentile(r, 99)), "n": len(r)}
+
         return {"rate_hz": rate, "seconds": seconds, "rounds": rounds,
                 "unloaded": unloaded, "loaded": loaded,
                 "rt": {**rt, "clients_off_cpu": clients_off},
                 "p99_ratio": loaded["p99_us"] / max(unloaded["p99_us"], 1e-3),
-                "status_rtt_ms": {"p50": float(np.median(r)), "p99": float(np.percentile(r, 99)),
-                                  "n": int(len(r))},
+                "status_rtt_ms": rtt_ms(rtt), "status_rtt_unloaded_ms": rtt_ms(rtt0),
                 "subscriber_rows": got}
     finally:
         if proc.poll() is None:

@@ -125,15 +125,17 @@ def _show_loop(r: dict) -> None:
 
 
 def _show_loop_load(r: dict) -> None:
-    print(f"daemon at {r['rate_hz']:g} Hz, {r['rounds']} rounds of {r['seconds']:g} s unloaded "
+    print(f"daemon at {r['rate_hz']:g} Hz, {r['rounds']} round{'s' * (r['rounds'] != 1)} of {r['seconds']:g} s unloaded "
           f"then loaded, period error (p50, p99: median of the rounds; max, misses: all):")
     for k in ("unloaded", "loaded"):
         print(_period_line(k, r[k], 9) + "   p99 per round: "
               + ", ".join(f"{v:.3g}" for v in r[k]["p99_us_per_round"]) + " us")
     print(f"  loaded p99 / unloaded p99 = {r['p99_ratio']:.2f}  (4 subscribers, "
           f"1e6-sample uploads, status at 100 Hz)")
-    q = r["status_rtt_ms"]
-    print(f"  status round trip: median {q['p50']:.2f} ms, p99 {q['p99']:.2f} ms ({q['n']} calls)")
+    for k, what in (("status_rtt_unloaded_ms", "unloaded"), ("status_rtt_ms", "under load")):
+        q = r[k]
+        print(f"  status round trip {what}: median {q['p50']:.2f} ms, p99 {q['p99']:.2f} ms "
+              f"({q['n']} calls)")
     print(f"  real-time settings: {r['rt']}")
 
 

@@ -82,6 +82,8 @@ def test_bench_loop_load_alternates_rounds_and_takes_the_median_p99():
         assert 0 <= r[k]["p50_us"] <= r[k]["max_us"] and max(per) <= r[k]["max_us"]
     assert r["p99_ratio"] == pytest.approx(r["loaded"]["p99_us"] / r["unloaded"]["p99_us"])
     assert min(r["subscriber_rows"]) > 0 and r["status_rtt_ms"]["n"] > 0
+    q = r["status_rtt_unloaded_ms"]
+    assert q["n"] == 500 and 0 < q["p50"] <= q["p99"]
 
 
 def test_plot_cli_draws_a_recorded_file_and_refuses_others(tmp_path):
