@@ -125,8 +125,9 @@ def _show_loop(r: dict) -> None:
 
 
 def _show_loop_load(r: dict) -> None:
-    print(f"daemon at {r['rate_hz']:g} Hz, {r['rounds']} round{'s' * (r['rounds'] != 1)} of {r['seconds']:g} s unloaded "
-          f"then loaded, period error (p50, p99: median of the rounds; max, misses: all):")
+    rounds = f"{r['rounds']} round{'s' * (r['rounds'] != 1)}"
+    print(f"daemon at {r['rate_hz']:g} Hz, {rounds} of {r['seconds']:g} s unloaded then loaded, "
+          f"period error (p50, p99: median of the rounds; max, misses: all):")
     for k in ("unloaded", "loaded"):
         print(_period_line(k, r[k], 9) + "   p99 per round: "
               + ", ".join(f"{v:.3g}" for v in r[k]["p99_us_per_round"]) + " us")
