@@ -257,10 +257,11 @@ def run_closed_loop(plant: Plant, ctrl: Controller, xd: np.ndarray, xd1: np.ndar
     n = len(xd)
     if not (len(xd1) == n and len(xd2) == n):
         raise ValueError("x_d, x_d' and x_d'' must have the same length")
-    # one block for the seven signals (rows of it): a fresh array is paid for in page faults
-    # as C first writes it, and one large block is eligible for huge pages (numpy asks for
-    # them from 4 MB), where seven 1 MB arrays are not.  The paper's 15 s sine at 10 kHz
-    # here: 197 ns per tick with seven arrays, 166 with the block, 158 into reused arrays.
+    # one block for the seven signals (rows of it).  C writing fresh memory pays a page
+    # fault per 4 kB.  Seven 1 MB arrays went back to the kernel after each run and were
+    # faulted in again on the next; one 8 MB block malloc keeps for the next run, and when
+    # it is fresh numpy asks huge pages for it (from 4 MB).  bench core (the 15 s sine at
+    # 10 kHz, repeated runs): 197 ns per tick with seven arrays, 166 with the block.
     names = ("x", "x_true", "e", "s", "u", "h", "p_est")
     block = np.empty((len(names), n))
     bufs = dict(zip(names, block))
