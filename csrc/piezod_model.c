@@ -374,9 +374,9 @@ static unsigned long long splitmix(unsigned long long *s)
  * base with the tail beyond R, layer i >= 1 spans |x| < zig_x[i] and lies wholly under the
  * curve for |x| < zig_x[i + 1].  One 64-bit draw gives the layer (its low 7 bits) and a
  * uniform u in [-1, 1) (its top 53 bits); u zig_x[i] is accepted at once with probability
- * zig_r[i] = zig_x[i + 1] / zig_x[i] (98.8 % of draws overall), else the wedge or the
+ * zig_r[i] = zig_x[i + 1] / zig_x[i] (97.2 % of draws overall), else the wedge or the
  * tail is sampled exactly.  The polar method it replaces spent a logarithm, a square root
- * and a division on each pair: 30 of the batch's 150 ns per tick. */
+ * and a division on each pair: 15-16 ns of each plant tick, where this takes 6-7. */
 #define ZIG_R 3.442619855899          /* start of the tail */
 #define ZIG_V 9.91256303526217e-3     /* area of each layer */
 

@@ -158,9 +158,10 @@ def bench_loop_load(rate: float = 1000.0, seconds: float = 10.0,
     client uploads 1,000,000-sample trajectories and polls status at 100 Hz; `rounds` times
     in turn, `seconds` each, so that a drift of this shared machine falls on both conditions.
     Period error from the daemon's own per-tick lateness record; the p99 of each condition is
-    the median of its rounds' p99s.  Also the status round trip under load.  With `cpu` set
-    the daemon keeps that CPU for its loop, and the clients stay off it as well (as a lab
-    would keep other work off the loop's CPU)."""
+    the median of its rounds' p99s.  Also the status round trip, under load and without it
+    (500 calls back to back after the rounds).  With `cpu` set the daemon keeps that CPU for
+    its loop, and the clients stay off it as well (as a lab would keep other work off the
+    loop's CPU)."""
     import tempfile
     import threading
     import time as _time
@@ -257,6 +258,7 @@ def bench_loop_load(rate: float = 1000.0, seconds: float = 10.0,
                     "p99_us_per_round": [r["p99_us"] for r in rs]}
 
         unloaded, loaded = combined(per["unloaded"]), combined(per["loaded"])
+
         def rtt_ms(v: list[float]) -> dict[str, Any]:
             r = np.array(v) * 1e3
             return {"p50": float(np.median(r)), "p99": float(np.percentile(r, 99)), "n": len(r)}
