@@ -149,6 +149,8 @@ typedef struct {
     double u_prev, h_prev;   /* applied voltage and model h one tick before, V, m */
     double u_sol;            /* last inverse the law solved for (in the drive range), V */
     double x_last;           /* last measured position, m */
+    double m_k, inv_delta, integ_lim;  /* from p, set with it: m/k (s^2), 1/delta (s/m),
+                                          delta/lambda2 (m s); divisions off the tick */
     int flags;               /* PZ_FLAG_* of the last step */
 } pz_ctrl;
 

@@ -66,11 +66,20 @@ int pz_ctrl_check(const pz_ctrl_params *p, double T)
     return PZ_OK;
 }
 
+/* the constants of the law that the tick would otherwise divide for, each time */
+static void set_params(pz_ctrl *c, const pz_ctrl_params *p)
+{
+    c->p = *p;
+    c->m_k = p->m / p->k;
+    c->inv_delta = 1.0 / p->delta;
+    c->integ_lim = p->lambda2 > 0.0 ? p->delta / p->lambda2 : INFINITY;
+}
+
 int pz_ctrl_init(pz_ctrl *c, const pz_ctrl_params *p, double T, double x0, double u0)
 {
     if (pz_ctrl_check(p, T) != PZ_OK || !isfinite(x0) || !isfinite(u0))
         return PZ_EINVAL;
-    c->p = *p;
+    set_params(c, p);
     c->T = T;
     c->u = clampd(u0, p->u_min, p->u_max);
     c->h = 0.0;
@@ -180,8 +189,10 @@ double pz_ctrl_step(pz_ctrl *c, double x, double xd, double xd1, double xd2)
         c->s = s;
         /* (1/d)[(b/k) x' + x - p_est/k + (m/k) a_d] + h/d, with the curve for d; with
          * p_est written out, x and x' cancel: w = F[curve(u) - h] + (m/k)(a_d - F[x]'') */
-        double w = c->fv.z[0] + (p->m / p->k) * (ad - xf2);
-        u_raw = solve_with_h(c, w) - p->eta * pz_switching(p->switching, s, p->delta);
+        double w = c->fv.z[0] + c->m_k * (ad - xf2);
+        double sw = p->switching == PZ_SW_SGN ? pz_switching(PZ_SW_SGN, s, p->delta)
+                                               : clampd(s * c->inv_delta, -1.0, 1.0);
+        u_raw = solve_with_h(c, w) - p->eta * sw;
         break;
     }
     default:                                     /* open loop: inverse curve feedforward */
@@ -222,10 +233,8 @@ double pz_ctrl_step(pz_ctrl *c, double x, double xd, double xd1, double xd2)
     }
     /* beyond |lambda2 integ| = delta the switching term is saturated whatever the integral
      * does: more would only wind up (after a large transient) and overshoot */
-    if (p->kind == PZ_CTRL_SMCPE_PID && p->switching == PZ_SW_SAT) {
-        double lim = p->delta / p->lambda2;
-        c->integ = clampd(c->integ, -lim, lim);
-    }
+    if (p->kind == PZ_CTRL_SMCPE_PID && p->switching == PZ_SW_SAT)
+        c->integ = clampd(c->integ, -c->integ_lim, c->integ_lim);
 
     /* the model h follows the voltage actually applied */
     c->u_prev = c->u;
@@ -252,7 +261,7 @@ int pz_ctrl_retune(pz_ctrl *c, const pz_ctrl_params *p, double x, double xd)
         return PZ_EINVAL;
     int old_kind = c->p.kind;
     double omega_old = c->p.filter_omega;
-    c->p = *p;
+    set_params(c, p);
     if (p->filter_omega != omega_old) {
         /* new coefficients, same states: the estimates stay continuous */
         double zx[3] = {c->fx.z[0], c->fx.z[1], c->fx.z[2]};

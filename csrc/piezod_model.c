@@ -92,8 +92,10 @@ static double one_minus_exp_over(double c, double w)
     double x = c * w;
     if (fabs(x) < 0.05) {
         double x2 = x * x, x4 = x2 * x2;
-        return w * (((1.0 - x / 2) + x2 * (1.0 / 6 - x / 24)) +
-                    x4 * (((1.0 / 120 - x / 720) + x2 * (1.0 / 5040 - x / 40320)) +
+        /* multiplied by reciprocals: x / 24 would be a division (exact rounding) */
+        return w * (((1.0 - x * 0.5) + x2 * (1.0 / 6 - x * (1.0 / 24))) +
+                    x4 * (((1.0 / 120 - x * (1.0 / 720)) +
+                           x2 * (1.0 / 5040 - x * (1.0 / 40320))) +
                           x4 * (1.0 / 362880)));
     }
     return -expm1(-x) / c;
@@ -455,13 +457,14 @@ void pz_plant_step(pz_plant *pl, double u_cmd)
     pl->h = pz_bw_advance(&p->bw, pl->h, u - pl->u);
     pl->u = u;
     const double drive = pz_curve_eval(&p->curve, u), h = pl->h;
-    const double dt = pl->T / p->substeps;
     const double *P = pl->phi, *G = pl->gam;
     double x = pl->x, v = pl->v, z = pl->creep;
     for (int i = 0; i < p->substeps; i++) {
         double force = p->p_const;
-        if (p->p_amp != 0.0)   /* held at the substep's midpoint */
+        if (p->p_amp != 0.0) {  /* held at the substep's midpoint */
+            double dt = pl->T / p->substeps;
             force += p->p_amp * sin(6.283185307179586 * p->p_freq * (pl->t + (i + 0.5) * dt));
+        }
         double xn = P[0] * x + P[1] * v + P[2] * z + G[0] * drive + G[1] * h + G[2] * force;
         double vn = P[3] * x + P[4] * v + P[5] * z + G[3] * drive + G[4] * h + G[5] * force;
         double zn = P[6] * x + P[7] * v + P[8] * z + G[6] * drive + G[7] * h + G[8] * force;

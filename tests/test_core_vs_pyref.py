@@ -57,3 +57,25 @@ def test_open_loop_plant_matches_python(paper):
     np.testing.assert_allclose(xm, got[:, 0], atol=1e-13, rtol=0)
     np.testing.assert_allclose(xt, got[:, 1], atol=1e-13, rtol=0)
     np.testing.assert_allclose(h, got[:, 2], atol=1e-15, rtol=0)
+
+
+def test_a_retuned_controller_runs_as_one_built_with_the_new_gains(pk4):
+    # the law keeps 1/delta and delta/lambda2 beside its parameters: a retune must renew
+    # them.  Retuned at rest before the first tick, a controller is the one built with the
+    # new gains, tick for tick; with the old gains the run differs.
+    import dataclasses
+
+    rate = 2000.0
+    t, xd, xd1, xd2 = references.make("sine").sample(rate)
+    g = default_gains("smcpe-pid")
+    g2 = dataclasses.replace(g, delta=0.5 * g.delta, lambda2=2.0 * g.lambda2)
+    runs = {}
+    for name, first, then in (("retuned", g, g2), ("built", g2, None), ("old", g, None)):
+        pl = core.Plant(pk4.plant, PlantOptions(noise_rms=2e-9), rate, x0=xd[0], seed=5)
+        ct = core.Controller(first, pk4.model, rate, xd[0], pl.u0)
+        if then is not None:
+            ct.retune(then, xd[0], xd[0])
+        runs[name] = core.run_closed_loop(pl, ct, xd, xd1, xd2)
+    np.testing.assert_array_equal(runs["retuned"].u, runs["built"].u)
+    np.testing.assert_array_equal(runs["retuned"].s, runs["built"].s)
+    assert np.max(np.abs(runs["old"].u - runs["built"].u)) > 1e-3
