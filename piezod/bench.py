@@ -45,14 +45,19 @@ def bench_core(repeats: int = 7, plant: str = "pk4fyc2", rate: float = 10000.0,
         c = core.Controller(cp, preset.model, rate, float(xd[0]), pl.u0)
         core.run_controller(c, x_meas, xd, xd1, xd2)
 
+    # the runs write into caller-owned arrays, as a sweep of runs would; fresh ones cost a
+    # page fault per 4 kB on first write, timed apart as batch_fresh_ns_per_tick
+    trace_out = np.empty((len(core.TRACE_SIGNALS), n))
+    open_out = np.empty((3, n))
+
     def plant_only() -> None:   # the same voltages, open loop: the batch's plant share
         p = core.Plant(preset.plant, opts, rate, x0=float(xd[0]), seed=1)
-        core.run_open_loop(p, u_applied)
+        core.run_open_loop(p, u_applied, out=open_out)
 
-    def batch() -> None:
+    def batch(out: np.ndarray | None = trace_out) -> None:
         p = core.Plant(preset.plant, opts, rate, x0=float(xd[0]), seed=1)
         c = core.Controller(cp, preset.model, rate, float(xd[0]), p.u0)
-        core.run_closed_loop(p, c, xd, xd1, xd2)
+        core.run_closed_loop(p, c, xd, xd1, xd2, out=out)
 
     m = min(python_steps, n)
     xs, r0, r1, r2 = (a[:m].tolist() for a in (x_meas, xd, xd1, xd2))
@@ -65,6 +70,7 @@ def bench_core(repeats: int = 7, plant: str = "pk4fyc2", rate: float = 10000.0,
 
     c_s = _median_time(c_steps, repeats)
     b_s = _median_time(batch, repeats)
+    bf_s = _median_time(lambda: batch(None), repeats)
     pl_s = _median_time(plant_only, repeats)
     p_s = _median_time(py_steps, max(3, repeats // 2))
     step_ns = c_s / n * 1e9
@@ -74,6 +80,7 @@ def bench_core(repeats: int = 7, plant: str = "pk4fyc2", rate: float = 10000.0,
         "python_step_ns": python_step_ns,
         "speedup": python_step_ns / step_ns,
         "batch_ns_per_tick": b_s / n * 1e9,
+        "batch_fresh_ns_per_tick": bf_s / n * 1e9,
         "plant_ns_per_tick": pl_s / n * 1e9,
         "realtime_factor": (n / rate) / b_s,
         "rate_hz": rate,

@@ -23,6 +23,7 @@ __all__ = [
     "curve_slope",
     "curve_inverse",
     "bw_advance",
+    "TRACE_SIGNALS",
     "switching",
     "Plant",
     "Controller",
@@ -248,23 +249,36 @@ def _ptr(a: np.ndarray):
     return ffi.cast("double *", ffi.from_buffer(a))
 
 
+TRACE_SIGNALS = ("x", "x_true", "e", "s", "u", "h", "p_est")
+
+
+def _out_rows(out: np.ndarray | None, names: tuple[str, ...], n: int) -> np.ndarray:
+    """The caller's array for one row per signal, checked, or a new one."""
+    shape = (len(names), n)
+    if out is None:
+        return np.empty(shape)
+    if not (isinstance(out, np.ndarray) and out.dtype == np.float64 and out.shape == shape
+            and out.flags.c_contiguous and out.flags.writeable):
+        got = f"{out.dtype} {out.shape}" if isinstance(out, np.ndarray) else type(out).__name__
+        raise ValueError(f"out must be a writeable C-contiguous float64 array of shape {shape} "
+                         f"(one row per signal of {', '.join(names)}); got {got}")
+    return out
+
+
 def run_closed_loop(plant: Plant, ctrl: Controller, xd: np.ndarray, xd1: np.ndarray,
-                    xd2: np.ndarray) -> Trace:
-    """Run plant + controller over the reference arrays (m, m/s, m/s^2), all in C."""
+                    xd2: np.ndarray, out: np.ndarray | None = None) -> Trace:
+    """Run plant + controller over the reference arrays (m, m/s, m/s^2), all in C.  The
+    signals are written into rows of `out`, a C-contiguous float64 array of shape
+    (len(TRACE_SIGNALS), n) the caller may pass to reuse (a sweep of runs), else a new one.
+    Fresh memory costs a page fault per 4 kB as C first writes it: on this project's VM up
+    to 25 ns more on a 150 ns tick at 10 kHz."""
     xd = np.ascontiguousarray(xd, dtype=np.float64)
     xd1 = np.ascontiguousarray(xd1, dtype=np.float64)
     xd2 = np.ascontiguousarray(xd2, dtype=np.float64)
     n = len(xd)
     if not (len(xd1) == n and len(xd2) == n):
         raise ValueError("x_d, x_d' and x_d'' must have the same length")
-    # one block for the seven signals (rows of it).  C writing fresh memory pays a page
-    # fault per 4 kB.  Seven 1 MB arrays went back to the kernel after each run and were
-    # faulted in again on the next; one 8 MB block malloc keeps for the next run, and when
-    # it is fresh numpy asks huge pages for it (from 4 MB).  bench core (the 15 s sine at
-    # 10 kHz, repeated runs): 197 ns per tick with seven arrays, 166 with the block.
-    names = ("x", "x_true", "e", "s", "u", "h", "p_est")
-    block = np.empty((len(names), n))
-    bufs = dict(zip(names, block))
+    bufs = dict(zip(TRACE_SIGNALS, _out_rows(out, TRACE_SIGNALS, n)))
     tr = ffi.new("pz_trace *")
     for k, a in bufs.items():
         setattr(tr, k, _ptr(a))
@@ -286,10 +300,12 @@ def run_controller(ctrl: Controller, x: np.ndarray, xd: np.ndarray, xd1: np.ndar
     return u
 
 
-def run_open_loop(plant: Plant, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Apply voltages u (V) tick by tick; returns measured x, true x and h (m)."""
+def run_open_loop(plant: Plant, u: np.ndarray, out: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Apply voltages u (V) tick by tick; returns measured x, true x and h (m), rows of
+    `out` (shape (3, n), as for run_closed_loop) when the caller passes one."""
     u = np.ascontiguousarray(u, dtype=np.float64)
     n = len(u)
-    xm, xt, h = np.empty(n), np.empty(n), np.empty(n)
+    xm, xt, h = _out_rows(out, ("x", "x_true", "h"), n)
     _check(lib.pz_run_open(plant.struct, _ptr(u), n, _ptr(xm), _ptr(xt), _ptr(h)), "open run")
     return xm, xt, h

@@ -69,6 +69,7 @@ def test_bench_core_json():
     assert {"step_ns", "python_step_ns", "speedup", "realtime_factor"} <= set(r)
     assert r["step_ns"] > 0 and r["speedup"] > 1 and r["realtime_factor"] > 1
     assert 0 < r["plant_ns_per_tick"] < r["batch_ns_per_tick"]
+    assert r["batch_fresh_ns_per_tick"] > 0
 
 
 def test_bench_loop_load_alternates_rounds_and_takes_the_median_p99():

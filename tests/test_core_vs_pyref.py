@@ -79,3 +79,31 @@ def test_a_retuned_controller_runs_as_one_built_with_the_new_gains(pk4):
     np.testing.assert_array_equal(runs["retuned"].u, runs["built"].u)
     np.testing.assert_array_equal(runs["retuned"].s, runs["built"].s)
     assert np.max(np.abs(runs["old"].u - runs["built"].u)) > 1e-3
+
+
+def test_runs_write_into_the_callers_arrays_or_refuse_them(pk4):
+    rate = 2000.0
+    t, xd, xd1, xd2 = references.make("ramp").sample(rate)
+    xd, xd1, xd2 = xd[:2000], xd1[:2000], xd2[:2000]
+    g = default_gains("smcpe-pid")
+
+    def pair():
+        pl = core.Plant(pk4.plant, PlantOptions(noise_rms=2e-9), rate, x0=xd[0], seed=2)
+        return pl, core.Controller(g, pk4.model, rate, xd[0], pl.u0)
+
+    fresh = core.run_closed_loop(*pair(), xd, xd1, xd2)
+    out = np.full((len(core.TRACE_SIGNALS), 2000), np.nan)
+    reused = core.run_closed_loop(*pair(), xd, xd1, xd2, out=out)
+    for k in core.TRACE_SIGNALS:
+        np.testing.assert_array_equal(getattr(reused, k), getattr(fresh, k))
+    np.testing.assert_array_equal(out[core.TRACE_SIGNALS.index("u")], fresh.u)
+    pl, ct = pair()
+    for bad in (np.empty((7, 1999)), np.empty((7, 2000), dtype=np.float32),
+                np.empty((2000, 7)).T, np.empty((7, 2000))[:, :].copy()[::-1], [[0.0]]):
+        with pytest.raises(ValueError, match="out must be a writeable C-contiguous float64"):
+            core.run_closed_loop(pl, ct, xd, xd1, xd2, out=bad)
+    assert pl.t == 0.0 and ct.u == pl.u0          # a refused array changes nothing
+    xm, xt, h = core.run_open_loop(pl, np.full(100, pl.u0), out=np.empty((3, 100)))
+    assert xt.shape == (100,) and np.all(np.isfinite(xm))
+    with pytest.raises(ValueError, match=r"shape \(3, 100\)"):
+        core.run_open_loop(pl, np.full(100, pl.u0), out=np.empty((7, 100)))
