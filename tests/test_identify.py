@@ -180,10 +180,13 @@ def test_interrupted_excitation_disables_the_output(tmp_path):
 
     proc = start_daemon(tmp_path)
     try:
+        # Ctrl-C's default action for the child, whatever this run inherited: a shell runs a
+        # background job with SIGINT ignored, and Python then leaves it ignored
         ex = subprocess.Popen([sys.executable, "-m", "piezod.cli", "excite", "--signal", "sine",
                                "--out", str(tmp_path / "x.npz"), "--runtime-dir", str(tmp_path)],
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                              cwd=tempfile.gettempdir())
+                              cwd=tempfile.gettempdir(),
+                              preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
         with Client(runtime_dir=tmp_path) as c:
             deadline = time.monotonic() + 20
             while not (c.status()["trajectory"] and c.status()["voltage"] > 20.0):
