@@ -269,7 +269,8 @@ def run_closed_loop(plant: Plant, ctrl: Controller, xd: np.ndarray, xd1: np.ndar
                     xd2: np.ndarray, out: np.ndarray | None = None) -> Trace:
     """Run plant + controller over the reference arrays (m, m/s, m/s^2), all in C.  The
     signals are written into rows of `out`, a C-contiguous float64 array of shape
-    (len(TRACE_SIGNALS), n) the caller may pass to reuse (a sweep of runs), else a new one.
+    (len(TRACE_SIGNALS), n) the caller may pass to reuse (a sweep of runs), else a new one;
+    the Trace's arrays are its rows, so a later run into the same block overwrites them.
     Fresh memory costs a page fault per 4 kB as C first writes it: on this project's VM up
     to 25 ns more on a 150 ns tick at 10 kHz."""
     xd = np.ascontiguousarray(xd, dtype=np.float64)
