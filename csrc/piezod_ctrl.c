@@ -96,11 +96,17 @@ int pz_ctrl_init(pz_ctrl *c, const pz_ctrl_params *p, double T, double x0, doubl
     return PZ_OK;
 }
 
-double pz_switching(int kind, double s, double delta)
+/* sgn(s), eq. (8), or sat(s / delta), eq. (9), given 1 / delta (the law keeps it) */
+static double switching_term(int kind, double s, double inv_delta)
 {
     if (kind == PZ_SW_SGN)
         return s > 0.0 ? 1.0 : (s < 0.0 ? -1.0 : 0.0);
-    return clampd(s / delta, -1.0, 1.0);
+    return clampd(s * inv_delta, -1.0, 1.0);
+}
+
+double pz_switching(int kind, double s, double delta)
+{
+    return switching_term(kind, s, 1.0 / delta);
 }
 
 /* The inverse of the cubic near u_p, the last tick's answer (targets move little from tick
@@ -190,9 +196,7 @@ double pz_ctrl_step(pz_ctrl *c, double x, double xd, double xd1, double xd2)
         /* (1/d)[(b/k) x' + x - p_est/k + (m/k) a_d] + h/d, with the curve for d; with
          * p_est written out, x and x' cancel: w = F[curve(u) - h] + (m/k)(a_d - F[x]'') */
         double w = c->fv.z[0] + c->m_k * (ad - xf2);
-        double sw = p->switching == PZ_SW_SGN ? pz_switching(PZ_SW_SGN, s, p->delta)
-                                               : clampd(s * c->inv_delta, -1.0, 1.0);
-        u_raw = solve_with_h(c, w) - p->eta * sw;
+        u_raw = solve_with_h(c, w) - p->eta * switching_term(p->switching, s, c->inv_delta);
         break;
     }
     default:                                     /* open loop: inverse curve feedforward */
