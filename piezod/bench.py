@@ -50,8 +50,8 @@ def bench_core(repeats: int = 7, plant: str = "pk4fyc2", rate: float = 10000.0,
     trace_out = np.empty((len(core.TRACE_SIGNALS), n))
     open_out = np.empty((3, n))
 
-    def plant_only() -> None:   # the same voltages, open loop: the batch's plant share
-        p = core.Plant(preset.plant, opts, rate, x0=float(xd[0]), seed=1)
+    def plant_only(o: PlantOptions = opts) -> None:   # the same voltages, open loop
+        p = core.Plant(preset.plant, o, rate, x0=float(xd[0]), seed=1)
         core.run_open_loop(p, u_applied, out=open_out)
 
     def batch(out: np.ndarray | None = trace_out) -> None:
@@ -72,6 +72,7 @@ def bench_core(repeats: int = 7, plant: str = "pk4fyc2", rate: float = 10000.0,
     b_s = _median_time(batch, repeats)
     bf_s = _median_time(lambda: batch(None), repeats)
     pl_s = _median_time(plant_only, repeats)
+    pq_s = _median_time(lambda: plant_only(PlantOptions()), repeats)   # without sensor noise
     p_s = _median_time(py_steps, max(3, repeats // 2))
     step_ns = c_s / n * 1e9
     python_step_ns = p_s / m * 1e9
@@ -82,6 +83,7 @@ def bench_core(repeats: int = 7, plant: str = "pk4fyc2", rate: float = 10000.0,
         "batch_ns_per_tick": b_s / n * 1e9,
         "batch_fresh_ns_per_tick": bf_s / n * 1e9,
         "plant_ns_per_tick": pl_s / n * 1e9,
+        "plant_noiseless_ns_per_tick": pq_s / n * 1e9,
         "realtime_factor": (n / rate) / b_s,
         "rate_hz": rate,
         "ticks": n,

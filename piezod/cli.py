@@ -111,6 +111,8 @@ def _show_core(r: dict) -> None:
           f"{r['realtime_factor']:.0f} x real time at {r['rate_hz']:g} Hz (target >= 1000 x)")
     print(f"  of which the plant    {r['plant_ns_per_tick']:8.1f} ns/tick (with its sensor noise; "
           f"the same voltages open loop)")
+    print(f"  the plant without noise {r['plant_noiseless_ns_per_tick']:6.1f} ns/tick (so the "
+          f"noise generator: {r['plant_ns_per_tick'] - r['plant_noiseless_ns_per_tick']:.1f} ns)")
     print(f"  into new arrays       {r['batch_fresh_ns_per_tick']:8.1f} ns/tick (a new block each "
           f"run, its page faults included; above: the caller's block, reused)")
     print(f"medians of {r['repeats']} runs of {r['ticks']} ticks; {r['substeps']} plant substeps/tick")

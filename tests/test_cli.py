@@ -70,6 +70,7 @@ def test_bench_core_json():
     assert r["step_ns"] > 0 and r["speedup"] > 1 and r["realtime_factor"] > 1
     assert 0 < r["plant_ns_per_tick"] < r["batch_ns_per_tick"]
     assert r["batch_fresh_ns_per_tick"] > 0
+    assert 0 < r["plant_noiseless_ns_per_tick"] < r["batch_ns_per_tick"]
 
 
 def test_bench_loop_load_alternates_rounds_and_takes_the_median_p99():

@@ -99,7 +99,7 @@ def test_runs_write_into_the_callers_arrays_or_refuse_them(pk4):
     np.testing.assert_array_equal(out[core.TRACE_SIGNALS.index("u")], fresh.u)
     pl, ct = pair()
     for bad in (np.empty((7, 1999)), np.empty((7, 2000), dtype=np.float32),
-                np.empty((2000, 7)).T, np.empty((7, 2000))[:, :].copy()[::-1], [[0.0]]):
+                np.empty((2000, 7)).T, np.empty((7, 2000))[::-1], [[0.0]]):
         with pytest.raises(ValueError, match="out must be a writeable C-contiguous float64"):
             core.run_closed_loop(pl, ct, xd, xd1, xd2, out=bad)
     assert pl.t == 0.0 and ct.u == pl.u0          # a refused array changes nothing
