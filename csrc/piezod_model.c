@@ -105,7 +105,10 @@ static double one_minus_exp_over(double c, double w)
 static double bw_advance_n1(const pz_bw *p, double h, double du)
 {
     double ad = p->alpha * p->d;
-    double sig = du > 0.0 ? 1.0 : -1.0;
+    /* du != 0 here.  Its sign is no branch: under sensor noise the drive's step changes
+     * sign on most ticks, and a branch on it was mispredicted about half the time, each
+     * time on the tick's critical path (15.6 against 11.4 ns a call, random signs) */
+    double sig = copysign(1.0, du);
     double w = fabs(du);                  /* progress along u, V */
     for (int pass = 0; pass < 3 && w > 0.0; pass++) {
         int pos = h > 0.0 || (h == 0.0 && ad * sig > 0.0);
