@@ -106,8 +106,8 @@ static double bw_advance_n1(const pz_bw *p, double h, double du)
 {
     double ad = p->alpha * p->d;
     /* du != 0 here.  Its sign is no branch: under sensor noise the drive's step changes
-     * sign on most ticks, and a branch on it was mispredicted about half the time, each
-     * time on the tick's critical path (15.6 against 11.4 ns a call, random signs) */
+     * sign on most ticks (64 % on bench core's run), so a branch on it was mispredicted
+     * about half the time; bench core's plant-only tick went from 53.5 to 41.1 ns */
     double sig = copysign(1.0, du);
     double w = fabs(du);                  /* progress along u, V */
     for (int pass = 0; pass < 3 && w > 0.0; pass++) {
