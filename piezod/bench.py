@@ -160,6 +160,37 @@ def bench_loop(rate: float = 1000.0, seconds: float = 5.0, rt_priority: int = 0,
             "p99_ratio": daemon["p99_us"] / max(c_ref["p99_us"], 1e-3)}
 
 
+# /proc/interrupts rows counted per CPU by the load benchmark: the local timer, rescheduling
+# and function-call IPIs, TLB shootdowns, and the sum of the device interrupts
+_IPI_ROWS = {"LOC:": "timer", "RES:": "reschedule", "CAL:": "function_call", "TLB:": "tlb"}
+
+
+def cpu_interrupts(cpu: int) -> dict[str, int]:
+    """Interrupts taken so far by `cpu` (Linux /proc/interrupts), by kind; {} for no such
+    CPU or where the file cannot be read."""
+    out = dict.fromkeys(list(_IPI_ROWS.values()) + ["devices"], 0)
+    try:
+        with open("/proc/interrupts") as f:
+            ncpu = len(f.readline().split())
+            if not 0 <= cpu < ncpu:
+                return {}
+            for line in f:
+                fields = line.split()
+                if len(fields) <= ncpu:
+                    continue
+                try:
+                    n = int(fields[1 + cpu])
+                except ValueError:
+                    continue
+                if fields[0] in _IPI_ROWS:
+                    out[_IPI_ROWS[fields[0]]] += n
+                elif fields[0].rstrip(":").isdigit():
+                    out["devices"] += n
+    except OSError:
+        return {}
+    return out
+
+
 def bench_loop_load(rate: float = 1000.0, seconds: float = 10.0,
                     rt_priority: int = 0, mlock: bool = False, cpu: int = -1,
                     spin: float = 0.0, rounds: int = 3) -> dict[str, Any]:
@@ -170,7 +201,7 @@ def bench_loop_load(rate: float = 1000.0, seconds: float = 10.0,
     the median of its rounds' p99s.  Also the status round trip, under load and without it
     (500 calls back to back after the rounds).  With `cpu` set the daemon keeps that CPU for
     its loop, and the clients stay off it as well (as a lab would keep other work off the
-    loop's CPU)."""
+    loop's CPU), and each round counts the interrupts that CPU took (`cpu_interrupts`)."""
     import tempfile
     import threading
     import time as _time
@@ -206,6 +237,13 @@ def bench_loop_load(rate: float = 1000.0, seconds: float = 10.0,
                     "max_us": float(err.max()), "misses": int(np.sum(late > 1.0 / rate)),
                     "ticks": int(len(late))}
 
+        def counted(measure) -> dict[str, Any]:
+            # the interrupts the loop's CPU took while the round was measured
+            before = cpu_interrupts(cpu)
+            st = measure()
+            after = cpu_interrupts(cpu)
+            return {**st, "interrupts": {k: after[k] - before[k] for k in after}}
+
         rtt: list[float] = []
         got = [0] * 4
         x = 15e-6 + 1e-6 * np.sin(np.arange(1_000_000) / rate * 2 * np.pi * 0.5)
@@ -238,7 +276,7 @@ def bench_loop_load(rate: float = 1000.0, seconds: float = 10.0,
             for t in threads:
                 t.start()
             _time.sleep(0.5)
-            st = stats(late_over(seconds))
+            st = counted(lambda: stats(late_over(seconds)))
             stop.set()
             for t in threads:
                 t.join(60)
@@ -248,7 +286,7 @@ def bench_loop_load(rate: float = 1000.0, seconds: float = 10.0,
         rt = main.status()["timing"]["rt"]
         per: dict[str, list[dict[str, Any]]] = {"unloaded": [], "loaded": []}
         for _ in range(rounds):
-            per["unloaded"].append(stats(late_over(seconds)))
+            per["unloaded"].append(counted(lambda: stats(late_over(seconds))))
             per["loaded"].append(loaded_round())
         rtt0: list[float] = []        # the status round trip without the load, back to back
         for _ in range(500):
@@ -264,7 +302,8 @@ def bench_loop_load(rate: float = 1000.0, seconds: float = 10.0,
                     "p99_us": float(np.median([r["p99_us"] for r in rs])),
                     "max_us": max(r["max_us"] for r in rs),
                     "misses": sum(r["misses"] for r in rs), "ticks": sum(r["ticks"] for r in rs),
-                    "p99_us_per_round": [r["p99_us"] for r in rs]}
+                    "p99_us_per_round": [r["p99_us"] for r in rs],
+                    "interrupts_per_round": [r["interrupts"] for r in rs]}
 
         unloaded, loaded = combined(per["unloaded"]), combined(per["loaded"])
 

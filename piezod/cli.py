@@ -137,6 +137,11 @@ def _show_loop_load(r: dict) -> None:
               + ", ".join(f"{v:.3g}" for v in r[k]["p99_us_per_round"]) + " us")
     print(f"  loaded p99 / unloaded p99 = {r['p99_ratio']:.2f}  (4 subscribers, "
           f"1e6-sample uploads, status at 100 Hz)")
+    if r["unloaded"]["interrupts_per_round"][0]:       # the loop's CPU was given (--cpu)
+        print("  interrupts on the loop's CPU per round (function-call IPIs + TLB shootdowns):")
+        for k in ("unloaded", "loaded"):
+            print(f"    {k:9s} " + ", ".join(f"{i['function_call']} + {i['tlb']}"
+                                         for i in r[k]["interrupts_per_round"]))
     for k, what in (("status_rtt_unloaded_ms", "unloaded"), ("status_rtt_ms", "under load")):
         q = r[k]
         print(f"  status round trip {what}: median {q['p50']:.2f} ms, p99 {q['p99']:.2f} ms "

@@ -1,6 +1,7 @@
 """The command line, run as a real subprocess."""
 
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -74,18 +75,39 @@ def test_bench_core_json():
 
 
 def test_bench_loop_load_alternates_rounds_and_takes_the_median_p99():
+    # with the loop's CPU given, each round also counts that CPU's interrupts
+    cpu = max(os.sched_getaffinity(0))
     r = json.loads(piezod("bench", "loop", "--load", "--seconds", "0.3", "--repeats", "2",
-                          "--json").stdout)
+                          *(["--cpu", str(cpu)] if cpu > 0 else []), "--json").stdout)
     assert r["rounds"] == 2
     for k in ("unloaded", "loaded"):
         per = r[k]["p99_us_per_round"]
         assert len(per) == 2 and r[k]["ticks"] == 2 * 300
         assert r[k]["p99_us"] == pytest.approx(float(np.median(per)))
         assert 0 <= r[k]["p50_us"] <= r[k]["max_us"] and max(per) <= r[k]["max_us"]
+        irq = r[k]["interrupts_per_round"]
+        assert len(irq) == 2
+        if cpu > 0:
+            # the loop sleeps to each of its 300 deadlines a round: its CPU's timer fires
+            assert all(set(i) == {"timer", "reschedule", "function_call", "tlb", "devices"}
+                       and i["timer"] >= 100 and min(i.values()) >= 0 for i in irq)
+        else:
+            assert irq == [{}, {}]
     assert r["p99_ratio"] == pytest.approx(r["loaded"]["p99_us"] / r["unloaded"]["p99_us"])
     assert min(r["subscriber_rows"]) > 0 and r["status_rtt_ms"]["n"] > 0
     q = r["status_rtt_unloaded_ms"]
     assert q["n"] == 500 and 0 < q["p50"] <= q["p99"]
+
+
+def test_cpu_interrupts_counts_one_cpus_rows_and_nothing_for_a_cpu_not_there():
+    from piezod.bench import cpu_interrupts
+
+    assert cpu_interrupts(-1) == {} and cpu_interrupts((os.cpu_count() or 1) + 1000) == {}
+    a = cpu_interrupts(0)
+    b = cpu_interrupts(0)
+    assert set(a) == {"timer", "reschedule", "function_call", "tlb", "devices"}
+    assert all(b[k] >= a[k] >= 0 for k in a)     # counters only grow
+    assert a["timer"] > 0
 
 
 def test_plot_cli_draws_a_recorded_file_and_refuses_others(tmp_path):
