@@ -75,10 +75,12 @@ def test_bench_core_json():
 
 
 def test_bench_loop_load_alternates_rounds_and_takes_the_median_p99():
-    # with the loop's CPU given, each round also counts that CPU's interrupts
-    cpu = max(os.sched_getaffinity(0))
+    # with the loop's CPU given (where there are two to share), each round also counts
+    # that CPU's interrupts
+    cpus = sorted(os.sched_getaffinity(0))
+    cpu = cpus[-1] if len(cpus) > 1 else -1
     r = json.loads(piezod("bench", "loop", "--load", "--seconds", "0.3", "--repeats", "2",
-                          *(["--cpu", str(cpu)] if cpu > 0 else []), "--json").stdout)
+                          *(["--cpu", str(cpu)] if cpu >= 0 else []), "--json").stdout)
     assert r["rounds"] == 2
     for k in ("unloaded", "loaded"):
         per = r[k]["p99_us_per_round"]
@@ -87,7 +89,7 @@ def test_bench_loop_load_alternates_rounds_and_takes_the_median_p99():
         assert 0 <= r[k]["p50_us"] <= r[k]["max_us"] and max(per) <= r[k]["max_us"]
         irq = r[k]["interrupts_per_round"]
         assert len(irq) == 2
-        if cpu > 0:
+        if cpu >= 0:
             # the loop sleeps to each of its 300 deadlines a round: its CPU's timer fires
             assert all(set(i) == {"timer", "reschedule", "function_call", "tlb", "devices"}
                        and i["timer"] >= 100 and min(i.values()) >= 0 for i in irq)
