@@ -162,13 +162,13 @@ def bench_loop(rate: float = 1000.0, seconds: float = 5.0, rt_priority: int = 0,
 
 # /proc/interrupts rows counted per CPU by the load benchmark: the local timer, rescheduling
 # and function-call IPIs, TLB shootdowns, and the sum of the device interrupts
-_IPI_ROWS = {"LOC:": "timer", "RES:": "reschedule", "CAL:": "function_call", "TLB:": "tlb"}
+_INTERRUPT_ROWS = {"LOC:": "timer", "RES:": "reschedule", "CAL:": "function_call", "TLB:": "tlb"}
 
 
 def cpu_interrupts(cpu: int) -> dict[str, int]:
     """Interrupts taken so far by `cpu` (Linux /proc/interrupts), by kind; {} for no such
     CPU or where the file cannot be read."""
-    out = dict.fromkeys(list(_IPI_ROWS.values()) + ["devices"], 0)
+    out = dict.fromkeys(list(_INTERRUPT_ROWS.values()) + ["devices"], 0)
     try:
         with open("/proc/interrupts") as f:
             ncpu = len(f.readline().split())
@@ -182,8 +182,8 @@ def cpu_interrupts(cpu: int) -> dict[str, int]:
                     n = int(fields[1 + cpu])
                 except ValueError:
                     continue
-                if fields[0] in _IPI_ROWS:
-                    out[_IPI_ROWS[fields[0]]] += n
+                if fields[0] in _INTERRUPT_ROWS:
+                    out[_INTERRUPT_ROWS[fields[0]]] += n
                 elif fields[0].rstrip(":").isdigit():
                     out["devices"] += n
     except OSError:
@@ -237,10 +237,10 @@ def bench_loop_load(rate: float = 1000.0, seconds: float = 10.0,
                     "max_us": float(err.max()), "misses": int(np.sum(late > 1.0 / rate)),
                     "ticks": int(len(late))}
 
-        def counted(measure) -> dict[str, Any]:
-            # the interrupts the loop's CPU took while the round was measured
+        def measured_round() -> dict[str, Any]:
+            # the period error over `seconds`, and the interrupts the loop's CPU took meanwhile
             before = cpu_interrupts(cpu)
-            st = measure()
+            st = stats(late_over(seconds))
             after = cpu_interrupts(cpu)
             return {**st, "interrupts": {k: after[k] - before[k] for k in after}}
 
@@ -276,7 +276,7 @@ def bench_loop_load(rate: float = 1000.0, seconds: float = 10.0,
             for t in threads:
                 t.start()
             _time.sleep(0.5)
-            st = counted(lambda: stats(late_over(seconds)))
+            st = measured_round()
             stop.set()
             for t in threads:
                 t.join(60)
@@ -286,7 +286,7 @@ def bench_loop_load(rate: float = 1000.0, seconds: float = 10.0,
         rt = main.status()["timing"]["rt"]
         per: dict[str, list[dict[str, Any]]] = {"unloaded": [], "loaded": []}
         for _ in range(rounds):
-            per["unloaded"].append(counted(lambda: stats(late_over(seconds))))
+            per["unloaded"].append(measured_round())
             per["loaded"].append(loaded_round())
         rtt0: list[float] = []        # the status round trip without the load, back to back
         for _ in range(500):
