@@ -194,11 +194,14 @@ def cpu_interrupts(cpu: int) -> dict[str, int]:
 def bench_loop_load(rate: float = 1000.0, seconds: float = 10.0,
                     rt_priority: int = 0, mlock: bool = False, cpu: int = -1,
                     spin: float = 0.0, rounds: int = 3) -> dict[str, Any]:
-    """The daemon (a subprocess) unloaded, then while 4 subscribers read its telemetry and a
-    client uploads 1,000,000-sample trajectories and polls status at 100 Hz; `rounds` times
-    in turn, `seconds` each, so that a drift of this shared machine falls on both conditions.
+    """The daemon (a subprocess) unloaded, then unloaded again timed like a loaded round (the
+    control), then while 4 subscribers read its telemetry and a client uploads
+    1,000,000-sample trajectories and polls status at 100 Hz; `rounds` times in turn,
+    `seconds` each, so that a drift of this shared machine falls on every condition.
     Period error from the daemon's own per-tick lateness record; the p99 of each condition is
-    the median of its rounds' p99s.  Also the status round trip, under load and without it
+    the median of its rounds' p99s.  The control differs from the unloaded rounds only by
+    chance: its ratio to them (`control_ratio`) is how far this machine alone moves the p99
+    in this run, the floor below which `p99_ratio` cannot be read.  Also the status round trip, under load and without it
     (500 calls back to back after the rounds).  With `cpu` set the daemon keeps that CPU for
     its loop, and the clients stay off it as well (as a lab would keep other work off the
     loop's CPU), and each round counts the interrupts that CPU took (`cpu_interrupts`)."""
@@ -283,10 +286,17 @@ def bench_loop_load(rate: float = 1000.0, seconds: float = 10.0,
             _time.sleep(0.5)     # the daemon's queues drain before the next unloaded round
             return st
 
+        def control_round() -> dict[str, Any]:
+            _time.sleep(0.5)     # the loaded round's waits, without its clients
+            st = measured_round()
+            _time.sleep(0.5)
+            return st
+
         rt = main.status()["timing"]["rt"]
-        per: dict[str, list[dict[str, Any]]] = {"unloaded": [], "loaded": []}
+        per: dict[str, list[dict[str, Any]]] = {"unloaded": [], "control": [], "loaded": []}
         for _ in range(rounds):
             per["unloaded"].append(measured_round())
+            per["control"].append(control_round())
             per["loaded"].append(loaded_round())
         rtt0: list[float] = []        # the status round trip without the load, back to back
         for _ in range(500):
@@ -305,16 +315,17 @@ def bench_loop_load(rate: float = 1000.0, seconds: float = 10.0,
                     "p99_us_per_round": [r["p99_us"] for r in rs],
                     "interrupts_per_round": [r["interrupts"] for r in rs]}
 
-        unloaded, loaded = combined(per["unloaded"]), combined(per["loaded"])
+        unloaded, control, loaded = (combined(per[k]) for k in ("unloaded", "control", "loaded"))
+        floor = max(unloaded["p99_us"], 1e-3)
 
         def rtt_ms(v: list[float]) -> dict[str, Any]:
             r = np.array(v) * 1e3
             return {"p50": float(np.median(r)), "p99": float(np.percentile(r, 99)), "n": len(r)}
 
         return {"rate_hz": rate, "seconds": seconds, "rounds": rounds,
-                "unloaded": unloaded, "loaded": loaded,
+                "unloaded": unloaded, "control": control, "loaded": loaded,
                 "rt": {**rt, "clients_off_cpu": clients_off},
-                "p99_ratio": loaded["p99_us"] / max(unloaded["p99_us"], 1e-3),
+                "p99_ratio": loaded["p99_us"] / floor, "control_ratio": control["p99_us"] / floor,
                 "status_rtt_ms": rtt_ms(rtt), "status_rtt_unloaded_ms": rtt_ms(rtt0),
                 "subscriber_rows": got}
     finally:

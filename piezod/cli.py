@@ -130,16 +130,19 @@ def _show_loop(r: dict) -> None:
 
 def _show_loop_load(r: dict) -> None:
     rounds = f"{r['rounds']} round{'s' * (r['rounds'] != 1)}"
-    print(f"daemon at {r['rate_hz']:g} Hz, {rounds} of {r['seconds']:g} s unloaded then loaded, "
-          f"period error (p50, p99: median of the rounds; max, misses: all):")
-    for k in ("unloaded", "loaded"):
+    print(f"daemon at {r['rate_hz']:g} Hz, {rounds} of {r['seconds']:g} s unloaded, control "
+          f"(unloaded again), loaded; period error (p50, p99: median of the rounds; max, "
+          f"misses: all):")
+    for k in ("unloaded", "control", "loaded"):
         print(_period_line(k, r[k], 9) + "   p99 per round: "
               + ", ".join(f"{v:.3g}" for v in r[k]["p99_us_per_round"]) + " us")
     print(f"  loaded p99 / unloaded p99 = {r['p99_ratio']:.2f}  (4 subscribers, "
           f"1e6-sample uploads, status at 100 Hz)")
+    print(f"  control p99 / unloaded p99 = {r['control_ratio']:.2f}  (no load in either: "
+          f"what this machine alone does to the p99 in this run)")
     if r["unloaded"]["interrupts_per_round"][0]:       # the loop's CPU was given (--cpu)
         print("  interrupts on the loop's CPU per round (function-call IPIs + TLB shootdowns):")
-        for k in ("unloaded", "loaded"):
+        for k in ("unloaded", "control", "loaded"):
             print(f"    {k:9s} " + ", ".join(f"{i['function_call']} + {i['tlb']}"
                                          for i in r[k]["interrupts_per_round"]))
     for k, what in (("status_rtt_unloaded_ms", "unloaded"), ("status_rtt_ms", "under load")):

@@ -82,7 +82,7 @@ def test_bench_loop_load_alternates_rounds_and_takes_the_median_p99():
     r = json.loads(piezod("bench", "loop", "--load", "--seconds", "0.3", "--repeats", "2",
                           *(["--cpu", str(cpu)] if cpu >= 0 else []), "--json").stdout)
     assert r["rounds"] == 2
-    for k in ("unloaded", "loaded"):
+    for k in ("unloaded", "control", "loaded"):
         per = r[k]["p99_us_per_round"]
         assert len(per) == 2 and r[k]["ticks"] == 2 * 300
         assert r[k]["p99_us"] == pytest.approx(float(np.median(per)))
@@ -96,6 +96,7 @@ def test_bench_loop_load_alternates_rounds_and_takes_the_median_p99():
         else:
             assert irq == [{}, {}]
     assert r["p99_ratio"] == pytest.approx(r["loaded"]["p99_us"] / r["unloaded"]["p99_us"])
+    assert r["control_ratio"] == pytest.approx(r["control"]["p99_us"] / r["unloaded"]["p99_us"])
     assert min(r["subscriber_rows"]) > 0 and r["status_rtt_ms"]["n"] > 0
     q = r["status_rtt_unloaded_ms"]
     assert q["n"] == 500 and 0 < q["p50"] <= q["p99"]
