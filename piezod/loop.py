@@ -120,7 +120,10 @@ class RtLoop:
                              f"period ({1e6 / cfg.rate:g} us)")
         self.cfg, self.backend, self.ctrl = cfg, backend, ctrl
         cap = max(1024, int(cfg.ring_seconds * cfg.rate))
-        self.ring = np.zeros((cap, lib.PZ_REC_FIELDS))
+        # written now, page by page: zeros from calloc are pages still to be faulted in, and
+        # the loop's first pass would fault one every 4096 bytes (42 ticks at 1 kHz), the
+        # kernel allocating on the tick path
+        self.ring = np.full((cap, lib.PZ_REC_FIELDS), 0.0)
         L = ffi.new("pz_loop *")
         L.period_ns = int(round(1e9 / cfg.rate))
         L.overrun_limit = cfg.overrun_limit

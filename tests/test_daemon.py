@@ -369,3 +369,46 @@ def test_a_process_already_kept_off_the_loop_cpu_reports_it_in_force():
                        timeout=30, cwd=tempfile.gettempdir())
     assert r.returncode == 0, r.stderr
     assert r.stdout == f"in force [{a}]\n"
+
+
+def test_the_loop_takes_no_page_faults_on_its_first_pass_over_the_ring():
+    # The ring is written page by page when it is made.  Left to the loop's first pass, each
+    # new 4096-byte page would be a page fault on the tick path, the kernel allocating (one
+    # every 42 ticks at 1 kHz for the first ring_seconds; seen in ftrace on the daemon).
+    from piezod import core
+    from piezod._core import lib
+    from piezod.backends import SimBackend
+    from piezod.gains import default_gains
+    from piezod.loop import LoopConfig, RtLoop, numpy_hugepages_off
+    from piezod.params import PlantOptions, load_preset
+
+    # 38 MB of ring, beyond glibc's largest mmap threshold (32 MB): always fresh pages from
+    # mmap, whatever this process freed before; and 4 KB pages, not numpy's huge-page advice
+    numpy_hugepages_off()
+    rate = 5000.0
+    preset = load_preset("pk4fyc2")
+    pl = core.Plant(preset.plant, PlantOptions(), rate, x0=10e-6)
+    ct = core.Controller(default_gains("smcpe-pid"), preset.model, rate, 10e-6, pl.u0)
+    loop = RtLoop(LoopConfig(rate=rate, ring_seconds=80.0, safe_u=pl.u0), SimBackend(pl), ct)
+    assert loop.ring.nbytes > 32 << 20
+    loop.start()
+    stat = f"/proc/self/task/{loop._thread.native_id}/stat"
+
+    def minor_faults() -> int:     # field 10 of the thread's stat, after "(comm)"
+        with open(stat) as f:
+            return int(f.read().rsplit(")", 1)[1].split()[7])
+
+    def until_tick(n: int) -> None:
+        deadline = time.monotonic() + 30.0
+        while loop.L.tick < n:
+            assert loop.alive and time.monotonic() < deadline
+            time.sleep(0.01)
+
+    try:
+        until_tick(100)
+        f0 = minor_faults()
+        until_tick(4100)           # 4000 new rows of 12 doubles: 94 pages of the ring
+        assert minor_faults() - f0 <= 3
+    finally:
+        loop.request(lib.PZ_REQ_SHUTDOWN)
+        assert loop.join(10.0)
