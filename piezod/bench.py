@@ -191,9 +191,31 @@ def cpu_interrupts(cpu: int) -> dict[str, int]:
     return out
 
 
+def memory_settings() -> dict[str, Any]:
+    """The machine's memory settings that moved the load benchmark's figures here: free page
+    reporting (a virtual machine handing its free memory back to the host, in blocks of
+    2^order pages; None where no device reports) and transparent huge pages."""
+    out: dict[str, Any] = {"free_page_reporting_order": None, "transparent_hugepage": None}
+    try:
+        with open("/proc/interrupts") as f:
+            reporting = any("reporting_vq" in line for line in f)
+        if reporting:
+            with open("/sys/module/page_reporting/parameters/page_reporting_order") as f:
+                out["free_page_reporting_order"] = int(f.read())
+    except (OSError, ValueError):
+        pass
+    try:
+        with open("/sys/kernel/mm/transparent_hugepage/enabled") as f:
+            thp = f.read()
+        out["transparent_hugepage"] = thp[thp.index("[") + 1:thp.index("]")]
+    except (OSError, ValueError):
+        pass
+    return out
+
+
 def bench_loop_load(rate: float = 1000.0, seconds: float = 10.0,
                     rt_priority: int = 0, mlock: bool = False, cpu: int = -1,
-                    spin: float = 0.0, rounds: int = 3) -> dict[str, Any]:
+                    spin: float = 0.0, rounds: int = 3, keep_awake: bool = False) -> dict[str, Any]:
     """The daemon (a subprocess) unloaded, then unloaded again timed like a loaded round (the
     control), then while 4 subscribers read its telemetry and a client uploads
     1,000,000-sample trajectories and polls status at 100 Hz; `rounds` times in turn,
@@ -218,7 +240,7 @@ def bench_loop_load(rate: float = 1000.0, seconds: float = 10.0,
     rd = tempfile.mkdtemp(prefix="piezod-bench-")
     proc = start_daemon(["--sim", "--rate", str(rate), "--runtime-dir", rd, "--rt-priority",
                          str(rt_priority), *(["--mlock"] if mlock else []), "--cpu", str(cpu),
-                         "--spin", repr(spin)],
+                         "--spin", repr(spin), *(["--keep-awake"] if keep_awake else [])],
                         rd, quiet=True)
     try:
         main = Client(runtime_dir=rd, timeout=10.0)
@@ -324,7 +346,7 @@ def bench_loop_load(rate: float = 1000.0, seconds: float = 10.0,
 
         return {"rate_hz": rate, "seconds": seconds, "rounds": rounds,
                 "unloaded": unloaded, "control": control, "loaded": loaded,
-                "rt": {**rt, "clients_off_cpu": clients_off},
+                "rt": {**rt, "clients_off_cpu": clients_off}, "memory": memory_settings(),
                 "p99_ratio": loaded["p99_us"] / floor, "control_ratio": control["p99_us"] / floor,
                 "status_rtt_ms": rtt_ms(rtt), "status_rtt_unloaded_ms": rtt_ms(rtt0),
                 "subscriber_rows": got}

@@ -150,6 +150,7 @@ def _show_loop_load(r: dict) -> None:
         print(f"  status round trip {what}: median {q['p50']:.2f} ms, p99 {q['p99']:.2f} ms "
               f"({q['n']} calls)")
     print(f"  real-time settings: {r['rt']}")
+    print(f"  memory: {r['memory']}")
 
 
 def _show_apt(r: dict) -> None:
@@ -213,12 +214,15 @@ def _cmd_bench(a: argparse.Namespace) -> int:
     from piezod import bench, bench_apt, bench_identify
 
     what = "loop-load" if a.what == "loop" and a.load else a.what
+    if a.keep_awake and (what != "loop-load" or a.cpu < 0):
+        raise CliError("--keep-awake is for bench loop --load with --cpu (the CPU it keeps awake)")
     run, show = {
         "core": (lambda: bench.bench_core(repeats=a.repeats or 7), _show_core),
         "loop": (lambda: _bench_loop_repeated(a), _show_loop),
         "loop-load": (lambda: bench.bench_loop_load(
             rate=a.rate or 1000.0, seconds=a.seconds or 5.0, rt_priority=a.rt_priority,
-            mlock=a.mlock, cpu=a.cpu, spin=a.spin, rounds=a.repeats or 3), _show_loop_load),
+            mlock=a.mlock, cpu=a.cpu, spin=a.spin, rounds=a.repeats or 3,
+            keep_awake=a.keep_awake), _show_loop_load),
         "apt": (lambda: bench_apt.bench_apt(seconds=min(a.seconds or 5.0, 30.0),
                                             rt_priority=a.rt_priority or 50), _show_apt),
         "identify": (bench_identify.bench_identify, _show_identify),
@@ -253,7 +257,7 @@ def _run_config(a: argparse.Namespace):
         "daemon.runtime_dir": a.runtime_dir, "sim.plant": a.plant, "sim.noise": a.noise,
         "sim.seed": a.seed, "controller.kind": a.controller, "realtime.priority": a.rt_priority,
         "realtime.mlock": True if a.mlock else None, "realtime.cpu": a.cpu,
-        "realtime.spin": a.spin})
+        "realtime.spin": a.spin, "realtime.keep_awake": True if a.keep_awake else None})
 
 
 def _cmd_run(a: argparse.Namespace) -> int:
@@ -590,6 +594,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--cpu", type=int, help="pin the loop thread to this CPU")
     r.add_argument("--spin", type=_nonneg_float, metavar="SECONDS",
                    help="busy-wait this long before each deadline (e.g. 2e-4)")
+    r.add_argument("--keep-awake", action="store_true",
+                   help="keep the --cpu from going idle between ticks (costs that CPU)")
     r.set_defaults(func=_cmd_run)
 
     ex = sub.add_parser("excite", help="record an identification signal (open loop)")
@@ -680,6 +686,8 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--spin", type=_nonneg_float, default=0.0, metavar="SECONDS",
                    help="loop: busy-wait this long before each deadline, in every loop but "
                         "the naive one (default 0)")
+    b.add_argument("--keep-awake", action="store_true",
+                   help="loop --load: the daemon keeps its --cpu from going idle")
     b.add_argument("--load", action="store_true",
                    help="loop: a daemon subprocess, unloaded and under client load")
     b.add_argument("--repeats", type=_positive(int, "--repeats"),

@@ -135,6 +135,9 @@ SCHEMA: dict[str, dict[str, Opt]] = {
                                               "wake-up latency shorter than this leaves the tick "
                                               "on time; costs this share of each period of one "
                                               "CPU; below the period"),
+        "keep_awake": Opt("bool", False, help="keep the loop's CPU from going idle between "
+                                              "ticks (a helper process spins there at "
+                                              "SCHED_IDLE); needs cpu; costs that whole CPU"),
     },
     "telemetry": {
         "rate": Opt("Hz", 20.0, 1.0, 1000.0, help="telemetry batches per second"),
@@ -356,6 +359,8 @@ def _cross_checks(cfg: Config, add, bad: set[str]) -> None:
             and round(rt["spin"] * 1e9) >= round(1e9 / d["rate"])):   # in ns, as the loop has it
         add(("realtime", "spin"), f"{rt['spin'] * 1e6:g} us is not shorter than the loop's "
                                   f"period ({1e6 / d['rate']:g} us at {d['rate']:g} Hz)")
+    if rt["keep_awake"] and rt["cpu"] < 0 and "realtime.cpu" not in bad:
+        add(("realtime", "keep_awake"), "needs the loop's CPU: set realtime.cpu")
     # presets and model files
     try:
         cfg.plant = load_preset(v["sim"]["plant"])

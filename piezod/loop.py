@@ -8,6 +8,9 @@ from __future__ import annotations
 
 import logging
 import os
+import select
+import subprocess
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -20,7 +23,7 @@ from piezod.backends import Backend
 from piezod.core import Controller
 
 __all__ = ["LoopConfig", "RtLoop", "STATES", "FAULTS", "RECORD_FIELDS", "rt_settings",
-           "keep_cpu_for_loop"]
+           "keep_cpu_for_loop", "keep_cpu_awake"]
 
 log = logging.getLogger("piezod.loop")
 
@@ -76,6 +79,44 @@ def keep_cpu_for_loop(cpu: int) -> str:
     return "in force"
 
 
+def keep_cpu_awake(cpu: int, timeout: float = 10.0) -> tuple[subprocess.Popen | None, str]:
+    """Start the helper that keeps `cpu` from going idle (piezod.awake) and wait for its
+    "ready".  Returns the helper (None if refused) and "in force" or "refused" (with a
+    warning naming the reason); the caller stops it with stop_keep_awake."""
+    try:
+        if cpu < 0:
+            raise OSError("it needs the loop's CPU (realtime.cpu, --cpu)")
+        # cwd "/": a source checkout in the daemon's directory must not shadow the package
+        proc = subprocess.Popen([sys.executable, "-m", "piezod.awake", str(cpu)], cwd="/",
+                                stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True)
+    except OSError as exc:
+        log.warning("cannot keep CPU %d awake: %s", cpu, exc)
+        return None, "refused"
+    assert proc.stdout is not None
+    ready, _, _ = select.select([proc.stdout], [], [], timeout)
+    line = proc.stdout.readline().strip() if ready else f"no answer in {timeout:g} s"
+    if line == "ready":
+        return proc, "in force"
+    stop_keep_awake(proc)
+    log.warning("cannot keep CPU %d awake: %s", cpu, line.removeprefix("refused: ") or
+                f"the helper exited ({proc.returncode})")
+    return None, "refused"
+
+
+def stop_keep_awake(proc: subprocess.Popen | None) -> None:
+    if proc is None:
+        return
+    if proc.poll() is None:
+        proc.terminate()
+    try:
+        proc.wait(5.0)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+    if proc.stdout is not None:
+        proc.stdout.close()
+
+
 def numpy_hugepages_off() -> str:
     """Stop numpy advising the kernel to back its large arrays (4 MB and up) with huge pages.
     The kernel's khugepaged then collapses them, on any CPU, the loop's too, and a
@@ -107,6 +148,7 @@ class LoopConfig:
     rt_mlock: bool = False
     rt_cpu: int = -1
     spin: float = 0.0               # busy-wait before each deadline, s (0 = sleep to it)
+    keep_awake: bool = False        # keep rt_cpu from going idle (piezod.awake)
 
 
 class RtLoop:
@@ -118,6 +160,8 @@ class RtLoop:
         if not (cfg.spin >= 0.0 and round(cfg.spin * 1e9) < round(1e9 / cfg.rate)):
             raise ValueError(f"spin {cfg.spin * 1e6:g} us must be >= 0 and shorter than the "
                              f"period ({1e6 / cfg.rate:g} us)")
+        if cfg.keep_awake and cfg.rt_cpu < 0:
+            raise ValueError("keep_awake needs the loop's CPU (rt_cpu)")
         self.cfg, self.backend, self.ctrl = cfg, backend, ctrl
         cap = max(1024, int(cfg.ring_seconds * cfg.rate))
         # written now, page by page: zeros from calloc are pages still to be faulted in, and
@@ -145,14 +189,19 @@ class RtLoop:
         self.ticks_run = 0
         self.others_off_cpu = "not asked"
         self.numpy_hugepages_off = "not asked"
+        self.keep_awake = "not asked"
+        self._awake: subprocess.Popen | None = None
 
     # -- life cycle
     def start(self) -> None:
         """Start the loop thread; with rt_cpu set, the rest of the process leaves that CPU;
-        asked for real time, numpy stops advising huge pages (see numpy_hugepages_off)."""
+        asked for real time, numpy stops advising huge pages (see numpy_hugepages_off); with
+        keep_awake, a helper keeps rt_cpu from going idle until the loop ends (piezod.awake)."""
         self.others_off_cpu = keep_cpu_for_loop(self.cfg.rt_cpu)
         if self.cfg.rt_cpu >= 0 or self.cfg.rt_priority > 0:
             self.numpy_hugepages_off = numpy_hugepages_off()
+        if self.cfg.keep_awake:
+            self._awake, self.keep_awake = keep_cpu_awake(self.cfg.rt_cpu)
 
         def run() -> None:
             self.ticks_run = lib.pz_loop_run(self.L)   # cffi releases the GIL here
@@ -164,7 +213,11 @@ class RtLoop:
         if self._thread is None:
             return True
         self._thread.join(timeout)
-        return not self._thread.is_alive()
+        if self._thread.is_alive():
+            return False
+        stop_keep_awake(self._awake)      # the loop has ended: its CPU may idle again
+        self._awake = None
+        return True
 
     def wait_ticking(self, timeout: float) -> bool:
         """True once the loop has run its first tick (its real-time settings are then known)."""
@@ -242,6 +295,7 @@ class RtLoop:
                                "rt": {**rt_settings(self.L.rt_status),
                                       "others_off_cpu": self.others_off_cpu,
                                       "numpy_hugepages_off": self.numpy_hugepages_off,
+                                      "keep_awake": self.keep_awake,
                                       "spin_us": self.L.spin_ns / 1e3}}
         if n:
             c = np.cumsum(hist)

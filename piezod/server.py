@@ -90,7 +90,8 @@ class DaemonConfig:
                           x_min=safe["sensor_min"], x_max=safe["sensor_max"],
                           safe_u=safe["safe_voltage"], ramp_rate=safe["ramp_rate"],
                           ring_seconds=tel["ring"], rt_priority=rt["priority"],
-                          rt_mlock=rt["mlock"], rt_cpu=rt["cpu"], spin=rt["spin"])
+                          rt_mlock=rt["mlock"], rt_cpu=rt["cpu"], spin=rt["spin"],
+                          keep_awake=rt["keep_awake"])
         return cls(runtime_dir=Path(d["runtime_dir"]) if d["runtime_dir"] else default_runtime_dir(),
                    rate=d["rate"], plant=sim["plant"], controller=cfg.controller.kind,
                    noise=sim["noise"], seed=sim["seed"], safe_u=safe["safe_voltage"],

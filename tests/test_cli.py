@@ -51,6 +51,11 @@ def test_bad_arguments_are_named():
     assert r.returncode == 2 and "No such file" in r.stderr
     r = piezod("simulate", "--rate", "100", check=False)  # 50 Hz filter needs > 111 Hz
     assert r.returncode == 2 and "filter_hz" in r.stderr
+    for args in (["loop", "--keep-awake"], ["loop", "--load", "--keep-awake"]):   # no --cpu
+        r = piezod("bench", *args, check=False)
+        assert r.returncode == 2 and "--keep-awake is for bench loop --load with --cpu" in r.stderr
+    r = piezod("run", "--sim", "--keep-awake", check=False)
+    assert r.returncode == 2 and "realtime.keep_awake: needs the loop's CPU" in r.stderr
 
 
 def test_experiments_json_rows():
@@ -76,12 +81,17 @@ def test_bench_core_json():
 
 def test_bench_loop_load_alternates_rounds_and_takes_the_median_p99():
     # with the loop's CPU given (where there are two to share), each round also counts
-    # that CPU's interrupts
+    # that CPU's interrupts, and the daemon keeps that CPU awake
     cpus = sorted(os.sched_getaffinity(0))
     cpu = cpus[-1] if len(cpus) > 1 else -1
     r = json.loads(piezod("bench", "loop", "--load", "--seconds", "0.3", "--repeats", "2",
-                          *(["--cpu", str(cpu)] if cpu >= 0 else []), "--json").stdout)
+                          *(["--cpu", str(cpu), "--keep-awake"] if cpu >= 0 else []),
+                          "--json").stdout)
     assert r["rounds"] == 2
+    assert r["rt"]["keep_awake"] == ("in force" if cpu >= 0 else "not asked")
+    m = r["memory"]
+    assert set(m) == {"free_page_reporting_order", "transparent_hugepage"}
+    assert m["free_page_reporting_order"] is None or m["free_page_reporting_order"] >= 0
     for k in ("unloaded", "control", "loaded"):
         per = r[k]["p99_us_per_round"]
         assert len(per) == 2 and r[k]["ticks"] == 2 * 300

@@ -81,6 +81,7 @@ CORPUS = [
     ('[realtime]\npriority = 120\n', [(2, "realtime.priority", "outside 0 .. 99")]),
     ('[daemon]\nrate = "5 kHz"\n[realtime]\nspin = "200 us"\n',
      [(4, "realtime.spin", "not shorter than the loop's period (200 us at 5000 Hz)")]),
+    ('[realtime]\nkeep_awake = true\n', [(2, "realtime.keep_awake", "needs the loop's CPU")]),
     ('[daemon]\nbackend = "apt"\n', [(2, "apt.kpz101", "required"), (2, "apt.ksg101", "required")]),
     ('[daemon]\nbackend = "apt"\n[apt]\nkpz101 = "59000001"\nksg101 = "/dev/ttyUSB1"\n',
      [(4, "apt.kpz101", "starting with 29")]),

@@ -339,6 +339,57 @@ def test_a_pinned_loop_has_its_cpu_to_itself_and_spins_to_its_deadlines(tmp_path
         stop_daemon(proc)
 
 
+def _children(pid):
+    with open(f"/proc/{pid}/task/{pid}/children") as f:
+        return [int(c) for c in f.read().split()]
+
+
+def _gone(pid):     # no such process, or a zombie its new parent has still to reap
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] in ("Z", "X")
+    except FileNotFoundError:
+        return True
+
+
+@pytest.mark.parametrize("end", ["shutdown", "SIGKILL"])
+def test_keep_awake_gives_the_loop_cpu_an_idle_helper_that_ends_with_the_daemon(tmp_path, end):
+    cpu = max(os.sched_getaffinity(0))
+    proc = start_daemon(tmp_path, "--cpu", str(cpu), "--keep-awake")
+    try:
+        with Client(runtime_dir=tmp_path) as c:
+            assert c.status()["timing"]["rt"]["keep_awake"] == "in force"
+            (helper,) = _children(proc.pid)
+            with open(f"/proc/{helper}/cmdline") as f:
+                assert f.read().split("\0")[1:3] == ["-m", "piezod.awake"]
+            # at SCHED_IDLE on the loop's CPU: it runs only when nothing else there wants to
+            assert os.sched_getscheduler(helper) == os.SCHED_IDLE
+            assert os.sched_getaffinity(helper) == {cpu}
+            c.enable()
+            c.move_to(12e-6, wait=True)       # the loop still takes its CPU and controls
+            if end == "shutdown":
+                c.call("shutdown")
+        if end == "SIGKILL":
+            proc.kill()                        # no shutdown: the orphan notices by itself
+        assert proc.wait(timeout=20) == (0 if end == "shutdown" else -signal.SIGKILL)
+        deadline = time.monotonic() + 10.0
+        while not _gone(helper):
+            assert time.monotonic() < deadline, "the keep-awake helper outlived the daemon"
+            time.sleep(0.01)
+    finally:
+        stop_daemon(proc)
+
+
+def test_keeping_a_cpu_awake_that_does_not_exist_is_refused(caplog):
+    from piezod.loop import keep_cpu_awake
+
+    cpu = (os.cpu_count() or 1) + 1000
+    assert keep_cpu_awake(cpu) == (None, "refused")
+    assert f"cannot keep CPU {cpu} awake" in caplog.text and "Invalid argument" in caplog.text
+    assert keep_cpu_awake(-1) == (None, "refused")
+    assert "needs the loop's CPU" in caplog.text
+
+
 def test_a_spin_as_long_as_the_period_is_refused(tmp_path):
     r = subprocess.run([sys.executable, "-m", "piezod.cli", "run", "--sim", "--rate", "1000",
                         "--runtime-dir", str(tmp_path), "--spin", "1e-3"],
