@@ -7,7 +7,8 @@ metal a halted core wakes from a sleep state.  This helper is a process of its o
 memory map, so the daemon's TLB shootdowns do not reach it) pinned to the CPU at SCHED_IDLE:
 it runs only when nothing else there wants to, and the loop's thread (or any other task)
 takes the CPU from it at once.  It spins in plain bytecode, without the `pause`
-instruction, which some hypervisors take as a reason to deschedule a spinning virtual CPU.
+instruction: a hypervisor with pause-loop exiting takes a run of those as a spinlock's wait
+and may deschedule the virtual CPU, the opposite of what this is for.
 It prints "ready" once pinned (or "refused: why", exit 1) and exits when its parent does.
 """
 
@@ -33,7 +34,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     print("ready", flush=True)
     while os.getppid() == parent:      # a parent that ends, however, leaves this an orphan
-        for _ in range(100_000):       # a few ms of bytecode between the checks
+        for _ in range(100_000):       # a few milliseconds of bytecode between the checks
             pass
     return 0
 

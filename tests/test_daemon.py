@@ -340,8 +340,15 @@ def test_a_pinned_loop_has_its_cpu_to_itself_and_spins_to_its_deadlines(tmp_path
 
 
 def _children(pid):
-    with open(f"/proc/{pid}/task/{pid}/children") as f:
-        return [int(c) for c in f.read().split()]
+    out = []
+    for p in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            with open(f"/proc/{p}/stat") as f:
+                if int(f.read().rsplit(")", 1)[1].split()[1]) == pid:    # its parent
+                    out.append(int(p))
+        except (FileNotFoundError, ProcessLookupError):                 # just ended
+            pass
+    return out
 
 
 def _gone(pid):     # no such process, or a zombie its new parent has still to reap
