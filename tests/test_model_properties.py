@@ -77,9 +77,20 @@ def test_bw_n1_and_general_n_against_fine_integration(h0, du, down, n):
             a = abs(h[0])
             return [hy.alpha * hy.d - hy.beta * sig * a ** (nn - 1) * h[0] - hy.gamma * a ** nn]
 
-        sol = solve_ivp(f, (0.0, du), [h0], rtol=1e-11, atol=1e-20, method="DOP853")
+        # Eq. (2) has a kink at h = 0, and scipy's step control stepped across it: 3e-5 off
+        # for n = 1 at h0 = 7.36e-8, du = -2 V (hypothesis found it).  So in two smooth
+        # pieces: to the crossing (an event), then on from h = 0 (a monotonic input crosses
+        # zero at most once).
+        def crossing(_u, h):
+            return h[0]
+
+        crossing.terminal = True
+        sol = solve_ivp(f, (0.0, du), [h0], rtol=1e-11, atol=1e-20, method="DOP853",
+                        events=crossing)
+        if sol.status == 1:
+            sol = solve_ivp(f, (sol.t_events[0][0], du), [0.0], rtol=1e-11, atol=1e-20,
+                            method="DOP853")
         # exact for n = 1; RK4 loses a little where |h|^(n-1) is not smooth (h = 0)
-        # (scipy itself is good to ~1e-8 across that kink)
         rel = 1e-7 if nn == 1.0 else 1e-5
         assert core.bw_advance(hy, h0, du) == pytest.approx(sol.y[0, -1], rel=rel, abs=1e-16)
         assert pyref.bw_advance(hy, h0, du) == pytest.approx(sol.y[0, -1], rel=rel, abs=1e-16)
