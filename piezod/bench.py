@@ -224,9 +224,10 @@ def bench_loop_load(rate: float = 1000.0, seconds: float = 10.0,
     the median of its rounds' p99s.  The control differs from the unloaded rounds only by
     chance: its ratio to them (`control_ratio`) is how far this machine alone moves the p99
     in this run, the floor below which `p99_ratio` cannot be read.  Also the status round
-    trip, under load and without it (500 calls back to back after the rounds).  With `cpu` set the daemon keeps that CPU for
-    its loop, and the clients stay off it as well (as a lab would keep other work off the
-    loop's CPU), and each round counts the interrupts that CPU took (`cpu_interrupts`)."""
+    trip, under load and without it (500 calls back to back after the rounds).  With `cpu`
+    set the daemon keeps that CPU for its loop, and the clients stay off it as well (as a lab
+    would keep other work off the loop's CPU), and each round counts the interrupts that CPU
+    took (`cpu_interrupts`)."""
     import tempfile
     import threading
     import time as _time
