@@ -387,8 +387,9 @@ static unsigned long long splitmix(unsigned long long *s)
  * curve for |x| < zig_x[i + 1].  One 64-bit draw gives the layer (its low 7 bits) and a
  * uniform u in [-1, 1) (its top 53 bits); u zig_x[i] is accepted at once with probability
  * zig_r[i] = zig_x[i + 1] / zig_x[i] (97.2 % of draws overall), else the wedge or the
- * tail is sampled exactly.  The polar method it replaces spent a logarithm, a square root
- * and a division on each pair: 16-17 ns of each plant tick, where this takes 7-10. */
+ * tail is sampled exactly.  The polar method it replaced spent a logarithm, a square root
+ * and a division on each pair: 16-17 ns of each plant tick (timed against that build),
+ * where this takes about 7 (bench core: the plant with its noise less the plant without). */
 #define ZIG_R 3.442619855899          /* start of the tail */
 #define ZIG_V 9.91256303526217e-3     /* area of each layer */
 
