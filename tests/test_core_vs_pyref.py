@@ -10,14 +10,15 @@ from piezod.params import PlantOptions
 
 @pytest.mark.parametrize("kind", ["open", "pi", "smcpe", "smcpe-pid"])
 @pytest.mark.parametrize("ref", ["ramp", "sine"])
-def test_closed_loop_trajectory_matches_python(pk4, kind, ref):
+@pytest.mark.parametrize("delay", [0, 1])   # 0: the plant's step without its delay line
+def test_closed_loop_trajectory_matches_python(pk4, kind, ref, delay):
     rate = 2000.0
     r = references.make(ref)
     t, xd, xd1, xd2 = r.sample(rate)
     sl = slice(0, 3000)  # 1.5 s
     xd, xd1, xd2 = xd[sl], xd1[sl], xd2[sl]
     # no DAC quantum here: a 1e-12 V difference could flip a code and fork the runs
-    opts = PlantOptions(noise_rms=2e-9, delay_ticks=1)
+    opts = PlantOptions(noise_rms=2e-9, delay_ticks=delay)
     cp = default_gains(kind)
     pl = core.Plant(pk4.plant, opts, rate, x0=xd[0], seed=7)
     ct = core.Controller(cp, pk4.model, rate, xd[0], pl.u0)
