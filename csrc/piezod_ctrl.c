@@ -13,6 +13,7 @@
 #include <math.h>
 #include <stddef.h>
 #include "piezod_core.h"
+#include "piezod_inline.h"
 
 static double clampd(double v, double lo, double hi)
 {
@@ -152,7 +153,7 @@ static double solve_with_h(pz_ctrl *c, double w)
     c->u_sol = u0c;
     if (!p->hyst_comp)
         return u0;
-    double hp = pz_bw_advance(&p->bw, c->h, u0c - c->u);
+    double hp = pz_bw_step(&p->bw, c->h, u0c - c->u);
     return u0 + (hp - c->h) * inv_slope;
 }
 
@@ -244,7 +245,7 @@ double pz_ctrl_step(pz_ctrl *c, double x, double xd, double xd1, double xd2)
     c->u_prev = c->u;
     c->h_prev = c->h;
     if (p->hyst_comp)
-        c->h = pz_bw_advance(&p->bw, c->h, u - c->u);
+        c->h = pz_bw_step(&p->bw, c->h, u - c->u);
     c->u = u;
     return u;
 }
@@ -255,7 +256,7 @@ void pz_ctrl_set_applied(pz_ctrl *c, double u)
         return;
     u = clampd(u, c->p.curve.u_min, c->p.curve.u_max);
     if (c->p.hyst_comp)
-        c->h = pz_bw_advance(&c->p.bw, c->h_prev, u - c->u_prev);
+        c->h = pz_bw_step(&c->p.bw, c->h_prev, u - c->u_prev);
     c->u = u;
 }
 

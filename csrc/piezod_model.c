@@ -2,6 +2,7 @@
 #include <math.h>
 #include <stddef.h>
 #include "piezod_core.h"
+#include "piezod_inline.h"
 
 /* ---------------------------------------------------------------- curve */
 
@@ -470,7 +471,7 @@ void pz_plant_step(pz_plant *pl, double u_cmd)
     }
     double u = pz_plant_quantize(pl, u_in);
     /* the held voltage jumps at the tick's start: eq. (2) integrated over the jump */
-    pl->h = pz_bw_advance(&p->bw, pl->h, u - pl->u);
+    pl->h = pz_bw_step(&p->bw, pl->h, u - pl->u);
     pl->u = u;
     const double drive = pz_curve_eval(&p->curve, u), h = pl->h;
     const double *P = pl->phi, *G = pl->gam;
