@@ -55,6 +55,9 @@ typedef struct {
 /* h after the input moves monotonically by du volts from a state h (m).  Eq. (2) is
  * rate-independent, so only du matters: exact for n = 1, RK4 in u for other n. */
 double pz_bw_advance(const pz_bw *p, double h, double du);
+/* The same as the ticks take it: the inline step of piezod_inline.h, and pz_bw_advance for
+ * the steps it leaves.  The same h to rounding (exported for the tests). */
+double pz_bw_tick(const pz_bw *p, double h, double du);
 
 /* ---- third-order state-variable filter: y, y', y'' of a Butterworth-filtered input ---- */
 typedef struct {

@@ -153,8 +153,7 @@ static double solve_with_h(pz_ctrl *c, double w)
     c->u_sol = u0c;
     if (!p->hyst_comp)
         return u0;
-    double hp = pz_bw_step(&p->bw, c->h, u0c - c->u);
-    return u0 + (hp - c->h) * inv_slope;
+    return u0 + pz_bw_change(&p->bw, c->h, u0c - c->u) * inv_slope;
 }
 
 double pz_ctrl_step(pz_ctrl *c, double x, double xd, double xd1, double xd2)

@@ -166,6 +166,11 @@ double pz_bw_advance(const pz_bw *p, double h, double du)
     return h;
 }
 
+double pz_bw_tick(const pz_bw *p, double h, double du)
+{
+    return pz_bw_step(p, h, du);
+}
+
 /* ---------------------------------------------------------------- filter */
 
 /* E = expm(M) for an n x n M (n <= 6, row-major) by scaling and squaring with a Taylor

@@ -23,6 +23,7 @@ __all__ = [
     "curve_slope",
     "curve_inverse",
     "bw_advance",
+    "bw_tick",
     "TRACE_SIGNALS",
     "switching",
     "Plant",
@@ -109,6 +110,14 @@ def bw_advance(hy: Hysteresis, h: float, du: float) -> float:
     s = ffi.new("pz_bw *")
     _fill_bw(s, hy)
     return lib.pz_bw_advance(s, h, du)
+
+
+def bw_tick(hy: Hysteresis, h: float, du: float) -> float:
+    """bw_advance as the plant's and the controller's ticks take it (their inline step for
+    n = 1 and small steps, bw_advance for the rest): the same h (m) to rounding."""
+    s = ffi.new("pz_bw *")
+    _fill_bw(s, hy)
+    return lib.pz_bw_tick(s, h, du)
 
 
 def _plant_params(model: ModelParams, opts: PlantOptions, rate: float):

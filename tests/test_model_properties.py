@@ -61,6 +61,18 @@ def test_bw_is_rate_independent(params, h0, du, pieces, down):
     assert h == pytest.approx(whole, rel=1e-9, abs=1e-18)
 
 
+@settings(max_examples=300)
+@given(passive, st.one_of(st.just(0.0), st.floats(-2e-6, 2e-6)),
+       st.floats(-0.5, 0.5, allow_nan=False))
+def test_bw_tick_path_equals_bw_advance(params, h0, du):
+    """The inline step the ticks take (n = 1, small steps, no crossing) gives pz_bw_advance's
+    h to rounding, and hands every other step (h = 0, crossings of 0) to it."""
+    alpha, beta, frac = params
+    hy = Hysteresis(alpha=alpha, beta=beta, gamma=frac * beta, n=1.0, d=2.5667e-7)
+    want = core.bw_advance(hy, h0, du)
+    assert core.bw_tick(hy, h0, du) == pytest.approx(want, rel=1e-14, abs=1e-24)
+
+
 @settings(deadline=None)
 @given(st.floats(1e-9, 1e-7), st.floats(0.01, 60.0), st.booleans(), st.floats(1.5, 3.0))
 def test_bw_n1_and_general_n_against_fine_integration(h0, du, down, n):
