@@ -182,6 +182,13 @@ typedef struct {
 
 int pz_run(pz_plant *pl, pz_ctrl *c, const double *xd, const double *xd1,
            const double *xd2, long n, pz_trace *out);
+/* The same, always in the build for the baseline instruction set.  pz_run takes a build
+ * for AVX2 with FMA where the CPU has them ("avx2+fma" from pz_run_isa, else "baseline"):
+ * its results differ from this one's in the last bits, FMA rounding once where a multiply
+ * and an add round twice. */
+int pz_run_base(pz_plant *pl, pz_ctrl *c, const double *xd, const double *xd1,
+                const double *xd2, long n, pz_trace *out);
+const char *pz_run_isa(void);
 /* The controller alone over recorded measurements x[i] (m): u[i] (V) out. */
 int pz_ctrl_run(pz_ctrl *c, const double *x, const double *xd, const double *xd1,
                 const double *xd2, long n, double *u);

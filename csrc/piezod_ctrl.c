@@ -289,11 +289,17 @@ int pz_ctrl_retune(pz_ctrl *c, const pz_ctrl_params *p, double x, double xd)
     return PZ_OK;
 }
 
-int pz_run(pz_plant *pl, pz_ctrl *c, const double *xd, const double *xd1,
-           const double *xd2, long n, pz_trace *out)
+/* The batch runner's loop, built twice below: once for the baseline instruction set and,
+ * on x86-64 with GCC or clang, once for AVX2 with FMA, where everything it calls is
+ * inlined (flatten) and a * b + c is one fused multiply-add: one instruction, rounded
+ * once.  That build took bench core's batch tick from 107 to 96-100 ns on this project's
+ * VM.  pz_run picks it at run time, so one compiled module serves every x86-64. */
+static inline __attribute__((always_inline)) void run_loop(pz_plant *pl, pz_ctrl *c,
+                                                           const double *xd,
+                                                           const double *xd1,
+                                                           const double *xd2, long n,
+                                                           const pz_trace *out)
 {
-    if (n < 0 || xd == NULL || xd1 == NULL || xd2 == NULL || out == NULL)
-        return PZ_EINVAL;
     for (long i = 0; i < n; i++) {
         double y = pz_plant_measure(pl);
         double u = pz_ctrl_step(c, y, xd[i], xd1[i], xd2[i]);
@@ -309,6 +315,61 @@ int pz_run(pz_plant *pl, pz_ctrl *c, const double *xd, const double *xd1,
         if (out->p_est) out->p_est[i] = c->p_est;
         pz_plant_step(pl, c->u);
     }
+}
+
+#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
+#define PZ_RUN_FMA 1
+__attribute__((target("avx2,fma"), flatten)) static void run_fma(
+    pz_plant *pl, pz_ctrl *c, const double *xd, const double *xd1, const double *xd2, long n,
+    const pz_trace *out)
+{
+    run_loop(pl, c, xd, xd1, xd2, n, out);
+}
+#else
+#define PZ_RUN_FMA 0
+#endif
+
+static int run_args_ok(const double *xd, const double *xd1, const double *xd2, long n,
+                       const pz_trace *out)
+{
+    return n >= 0 && xd != NULL && xd1 != NULL && xd2 != NULL && out != NULL;
+}
+
+static int cpu_has_fma(void)
+{
+#if PZ_RUN_FMA
+    __builtin_cpu_init();
+    return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
+#else
+    return 0;
+#endif
+}
+
+const char *pz_run_isa(void)
+{
+    return cpu_has_fma() ? "avx2+fma" : "baseline";
+}
+
+int pz_run_base(pz_plant *pl, pz_ctrl *c, const double *xd, const double *xd1,
+                const double *xd2, long n, pz_trace *out)
+{
+    if (!run_args_ok(xd, xd1, xd2, n, out))
+        return PZ_EINVAL;
+    run_loop(pl, c, xd, xd1, xd2, n, out);
+    return PZ_OK;
+}
+
+int pz_run(pz_plant *pl, pz_ctrl *c, const double *xd, const double *xd1,
+           const double *xd2, long n, pz_trace *out)
+{
+    if (!run_args_ok(xd, xd1, xd2, n, out))
+        return PZ_EINVAL;
+#if PZ_RUN_FMA
+    if (cpu_has_fma())
+        run_fma(pl, c, xd, xd1, xd2, n, out);
+    else
+#endif
+        run_loop(pl, c, xd, xd1, xd2, n, out);
     return PZ_OK;
 }
 

@@ -1,6 +1,7 @@
 """cffi build script: the cdef is the C core's own header, read as it is."""
 
 from pathlib import Path
+import platform
 import re
 
 from cffi import FFI
@@ -15,6 +16,11 @@ def _cdef_text() -> str:
     return re.sub(r"/\*.*?\*/", "", text, flags=re.S)
 
 
+# pz_run's AVX2 + FMA build (csrc/piezod_ctrl.c) fuses a * b + c only with contraction on,
+# which -std=c11 turns off.  Baseline x86-64 has no FMA, so nothing else changes; other
+# machines, whose baseline may have it, keep contraction off and one build.
+CONTRACT = ["-ffp-contract=fast"] if platform.machine().lower() in ("x86_64", "amd64") else []
+
 ffibuilder = FFI()
 ffibuilder.cdef(_cdef_text())
 ffibuilder.set_source(
@@ -23,8 +29,8 @@ ffibuilder.set_source(
     sources=SOURCES,
     include_dirs=[str(CSRC.relative_to(CSRC.parent))],
     extra_compile_args=["-O2", "-std=c11", "-Wall", "-Wextra", "-fno-math-errno",
-                        "-fno-semantic-interposition", "-flto"],
-    extra_link_args=["-flto", "-O2"],
+                        "-fno-semantic-interposition", "-flto", *CONTRACT],
+    extra_link_args=["-flto", "-O2", *CONTRACT],
     libraries=["m", "pthread"],
 )
 

@@ -28,7 +28,9 @@ def _median_time(fn, repeats: int) -> float:
 def bench_core(repeats: int = 7, plant: str = "pk4fyc2", rate: float = 10000.0,
                python_steps: int = 20000) -> dict[str, Any]:
     """C controller step (ns), the same step in pure Python (ns), their ratio, and batch
-    plant + controller speed as a multiple of real time, medians over `repeats` runs."""
+    plant + controller speed as a multiple of real time, medians over `repeats` runs.  The
+    batch is timed in the runner's build this CPU takes (batch_isa) and, beside it, in the
+    baseline build."""
     preset = load_preset(plant)
     cp = default_gains("smcpe-pid")
     ref = references.make("sine")
@@ -54,10 +56,10 @@ def bench_core(repeats: int = 7, plant: str = "pk4fyc2", rate: float = 10000.0,
         p = core.Plant(preset.plant, o, rate, x0=float(xd[0]), seed=1)
         core.run_open_loop(p, u_applied, out=open_out)
 
-    def batch(out: np.ndarray | None = trace_out) -> None:
+    def batch(out: np.ndarray | None = trace_out, isa: str = "auto") -> None:
         p = core.Plant(preset.plant, opts, rate, x0=float(xd[0]), seed=1)
         c = core.Controller(cp, preset.model, rate, float(xd[0]), p.u0)
-        core.run_closed_loop(p, c, xd, xd1, xd2, out=out)
+        core.run_closed_loop(p, c, xd, xd1, xd2, out=out, isa=isa)
 
     m = min(python_steps, n)
     xs, r0, r1, r2 = (a[:m].tolist() for a in (x_meas, xd, xd1, xd2))
@@ -71,6 +73,7 @@ def bench_core(repeats: int = 7, plant: str = "pk4fyc2", rate: float = 10000.0,
     c_s = _median_time(c_steps, repeats)
     b_s = _median_time(batch, repeats)
     bf_s = _median_time(lambda: batch(None), repeats)
+    bb_s = _median_time(lambda: batch(isa="baseline"), repeats)
     pl_s = _median_time(plant_only, repeats)
     pq_s = _median_time(lambda: plant_only(PlantOptions()), repeats)   # without sensor noise
     p_s = _median_time(py_steps, max(3, repeats // 2))
@@ -82,9 +85,12 @@ def bench_core(repeats: int = 7, plant: str = "pk4fyc2", rate: float = 10000.0,
         "speedup": python_step_ns / step_ns,
         "batch_ns_per_tick": b_s / n * 1e9,
         "batch_fresh_ns_per_tick": bf_s / n * 1e9,
+        "batch_isa": core.run_isa(),
+        "batch_baseline_ns_per_tick": bb_s / n * 1e9,
         "plant_ns_per_tick": pl_s / n * 1e9,
         "plant_noiseless_ns_per_tick": pq_s / n * 1e9,
         "realtime_factor": (n / rate) / b_s,
+        "baseline_realtime_factor": (n / rate) / bb_s,
         "rate_hz": rate,
         "ticks": n,
         "repeats": repeats,

@@ -108,7 +108,10 @@ def _show_core(r: dict) -> None:
     print(f"pure-Python step       {r['python_step_ns']:8.1f} ns")
     print(f"speed-up C / Python    {r['speedup']:8.1f} x  (target >= 50 x)")
     print(f"batch plant+controller {r['batch_ns_per_tick']:8.1f} ns/tick, "
-          f"{r['realtime_factor']:.0f} x real time at {r['rate_hz']:g} Hz (target >= 1000 x)")
+          f"{r['realtime_factor']:.0f} x real time at {r['rate_hz']:g} Hz (target >= 1000 x), "
+          f"the {r['batch_isa']} build")
+    print(f"  the baseline build    {r['batch_baseline_ns_per_tick']:8.1f} ns/tick, "
+          f"{r['baseline_realtime_factor']:.0f} x (what a CPU without AVX2 and FMA runs)")
     print(f"  of which the plant    {r['plant_ns_per_tick']:8.1f} ns/tick (with its sensor noise; "
           f"the same voltages open loop)")
     print(f"  the plant without noise {r['plant_noiseless_ns_per_tick']:6.1f} ns/tick (so the "

@@ -24,6 +24,7 @@ __all__ = [
     "curve_inverse",
     "bw_advance",
     "bw_tick",
+    "run_isa",
     "TRACE_SIGNALS",
     "switching",
     "Plant",
@@ -274,14 +275,28 @@ def _out_rows(out: np.ndarray | None, names: tuple[str, ...], n: int) -> np.ndar
     return out
 
 
+def run_isa() -> str:
+    """The build of the batch runner run_closed_loop takes by default on this CPU:
+    "avx2+fma" or "baseline"."""
+    return ffi.string(lib.pz_run_isa()).decode()
+
+
+_RUNNERS = {"auto": "pz_run", "baseline": "pz_run_base"}
+
+
 def run_closed_loop(plant: Plant, ctrl: Controller, xd: np.ndarray, xd1: np.ndarray,
-                    xd2: np.ndarray, out: np.ndarray | None = None) -> Trace:
+                    xd2: np.ndarray, out: np.ndarray | None = None, isa: str = "auto"
+                    ) -> Trace:
     """Run plant + controller over the reference arrays (m, m/s, m/s^2), all in C.  The
     signals are written into rows of `out`, a C-contiguous float64 array of shape
     (len(TRACE_SIGNALS), n) the caller may pass to reuse (a sweep of runs), else a new one;
     the Trace's arrays are its rows, so a later run into the same block overwrites them.
     Fresh memory costs a page fault per 4 kB as C first writes it: on this project's VM up
-    to 25 ns more on a 150 ns tick at 10 kHz."""
+    to 25 ns more on a 150 ns tick at 10 kHz.  isa="auto" takes the runner's AVX2 + FMA
+    build where the CPU has them (run_isa()), "baseline" the build any x86-64 runs: their
+    results agree to the last bits, where FMA's single rounding makes them differ."""
+    if isa not in _RUNNERS:
+        raise ValueError(f"isa must be one of {sorted(_RUNNERS)} (got {isa!r})")
     xd = np.ascontiguousarray(xd, dtype=np.float64)
     xd1 = np.ascontiguousarray(xd1, dtype=np.float64)
     xd2 = np.ascontiguousarray(xd2, dtype=np.float64)
@@ -293,7 +308,8 @@ def run_closed_loop(plant: Plant, ctrl: Controller, xd: np.ndarray, xd1: np.ndar
     for k, a in bufs.items():
         setattr(tr, k, _ptr(a))
     t0 = plant.t
-    _check(lib.pz_run(plant.struct, ctrl.struct, _ptr(xd), _ptr(xd1), _ptr(xd2), n, tr), "run")
+    run = getattr(lib, _RUNNERS[isa])
+    _check(run(plant.struct, ctrl.struct, _ptr(xd), _ptr(xd1), _ptr(xd2), n, tr), "run")
     t = t0 + np.arange(n) / plant.rate
     return Trace(t=t, x_d=xd, rate=plant.rate, **bufs)
 

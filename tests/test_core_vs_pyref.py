@@ -11,7 +11,8 @@ from piezod.params import PlantOptions
 @pytest.mark.parametrize("kind", ["open", "pi", "smcpe", "smcpe-pid"])
 @pytest.mark.parametrize("ref", ["ramp", "sine"])
 @pytest.mark.parametrize("delay", [0, 1])   # 0: the plant's step without its delay line
-def test_closed_loop_trajectory_matches_python(pk4, kind, ref, delay):
+@pytest.mark.parametrize("isa", ["auto", "baseline"])   # the runner's two builds
+def test_closed_loop_trajectory_matches_python(pk4, kind, ref, delay, isa):
     rate = 2000.0
     r = references.make(ref)
     t, xd, xd1, xd2 = r.sample(rate)
@@ -22,7 +23,7 @@ def test_closed_loop_trajectory_matches_python(pk4, kind, ref, delay):
     cp = default_gains(kind)
     pl = core.Plant(pk4.plant, opts, rate, x0=xd[0], seed=7)
     ct = core.Controller(cp, pk4.model, rate, xd[0], pl.u0)
-    tr = core.run_closed_loop(pl, ct, xd, xd1, xd2)
+    tr = core.run_closed_loop(pl, ct, xd, xd1, xd2, isa=isa)
 
     ppl = pyref.PyPlant(pk4.plant, opts, rate, u0=pl.u0, seed=7)
     pct = pyref.PyController(cp, pk4.model, rate, xd[0], ppl.u)
@@ -108,3 +109,28 @@ def test_runs_write_into_the_callers_arrays_or_refuse_them(pk4):
     assert xt.shape == (100,) and np.all(np.isfinite(xm))
     with pytest.raises(ValueError, match=r"shape \(3, 100\)"):
         core.run_open_loop(pl, np.full(100, pl.u0), out=np.empty((7, 100)))
+
+
+def test_the_runners_two_builds_agree_to_their_last_bits(pk4):
+    """pz_run takes its AVX2 + FMA build where the CPU has them; FMA rounds once where a
+    multiply and an add round twice, so the two builds' closed loops agree to rounding, not
+    bit for bit.  A name that is neither build is refused before anything runs."""
+    assert core.run_isa() in ("avx2+fma", "baseline")
+    rate = 10000.0
+    t, xd, xd1, xd2 = references.make("sine").sample(rate)
+    xd, xd1, xd2 = xd[:20000], xd1[:20000], xd2[:20000]
+    g = default_gains("smcpe-pid")
+    runs = {}
+    for isa in ("auto", "baseline"):
+        pl = core.Plant(pk4.plant, PlantOptions(noise_rms=2e-9), rate, x0=xd[0], seed=4)
+        ct = core.Controller(g, pk4.model, rate, xd[0], pl.u0)
+        runs[isa] = core.run_closed_loop(pl, ct, xd, xd1, xd2, isa=isa)
+    a, b = runs["auto"], runs["baseline"]
+    np.testing.assert_allclose(a.x_true, b.x_true, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(a.u, b.u, rtol=0, atol=1e-7)
+    np.testing.assert_allclose(a.h, b.h, rtol=0, atol=1e-15)
+    pl = core.Plant(pk4.plant, PlantOptions(noise_rms=2e-9), rate, x0=xd[0], seed=4)
+    ct = core.Controller(g, pk4.model, rate, xd[0], pl.u0)
+    with pytest.raises(ValueError, match=r"isa must be one of \['auto', 'baseline'\] \(got 'avx512'\)"):
+        core.run_closed_loop(pl, ct, xd, xd1, xd2, isa="avx512")
+    assert pl.t == 0.0 and ct.u == pl.u0
