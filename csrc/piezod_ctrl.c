@@ -141,9 +141,14 @@ static double inverse_step(const pz_curve *c, double x, double u_p, double *inv_
     return u;
 }
 
-/* the voltage whose curve value minus the model's h (after moving there) is w: the
- * inverse with h as it is, then one Newton correction for the change of h on the way
- * (second order in that change, i.e. far below a nanovolt per tick) */
+/* the voltage whose curve value minus the model's h (after moving there) is w, to first
+ * order: the inverse with h as it is, then one correction, the change of h on the way
+ * over the curve's slope.  The correction leaves out that h changes along it too, so it
+ * falls short of the exact one by about h' / slope of it: 30 % with pk4fyc2's model, 9 mV
+ * of the 31 mV a 70 mV step needs.  The exact root of curve(u) - h(u) = w was tried
+ * (a series about the last answer): on pk4fyc2, whose model has a smaller loop than its
+ * plant, it tracked worse (IAE +9 % on the ramp, +17 % on the sine, 10 kHz) and was
+ * slower, so the law keeps this form. */
 static double solve_with_h(pz_ctrl *c, double w)
 {
     const pz_ctrl_params *p = &c->p;
