@@ -297,8 +297,9 @@ int pz_ctrl_retune(pz_ctrl *c, const pz_ctrl_params *p, double x, double xd)
 /* The batch runner's loop, built twice below: once for the baseline instruction set and,
  * on x86-64 with GCC or clang, once for AVX2 with FMA, where everything it calls is
  * inlined (flatten) and a * b + c is one fused multiply-add: one instruction, rounded
- * once.  That build took bench core's batch tick from 107 to 96-100 ns on this project's
- * VM.  pz_run picks it at run time, so one compiled module serves every x86-64. */
+ * once.  On this project's VM bench core's batch tick is 92-93 ns in that build, 103-109
+ * ns in the baseline one.  pz_run picks it at run time, so one compiled module serves
+ * every x86-64. */
 static inline __attribute__((always_inline)) void run_loop(pz_plant *pl, pz_ctrl *c,
                                                            const double *xd,
                                                            const double *xd1,
