@@ -294,7 +294,7 @@ def run_closed_loop(plant: Plant, ctrl: Controller, xd: np.ndarray, xd1: np.ndar
     Fresh memory costs a page fault per 4 kB as C first writes it: on this project's VM up
     to 25 ns more on a 150 ns tick at 10 kHz.  isa="auto" takes the runner's AVX2 + FMA
     build where the CPU has them (run_isa()), "baseline" the build any x86-64 runs: their
-    results agree to the last bits, where FMA's single rounding makes them differ."""
+    results agree but for the last bits, which FMA's single rounding changes."""
     if isa not in _RUNNERS:
         raise ValueError(f"isa must be one of {sorted(_RUNNERS)} (got {isa!r})")
     xd = np.ascontiguousarray(xd, dtype=np.float64)

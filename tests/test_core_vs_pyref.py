@@ -111,7 +111,7 @@ def test_runs_write_into_the_callers_arrays_or_refuse_them(pk4):
         core.run_open_loop(pl, np.full(100, pl.u0), out=np.empty((7, 100)))
 
 
-def test_the_runners_two_builds_agree_to_their_last_bits(pk4):
+def test_the_runners_two_builds_agree_but_for_rounding(pk4):
     """pz_run takes its AVX2 + FMA build where the CPU has them; FMA rounds once where a
     multiply and an add round twice, so the two builds' closed loops agree to rounding, not
     bit for bit.  A name that is neither build is refused before anything runs."""
@@ -131,6 +131,7 @@ def test_the_runners_two_builds_agree_to_their_last_bits(pk4):
     np.testing.assert_allclose(a.h, b.h, rtol=0, atol=1e-15)
     pl = core.Plant(pk4.plant, PlantOptions(noise_rms=2e-9), rate, x0=xd[0], seed=4)
     ct = core.Controller(g, pk4.model, rate, xd[0], pl.u0)
-    with pytest.raises(ValueError, match=r"isa must be one of \['auto', 'baseline'\] \(got 'avx512'\)"):
+    refused = r"isa must be one of \['auto', 'baseline'\] \(got 'avx512'\)"
+    with pytest.raises(ValueError, match=refused):
         core.run_closed_loop(pl, ct, xd, xd1, xd2, isa="avx512")
     assert pl.t == 0.0 and ct.u == pl.u0
