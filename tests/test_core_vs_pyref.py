@@ -129,6 +129,8 @@ def test_the_runners_two_builds_agree_but_for_rounding(pk4):
     np.testing.assert_allclose(a.x_true, b.x_true, rtol=0, atol=1e-15)
     np.testing.assert_allclose(a.u, b.u, rtol=0, atol=1e-7)
     np.testing.assert_allclose(a.h, b.h, rtol=0, atol=1e-15)
+    if core.run_isa() == "avx2+fma":    # then "auto" did take the other build: its bits differ
+        assert not np.array_equal(a.u, b.u)
     pl = core.Plant(pk4.plant, PlantOptions(noise_rms=2e-9), rate, x0=xd[0], seed=4)
     ct = core.Controller(g, pk4.model, rate, xd[0], pl.u0)
     refused = r"isa must be one of \['auto', 'baseline'\] \(got 'avx512'\)"
