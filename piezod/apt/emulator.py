@@ -72,6 +72,9 @@ class Device:
     requests: int = 0
     replies: int = 0
     updates: bool = False
+    # fault injection draws from the device's own generator, seeded from the emulator's seed,
+    # so a run with the same --seed corrupts and drops the same replies
+    rng: random.Random = field(default_factory=random.Random)
 
     @property
     def path(self) -> str:
@@ -92,6 +95,8 @@ class Emulator:
         self.kpz = Device("KPZ101", kpz_serial, opts=LinkOptions(**vars(base)))
         self.ksg = Device("KSG101", ksg_serial, opts=LinkOptions(**vars(base)))
         self.devices = [self.kpz, self.ksg]
+        for d in self.devices:
+            d.rng = random.Random(f"{seed}/{d.model}")
         self.link_dir = Path(link_dir) if link_dir else None
         self.max_travel = max_travel           # m (KSG101 PZ_GET_MAXTRAVEL, 100 nm units)
         self.voltage_limit = 150.0             # V
@@ -168,12 +173,12 @@ class Emulator:
         o = d.opts
         if o.silent:
             return
-        if o.drop and random.random() < o.drop:
+        if o.drop and d.rng.random() < o.drop:
             return
-        if o.corrupt and random.random() < o.corrupt:
+        if o.corrupt and d.rng.random() < o.corrupt:
             b = bytearray(data)
-            i = random.randrange(len(b))
-            b[i] ^= 1 << random.randrange(8)
+            i = d.rng.randrange(len(b))
+            b[i] ^= 1 << d.rng.randrange(8)
             data = bytes(b)
         start = max(now + o.firmware_delay + o.extra_delay, d.tx_free)
         end = start + len(data) * o.byte_time
@@ -297,7 +302,7 @@ class Emulator:
                 elif what in ("stuck", "silent", "unrequested"):
                     setattr(d.opts, what, bool(value))
                 elif what == "garbage":
-                    rnd = bytes(random.randrange(256) for _ in range(int(value or 16)))
+                    rnd = bytes(d.rng.randrange(256) for _ in range(int(value or 16)))
                     self._schedule(time.monotonic(), d, rnd)
                 elif what == "unplug":
                     self._close(d)
