@@ -5,8 +5,8 @@ import struct
 
 import pytest
 
-from piezod.apt import codec
-from piezod.apt.codec import AptValueError, Frame, MsgId, Parser
+from piezod.hw.apt import codec
+from piezod.hw.apt.codec import AptValueError, Frame, MsgId, Parser
 
 
 # Byte fixtures.  Framing: yaq-project/thorlabs-apt-protocol README (mot_move_home and

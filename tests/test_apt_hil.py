@@ -8,10 +8,11 @@ import sys
 import tempfile
 import time
 
+import numpy as np
 import pytest
 
-from piezod.apt.harness import EmulatorProcess, apt_config
-from piezod.harness import start_daemon, stop_daemon
+from piezod.testing.apt import EmulatorProcess, apt_config
+from piezod.testing.daemon import start_daemon, stop_daemon
 from piezod.client import Client, DaemonError
 from piezod.protocol import Code
 
@@ -229,6 +230,11 @@ def test_zero_sensor_only_while_holding_the_output_off(rig):
 def test_corrupted_replies_neither_fault_nor_reach_the_loop_as_gross_jumps(rig):
     emu, c, _ = rig
     hold_at(c, 20e-6)
+    # Held in open loop, the stage stays where it is: what the loop reads is then the gauge's
+    # true reading plus whatever the sample filter let through, and nothing of the feedback
+    # loop's own motion (at 250 Hz over the links it is close to its delay limit, issue 17).
+    # The emulator's corruption is seeded: the same replies are corrupted every run.
+    c.call("set_controller", {"kind": "open"})
     sub = c.subscribe(timeout=2.0)
     next(sub)
     emu.inject("corrupt", "ksg", 0.05)              # one flipped bit in 5 % of the replies
@@ -240,8 +246,12 @@ def test_corrupted_replies_neither_fault_nor_reach_the_loop_as_gross_jumps(rig):
     emu.inject("corrupt", "ksg", 0)
     st = c.status()
     assert st["state"] == "running", st["fault"]
-    # bit errors in the high bits (up to the full 40 um) are held back; what passes is small
-    assert max(abs(v - 20e-6) for v in x) < 0.6e-6
+    # bit errors in the high bits (up to the full 40 um) are held back; what passes is within
+    # max_jump (0.5 um) of the line through the last two samples: bits up to 2^8 codes, 0.31 um.
+    # Measured against a running median over 9 ticks, which follows the open loop's creep.
+    x = np.asarray(x)
+    trend = np.median(np.lib.stride_tricks.sliding_window_view(x, 9), axis=1)
+    assert np.max(np.abs(x[4:-4] - trend)) < 0.4e-6
     assert st["backend"]["rejected_jumps"] + st["backend"]["garbage_bytes"] > 0
 
 

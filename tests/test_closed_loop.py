@@ -2,7 +2,7 @@
 
 import pytest
 
-from piezod.simulate import simulate
+from piezod.offline.simulate import simulate
 
 NOISE = 2e-9
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from piezod.config import ConfigError, SCHEMA, example_text, parse_config
+from piezod.daemon.config import ConfigError, SCHEMA, example_text, parse_config
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = ROOT / "systemd" / "piezod.toml.example"
@@ -39,7 +39,7 @@ def test_units_are_converted():
 
 def test_example_file_is_current_and_valid_uncommented():
     text = EXAMPLE.read_text()
-    assert text.strip() == example_text().strip(), "regenerate with piezod.config.example_text()"
+    assert text.strip() == example_text().strip(), "regenerate with piezod.daemon.config.example_text()"
     for table, opts in SCHEMA.items():
         assert f"[{table}]" in text
         for key in opts:

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from piezod import core, pyref, references
+from piezod import core, references
+from piezod.offline import pyref
 from piezod.gains import default_gains
 from piezod.params import PlantOptions
 

@@ -13,7 +13,7 @@ import pytest
 import zmq
 
 from piezod.client import Client, DaemonError
-from piezod.harness import start_daemon as _start, stop_daemon
+from piezod.testing.daemon import start_daemon as _start, stop_daemon
 from piezod.protocol import Code, encode_request
 
 RATE = 1000.0
@@ -368,7 +368,7 @@ def test_keep_awake_gives_the_loop_cpu_an_idle_helper_that_ends_with_the_daemon(
             assert c.status()["timing"]["rt"]["keep_awake"] == "in force"
             (helper,) = _children(proc.pid)
             with open(f"/proc/{helper}/cmdline") as f:
-                assert f.read().split("\0")[1:3] == ["-m", "piezod.awake"]
+                assert f.read().split("\0")[1:3] == ["-m", "piezod.core.awake"]
             # at SCHED_IDLE on the loop's CPU: it runs only when nothing else there wants to
             assert os.sched_getscheduler(helper) == os.SCHED_IDLE
             assert os.sched_getaffinity(helper) == {cpu}
@@ -388,7 +388,7 @@ def test_keep_awake_gives_the_loop_cpu_an_idle_helper_that_ends_with_the_daemon(
 
 
 def test_keeping_a_cpu_awake_that_does_not_exist_is_refused(caplog):
-    from piezod.loop import keep_cpu_awake
+    from piezod.core.rtloop import keep_cpu_awake
 
     cpu = (os.cpu_count() or 1) + 1000
     assert keep_cpu_awake(cpu) == (None, "refused")
@@ -406,7 +406,7 @@ def test_a_spin_as_long_as_the_period_is_refused(tmp_path):
 
 
 def test_keeping_a_cpu_that_does_not_exist_is_refused_and_changes_nothing(caplog):
-    from piezod.loop import keep_cpu_for_loop
+    from piezod.core.realtime import keep_cpu_for_loop
 
     before = os.sched_getaffinity(0)
     assert keep_cpu_for_loop(-1) == "not asked"
@@ -420,7 +420,7 @@ def test_a_process_already_kept_off_the_loop_cpu_reports_it_in_force():
     # A parent (the load benchmark, a lab's launcher) that keeps the CPU for the loop hands
     # down a mask without it; the daemon's threads are off that CPU, so that is "in force".
     a, b = sorted(os.sched_getaffinity(0))[:2]
-    code = ("import os; from piezod.loop import keep_cpu_for_loop; "
+    code = ("import os; from piezod.core.realtime import keep_cpu_for_loop; "
             f"os.sched_setaffinity(0, {{{a}}}); "
             f"print(keep_cpu_for_loop({b}), sorted(os.sched_getaffinity(0)))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
@@ -435,9 +435,9 @@ def test_the_loop_takes_no_page_faults_on_its_first_pass_over_the_ring():
     # every 42 ticks at 1 kHz for the first ring_seconds; seen in ftrace on the daemon).
     from piezod import core
     from piezod._core import lib
-    from piezod.backends import SimBackend
+    from piezod.hw.sim import SimBackend
     from piezod.gains import default_gains
-    from piezod.loop import LoopConfig, RtLoop, numpy_hugepages_off
+    from piezod.core.rtloop import LoopConfig, RtLoop, numpy_hugepages_off
     from piezod.params import PlantOptions, load_preset
 
     # 38 MB of ring, beyond glibc's largest mmap threshold (32 MB): always fresh pages from

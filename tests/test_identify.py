@@ -11,7 +11,7 @@ import pytest
 
 from piezod import references
 from piezod.client import Client
-from piezod.identify import (IdentifyError, Record, excite_offline, fit_curve, identify,
+from piezod.offline.identify import (IdentifyError, Record, excite_offline, fit_curve, identify,
                              load_record, model_toml, save_record)
 from piezod.params import Curve, load_model_file, load_preset
 from test_daemon import start_daemon, stop_daemon
@@ -150,7 +150,7 @@ def test_identify_cli_refuses_bad_files_with_exit_2(tmp_path):
 
 
 def test_excite_through_a_real_daemon_applies_the_signal_in_open_loop(tmp_path):
-    from piezod.excite import excite_daemon
+    from piezod.offline.excite import excite_daemon
 
     proc = start_daemon(tmp_path)
     try:

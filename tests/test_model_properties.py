@@ -7,7 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from piezod import core, pyref
+from piezod import core
+from piezod.offline import pyref
 from piezod.params import Hysteresis, PlantOptions
 
 volts = st.floats(min_value=0.0, max_value=150.0, allow_nan=False)

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from piezod.client import Client
-from piezod.sdnotify import Notifier
+from piezod.daemon.sdnotify import Notifier
 from test_daemon import sigterm_and_watch_the_ramp
 
 ROOT = Path(__file__).resolve().parent.parent

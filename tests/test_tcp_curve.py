@@ -10,7 +10,7 @@ import pytest
 import zmq.auth
 
 from piezod.client import Client
-from piezod.harness import start_daemon, stop_daemon
+from piezod.testing.daemon import start_daemon, stop_daemon
 
 
 def free_port():

@@ -11,10 +11,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from piezod._core import ffi, lib
-from piezod.core import Plant
-
-__all__ = ["Backend", "SimBackend"]
+__all__ = ["Backend"]
 
 
 class Backend:
@@ -47,21 +44,3 @@ class Backend:
     def fault_reason(self) -> str | None:
         """Why the backend failed, when the loop reports a backend fault."""
         return None
-
-
-class SimBackend(Backend):
-    """The in-process C plant, advanced one tick per loop tick."""
-
-    name = "sim"
-
-    def __init__(self, plant: Plant) -> None:
-        self.plant = plant
-        self.c_read = ffi.addressof(lib, "pz_sim_read")
-        self.c_write = ffi.addressof(lib, "pz_sim_write")
-        self.c_ctx = plant.struct
-
-    def configure(self) -> tuple[float, float]:
-        return float(self.plant.x), float(self.plant.u0)
-
-    def status(self) -> dict[str, Any]:
-        return {"name": "sim", "plant": self.plant.model.name}

@@ -1,4 +1,4 @@
-"""Keep one CPU from going idle between the loop's ticks: `python -m piezod.awake CPU`.
+"""Keep one CPU from going idle between the loop's ticks: `python -m piezod.core.awake CPU`.
 
 A CPU with nothing to run halts.  On a virtual machine the loop's wake-up is then the
 host's to deliver, and this project's VM delivered it up to milliseconds late (seen in
@@ -23,7 +23,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cpu = int(args[0])
     except (IndexError, ValueError):
-        print("refused: usage: python -m piezod.awake CPU", flush=True)
+        print("refused: usage: python -m piezod.core.awake CPU", flush=True)
         return 2
     parent = os.getppid()
     try:

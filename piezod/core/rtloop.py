@@ -7,25 +7,25 @@ per-tick records from a preallocated ring (`PZ_REC_FIELDS` doubles a tick).
 from __future__ import annotations
 
 import logging
-import os
-import select
 import subprocess
-import sys
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from piezod._core import ffi, lib
-from piezod.backends import Backend
-from piezod.core import Controller
+from piezod.core.model import Controller
+from piezod.core.realtime import (keep_cpu_awake, keep_cpu_for_loop, numpy_hugepages_off,
+                                   stop_keep_awake)
 
-__all__ = ["LoopConfig", "RtLoop", "STATES", "FAULTS", "RECORD_FIELDS", "rt_settings",
-           "keep_cpu_for_loop", "keep_cpu_awake"]
+if TYPE_CHECKING:                   # a backend (piezod.hw) is handed in, never imported
+    from piezod.hw.base import Backend
 
-log = logging.getLogger("piezod.loop")
+__all__ = ["LoopConfig", "RtLoop", "STATES", "FAULTS", "RECORD_FIELDS", "rt_settings"]
+
+log = logging.getLogger("piezod.core.rtloop")
 
 STATES = {lib.PZ_STATE_IDLE: "idle", lib.PZ_STATE_RUNNING: "running",
           lib.PZ_STATE_FAULT: "fault", lib.PZ_STATE_SHUTDOWN: "shutdown",
@@ -52,89 +52,6 @@ def rt_settings(bits: int) -> dict[str, str]:
     return out
 
 
-def keep_cpu_for_loop(cpu: int) -> str:
-    """Move every thread of this process off `cpu` (threads started later inherit the
-    starting thread's mask), so that nothing of the daemon's own (ZeroMQ's I/O threads
-    copying megabytes in one system call, which a non-preemptible kernel does not interrupt)
-    runs where the loop wakes up.  "in force", "refused" (with a warning), or "not asked"."""
-    if cpu < 0:
-        return "not asked"
-    try:
-        # The mask this process inherited may already leave `cpu` out (a parent that keeps
-        # it for the loop too): that is no reason to refuse, only a CPU that does not exist is.
-        ncpu = os.cpu_count() or 1
-        if not 0 <= cpu < ncpu:
-            raise OSError(f"there is no CPU {cpu} (this machine has CPUs 0-{ncpu - 1})")
-        others = os.sched_getaffinity(0) - {cpu}
-        if not others:
-            raise OSError(f"CPU {cpu} is the only one this process may use")
-        for tid in os.listdir("/proc/self/task"):
-            try:
-                os.sched_setaffinity(int(tid), others)
-            except ProcessLookupError:   # a thread that has just ended
-                pass
-    except OSError as exc:
-        log.warning("cannot keep CPU %d for the loop: %s", cpu, exc)
-        return "refused"
-    return "in force"
-
-
-def keep_cpu_awake(cpu: int, timeout: float = 10.0) -> tuple[subprocess.Popen | None, str]:
-    """Start the helper that keeps `cpu` from going idle (piezod.awake) and wait for its
-    "ready".  Returns the helper (None if refused) and "in force" or "refused" (with a
-    warning naming the reason); the caller stops it with stop_keep_awake."""
-    try:
-        if cpu < 0:
-            raise OSError("it needs the loop's CPU (realtime.cpu, --cpu)")
-        # cwd "/": a source checkout in the daemon's directory must not shadow the package
-        proc = subprocess.Popen([sys.executable, "-m", "piezod.awake", str(cpu)], cwd="/",
-                                stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True)
-    except OSError as exc:
-        log.warning("cannot keep CPU %d awake: %s", cpu, exc)
-        return None, "refused"
-    assert proc.stdout is not None
-    ready, _, _ = select.select([proc.stdout], [], [], timeout)
-    line = proc.stdout.readline().strip() if ready else f"no answer in {timeout:g} s"
-    if line == "ready":
-        return proc, "in force"
-    stop_keep_awake(proc)
-    log.warning("cannot keep CPU %d awake: %s", cpu, line.removeprefix("refused: ") or
-                f"the helper exited ({proc.returncode})")
-    return None, "refused"
-
-
-def stop_keep_awake(proc: subprocess.Popen | None) -> None:
-    if proc is None:
-        return
-    if proc.poll() is None:
-        proc.terminate()
-    try:
-        proc.wait(5.0)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
-    if proc.stdout is not None:
-        proc.stdout.close()
-
-
-def numpy_hugepages_off() -> str:
-    """Stop numpy advising the kernel to back its large arrays (4 MB and up) with huge pages.
-    The kernel's khugepaged then collapses them, on any CPU, the loop's too, and a
-    non-preemptible kernel lets it hold that CPU for milliseconds (seen in ftrace under a
-    stream of 1e6-sample uploads).  The documented switch is NUMPY_MADVISE_HUGEPAGE=0, read
-    when numpy is imported, which the daemon is past; this is the function it sets."""
-    try:
-        from numpy._core import multiarray
-    except ImportError:          # numpy 1.x
-        from numpy.core import multiarray  # type: ignore[no-redef]
-    setter = getattr(multiarray, "_set_madvise_hugepage", None)
-    if setter is None:
-        log.warning("cannot stop numpy's huge-page advice: this numpy has no switch for it")
-        return "refused"
-    setter(False)
-    return "in force"
-
-
 @dataclass(frozen=True)
 class LoopConfig:
     rate: float = 1000.0            # Hz
@@ -148,11 +65,11 @@ class LoopConfig:
     rt_mlock: bool = False
     rt_cpu: int = -1
     spin: float = 0.0               # busy-wait before each deadline, s (0 = sleep to it)
-    keep_awake: bool = False        # keep rt_cpu from going idle (piezod.awake)
+    keep_awake: bool = False        # keep rt_cpu from going idle (piezod.core.awake)
 
 
 class RtLoop:
-    """The C loop over a backend (piezod.backends), run in a thread of its own."""
+    """The C loop over a backend (piezod.hw.sim), run in a thread of its own."""
 
     def __init__(self, cfg: LoopConfig, backend: Backend, ctrl: Controller) -> None:
         if not 100.0 <= cfg.rate <= 20000.0:
@@ -196,7 +113,7 @@ class RtLoop:
     def start(self) -> None:
         """Start the loop thread; with rt_cpu set, the rest of the process leaves that CPU;
         asked for real time, numpy stops advising huge pages (see numpy_hugepages_off); with
-        keep_awake, a helper keeps rt_cpu from going idle until the loop ends (piezod.awake)."""
+        keep_awake, a helper keeps rt_cpu from going idle until the loop ends (piezod.core.awake)."""
         self.others_off_cpu = keep_cpu_for_loop(self.cfg.rt_cpu)
         if self.cfg.rt_cpu >= 0 or self.cfg.rt_priority > 0:
             self.numpy_hugepages_off = numpy_hugepages_off()

@@ -32,14 +32,14 @@ import time
 from typing import Any
 
 from piezod._core import ffi, lib
-from piezod.apt import codec
-from piezod.apt.codec import MsgId
-from piezod.apt.devices import AptDeviceError, AptLink, Kpz101, Ksg101, LinkBudget, find_port
-from piezod.backends import Backend
+from piezod.hw.apt import codec
+from piezod.hw.apt.codec import MsgId
+from piezod.hw.apt.devices import AptDeviceError, AptLink, Kpz101, Ksg101, LinkBudget, find_port
+from piezod.hw.base import Backend
 
 __all__ = ["AptBackend"]
 
-log = logging.getLogger("piezod.apt")
+log = logging.getLogger("piezod.hw.apt")
 
 
 class AptBackend(Backend):

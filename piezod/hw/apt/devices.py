@@ -1,7 +1,7 @@
 """KPZ101 and KSG101 over their serial APT links: opening, the start-up sequence, settings.
 
 These are the blocking set-up calls (used before the loop runs and when reconnecting); the
-per-tick traffic is pipelined by piezod.apt.backend.
+per-tick traffic is pipelined by piezod.hw.apt.backend.
 """
 
 from __future__ import annotations
@@ -16,12 +16,12 @@ from typing import Callable
 
 import serial
 
-from piezod.apt import codec
-from piezod.apt.codec import AptError, Frame, MsgId, Parser
+from piezod.hw.apt import codec
+from piezod.hw.apt.codec import AptError, Frame, MsgId, Parser
 
 __all__ = ["find_port", "AptLink", "Kpz101", "Ksg101", "LinkBudget", "AptDeviceError"]
 
-log = logging.getLogger("piezod.apt")
+log = logging.getLogger("piezod.hw.apt")
 
 VID, PID = 0x0403, 0xFAF0
 MODELS = {"29": "KPZ101", "59": "KSG101"}

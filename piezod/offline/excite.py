@@ -6,7 +6,7 @@ from __future__ import annotations
 from typing import Callable
 
 from piezod.client import Client, DaemonTimeout
-from piezod.identify import Record
+from piezod.offline.identify import Record
 
 __all__ = ["excite_daemon"]
 

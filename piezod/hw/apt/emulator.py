@@ -31,8 +31,8 @@ from pathlib import Path
 import numpy as np
 
 from piezod import core
-from piezod.apt import codec
-from piezod.apt.codec import USB_UNIT, MsgId, Frame, Parser
+from piezod.hw.apt import codec
+from piezod.hw.apt.codec import USB_UNIT, MsgId, Frame, Parser
 from piezod.params import PlantOptions, load_preset
 
 __all__ = ["LinkOptions", "Emulator", "main"]

@@ -1,5 +1,5 @@
 """Hardware-in-the-loop runs: `piezod emulate` in a subprocess, and a daemon configuration
-for its ptys (the daemon itself: piezod.harness).  Used by `piezod bench apt` and the HIL
+for its ptys (the daemon itself: piezod.testing.daemon).  Used by `piezod bench apt` and the HIL
 tests."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ __all__ = ["EmulatorProcess", "apt_config"]
 
 
 class EmulatorProcess:
-    """`piezod emulate` in a subprocess; faults go to its stdin (see piezod.apt.emulator)."""
+    """`piezod emulate` in a subprocess; faults go to its stdin (see piezod.hw.apt.emulator)."""
 
     def __init__(self, link_dir: str | Path, *extra: str) -> None:
         self.proc = subprocess.Popen(

@@ -7,7 +7,7 @@ from typing import Any
 
 from piezod.gains import default_gains
 from piezod.params import PlantOptions
-from piezod.simulate import simulate
+from piezod.offline.simulate import simulate
 
 __all__ = ["PAPER_IAE", "run_experiments", "format_table"]
 
@@ -45,7 +45,7 @@ def run_experiments(plant: str = "pk4fyc2", rate: float = 10000.0, noise: float 
                                "paper_iae": PAPER_IAE.get((exp, kind)) if not variant else None}
         rows.append(row)
         if plot_dir is not None:
-            from piezod.plots import plot_run
+            from piezod.offline.plots import plot_run
 
             Path(plot_dir).mkdir(parents=True, exist_ok=True)
             tag = f"{exp}-{kind}" + (f"-{variant.replace(' ', '_').replace('=', '')}" if variant else "")

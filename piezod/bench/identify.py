@@ -7,9 +7,9 @@ import dataclasses
 import time
 from typing import Any
 
-from piezod.identify import NAMES, excite_offline, identify
+from piezod.offline.identify import NAMES, excite_offline, identify
 from piezod.params import load_preset
-from piezod.simulate import simulate
+from piezod.offline.simulate import simulate
 
 __all__ = ["bench_identify"]
 

@@ -11,10 +11,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from piezod.apt import codec
-from piezod.apt.devices import LinkBudget
-from piezod.apt.harness import EmulatorProcess, apt_config
-from piezod.harness import start_daemon, stop_daemon
+from piezod.hw.apt import codec
+from piezod.hw.apt.devices import LinkBudget
+from piezod.testing.apt import EmulatorProcess, apt_config
+from piezod.testing.daemon import start_daemon, stop_daemon
 from piezod.client import Client
 
 __all__ = ["bench_apt", "bench_parser"]
@@ -61,7 +61,7 @@ def bench_apt(seconds: float = 3.0, latency: float = 1e-3, rt_priority: int = 50
               ) -> dict[str, Any]:
     """The link is what is measured, so the daemon's loop asks for SCHED_FIFO at
     `rt_priority` (refused -> it runs without, and `rt` in the result says so)."""
-    from piezod.simulate import simulate
+    from piezod.offline.simulate import simulate
 
     budget = LinkBudget(latency_timer=latency)
     bound = budget.max_rate

@@ -19,7 +19,7 @@ import numpy as np
 import zmq
 
 from piezod.protocol import array_frame, decode_reply, encode_request
-from piezod.server import default_runtime_dir, endpoints
+from piezod.paths import default_runtime_dir, endpoints
 
 __all__ = ["Client", "DaemonError", "DaemonTimeout", "TelemetryBlock", "TrajectoryResult"]
 
@@ -288,7 +288,7 @@ class Client:
     def record(self, seconds: float, path: str | os.PathLike) -> Path:
         """Record `seconds` of every tick's telemetry to an npz file: `data` (rows x
         fields), `fields`, `units`, `rate` (Hz) and `gaps` (rows missed, 0 when complete)."""
-        from piezod.loop import RECORD_FIELDS
+        from piezod.core.rtloop import RECORD_FIELDS
 
         rate = float(self.hello()["rate_hz"])
         want = int(round(seconds * rate))

@@ -42,7 +42,7 @@ def _nonneg_float(text: str) -> float:
 def _cmd_simulate(a: argparse.Namespace) -> int:
     from piezod.gains import default_gains
     from piezod.params import PlantOptions, load_preset
-    from piezod.simulate import simulate
+    from piezod.offline.simulate import simulate
 
     preset = load_preset(a.plant)
     cp = preset.gains.get(a.controller) or default_gains(a.controller)
@@ -64,7 +64,7 @@ def _cmd_simulate(a: argparse.Namespace) -> int:
                                               "e": "m", "s": "m/s", "u": "V", "h": "m",
                                               "p_est": "N", "rate": "Hz"}))
     if a.plot:
-        from piezod.plots import plot_run
+        from piezod.offline.plots import plot_run
 
         tr = r.trace
         plot_run(tr.t, tr.x, tr.x_d, tr.u, a.plot,
@@ -86,7 +86,7 @@ def _cmd_simulate(a: argparse.Namespace) -> int:
 
 
 def _cmd_experiments(a: argparse.Namespace) -> int:
-    from piezod.experiments import format_table, run_experiments
+    from piezod.offline.experiments import format_table, run_experiments
 
     rows = run_experiments(plant=a.plant, rate=a.rate, noise=a.noise, seed=a.seed,
                            plot_dir=a.plot_dir)
@@ -214,7 +214,8 @@ def _bench_loop_repeated(a: argparse.Namespace) -> dict:
 
 
 def _cmd_bench(a: argparse.Namespace) -> int:
-    from piezod import bench, bench_apt, bench_identify
+    from piezod.bench import apt as bench_apt, identify as bench_identify
+    import piezod.bench as bench
 
     what = "loop-load" if a.what == "loop" and a.load else a.what
     if a.keep_awake and (what != "loop-load" or a.cpu < 0):
@@ -243,14 +244,14 @@ def _cmd_bench(a: argparse.Namespace) -> int:
 def _runtime_dir(a: argparse.Namespace):
     from pathlib import Path
 
-    from piezod.server import default_runtime_dir
+    from piezod.paths import default_runtime_dir
 
     return Path(a.runtime_dir) if a.runtime_dir else default_runtime_dir()
 
 
 def _run_config(a: argparse.Namespace):
     """The configuration file (or the defaults) with the command-line flags over it."""
-    from piezod.config import load_config, parse_config
+    from piezod.daemon.config import load_config, parse_config
 
     if not a.config and not a.sim:
         raise CliError("say which plant: --sim for the simulated one, or --config FILE")
@@ -266,10 +267,10 @@ def _run_config(a: argparse.Namespace):
 def _cmd_run(a: argparse.Namespace) -> int:
     import logging
 
-    from piezod.server import Daemon, DaemonConfig
+    from piezod.daemon.server import Daemon, DaemonConfig
 
     logging.basicConfig(level=logging.INFO, format="piezod: %(message)s")
-    from piezod.apt.devices import AptDeviceError
+    from piezod.hw.apt.devices import AptDeviceError
 
     cfg = _run_config(a)
     try:
@@ -286,7 +287,7 @@ def _cmd_run(a: argparse.Namespace) -> int:
 
 
 def _ready(d) -> None:
-    from piezod.loop import rt_settings
+    from piezod.core.rtloop import rt_settings
 
     rt = rt_settings(d.loop.L.rt_status)   # known once the loop has ticked
     what = (f"{d.cfg.plant} (simulated)" if d.backend.name == "sim" else
@@ -300,12 +301,12 @@ def _ready(d) -> None:
 
 
 def _cmd_excite(a: argparse.Namespace) -> int:
-    from piezod.identify import excite_offline, save_record
+    from piezod.offline.identify import excite_offline, save_record
 
     if a.offline:
         rec = excite_offline(a.plant, a.signal, a.rate, a.noise, a.seed)
     else:
-        from piezod.excite import excite_daemon
+        from piezod.offline.excite import excite_daemon
 
         with _client(a) as c:
             rec = excite_daemon(c, a.signal, progress=lambda s: print(s, file=sys.stderr, flush=True))
@@ -316,7 +317,7 @@ def _cmd_excite(a: argparse.Namespace) -> int:
 
 
 def _cmd_identify(a: argparse.Namespace) -> int:
-    from piezod.identify import IdentifyError, identify, load_record, model_toml
+    from piezod.offline.identify import IdentifyError, identify, load_record, model_toml
 
     try:
         recs = [load_record(p) for p in a.files]
@@ -334,7 +335,7 @@ def _cmd_identify(a: argparse.Namespace) -> int:
         print(f"piezod: warning: the identified model fails a check: {exc}", file=sys.stderr)
     plots = []
     if a.plot:
-        from piezod.plots import plot_identification
+        from piezod.offline.plots import plot_identification
 
         plots = [str(p) for p in plot_identification(fit, recs, ver, a.plot)]
     s = fit.summary()
@@ -359,7 +360,7 @@ def _cmd_plot(a: argparse.Namespace) -> int:
     `excite` files."""
     import zipfile
 
-    from piezod.plots import plot_run
+    from piezod.offline.plots import plot_run
 
     if not zipfile.is_zipfile(a.file):
         raise CliError(f"{a.file}: not an npz file (plot takes piezod record, simulate --out "
@@ -401,7 +402,7 @@ def _param(text: str) -> tuple[str, object]:
 
 
 def _cmd_check_config(a: argparse.Namespace) -> int:
-    from piezod.config import ConfigError, load_config
+    from piezod.daemon.config import ConfigError, load_config
 
     try:
         cfg = load_config(a.file)
@@ -420,14 +421,14 @@ def _cmd_check_config(a: argparse.Namespace) -> int:
 def _cmd_safe_off(a: argparse.Namespace) -> int:
     """The unit's ExecStopPost= backstop: the output ramped to 0 V and disabled, even after a
     crash (the daemon is gone, so the port is free)."""
-    from piezod.config import load_config, parse_config
+    from piezod.daemon.config import load_config, parse_config
 
     cfg = load_config(a.config) if a.config else parse_config("", "<defaults>")
     if cfg.get("daemon.backend") == "sim":
         print("piezod: safe-off: the simulated plant ends with its daemon; nothing to drive")
         return 0
-    from piezod.apt.backend import AptBackend
-    from piezod.apt.devices import AptDeviceError, Kpz101
+    from piezod.hw.apt.backend import AptBackend
+    from piezod.hw.apt.devices import AptDeviceError, Kpz101
 
     spec = cfg.get("apt.kpz101")
     try:
@@ -639,7 +640,7 @@ def _parser() -> argparse.ArgumentParser:
     em = sub.add_parser("emulate", help="a simulated KPZ101 + KSG101 on pseudo-terminals",
                         add_help=False)
     em.add_argument("rest", nargs=argparse.REMAINDER)
-    em.set_defaults(func=lambda a: __import__("piezod.apt.emulator", fromlist=["main"]).main(a.rest))
+    em.set_defaults(func=lambda a: __import__("piezod.hw.apt.emulator", fromlist=["main"]).main(a.rest))
 
     so = sub.add_parser("safe-off", help="drive the output to 0 V and disable it (backstop)")
     so.add_argument("--config", metavar="FILE")
@@ -703,14 +704,14 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
-    if args[:1] == ["emulate"]:              # its own parser: see piezod.apt.emulator
-        from piezod.apt.emulator import main as emulate
+    if args[:1] == ["emulate"]:              # its own parser: see piezod.hw.apt.emulator
+        from piezod.hw.apt.emulator import main as emulate
 
         return emulate(args[1:])
     parser = _parser()
     a = parser.parse_args(args)
     from piezod.client import DaemonError
-    from piezod.config import ConfigError
+    from piezod.daemon.config import ConfigError
     from piezod.params import ParamError
 
     try:

@@ -8,8 +8,9 @@ from typing import Any
 
 import numpy as np
 
-from piezod import core, pyref, references
-from piezod.backends import SimBackend
+from piezod import core, references
+from piezod.offline import pyref
+from piezod.hw.sim import SimBackend
 from piezod.gains import default_gains
 from piezod.params import PlantOptions, load_preset
 
@@ -117,7 +118,7 @@ def bench_loop(rate: float = 1000.0, seconds: float = 5.0, rt_priority: int = 0,
     import time as _time
 
     from piezod._core import ffi, lib
-    from piezod.loop import LoopConfig, RtLoop, rt_settings
+    from piezod.core.rtloop import LoopConfig, RtLoop, rt_settings
 
     n = int(rate * seconds)
     period = 1.0 / rate
@@ -239,8 +240,8 @@ def bench_loop_load(rate: float = 1000.0, seconds: float = 10.0,
     import time as _time
 
     from piezod.client import Client
-    from piezod.harness import start_daemon
-    from piezod.loop import keep_cpu_for_loop
+    from piezod.testing.daemon import start_daemon
+    from piezod.core.realtime import keep_cpu_for_loop
 
     clients_off = keep_cpu_for_loop(cpu)
 
@@ -375,7 +376,7 @@ def bench_telemetry(rate: float = 10000.0, seconds: float = 60.0, subscribers: i
     import zmq
 
     from piezod.client import Client
-    from piezod.harness import start_daemon
+    from piezod.testing.daemon import start_daemon
 
     rd = tempfile.mkdtemp(prefix="piezod-bench-tel-")
     proc = start_daemon(["--sim", "--rate", str(rate), "--runtime-dir", rd], rd, quiet=True)

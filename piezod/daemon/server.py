@@ -25,35 +25,22 @@ import zmq
 from piezod import __version__, core, references
 from piezod._core import lib
 from piezod.gains import default_gains
-from piezod.apt.devices import AptDeviceError
-from piezod.backends import SimBackend
-from piezod.loop import RECORD_FIELDS, LoopConfig, RtLoop
+from piezod.hw.apt.devices import AptDeviceError
+from piezod.hw.sim import SimBackend
+from piezod.core.rtloop import RECORD_FIELDS, LoopConfig, RtLoop
 from piezod.params import CONTROLLER_KINDS, ControllerParams, ParamError, PlantOptions, load_preset
-from piezod.sdnotify import Notifier
+from piezod.daemon.sdnotify import Notifier
+from piezod.paths import default_runtime_dir, endpoints
 from piezod.protocol import (PROTOCOL_VERSION, MAX_MESSAGE, Code, ProtocolError, array_frame,
                              decode_request, encode_reply, frame_array, is_loopback)
 from piezod.trajectory import Limits, TrajectoryError, move_profile, stop_profile, validate
 
 if TYPE_CHECKING:
-    from piezod.config import Config
+    from piezod.daemon.config import Config
 
-__all__ = ["DaemonConfig", "Daemon", "default_runtime_dir", "endpoints"]
+__all__ = ["DaemonConfig", "Daemon"]
 
 log = logging.getLogger("piezod")
-
-
-def default_runtime_dir() -> Path:
-    """$RUNTIME_DIRECTORY (systemd), else $XDG_RUNTIME_DIR/piezod, else /run/piezod."""
-    if os.environ.get("RUNTIME_DIRECTORY"):
-        return Path(os.environ["RUNTIME_DIRECTORY"].split(":")[0])
-    if os.environ.get("XDG_RUNTIME_DIR"):
-        return Path(os.environ["XDG_RUNTIME_DIR"]) / "piezod"
-    return Path("/run/piezod")
-
-
-def endpoints(runtime_dir: Path) -> tuple[str, str]:
-    """The command and telemetry endpoints of the daemon that owns `runtime_dir`."""
-    return f"ipc://{runtime_dir}/command.sock", f"ipc://{runtime_dir}/telemetry.sock"
 
 
 @dataclass
@@ -83,7 +70,7 @@ class DaemonConfig:
 
     @classmethod
     def from_config(cls, cfg: "Config") -> "DaemonConfig":
-        """From a validated configuration file (piezod.config), SI units throughout."""
+        """From a validated configuration file (piezod.daemon.config), SI units throughout."""
         v = cfg.values
         d, sim, safe, rt, tel = v["daemon"], v["sim"], v["safety"], v["realtime"], v["telemetry"]
         loop = LoopConfig(rate=d["rate"], overrun_limit=safe["overrun_limit"],
@@ -119,7 +106,7 @@ class Daemon:
         model = load_preset(cfg.model).model if cfg.model else preset.model
         lc = cfg.loop or LoopConfig(rate=cfg.rate, safe_u=cfg.safe_u, ramp_rate=cfg.ramp_rate)
         if cfg.backend == "apt":
-            from piezod.apt.backend import AptBackend
+            from piezod.hw.apt.backend import AptBackend
 
             a = cfg.apt
             self.backend = AptBackend(a["kpz101"], a["ksg101"], cfg.rate,
@@ -533,7 +520,7 @@ class Daemon:
         loop without hysteresis compensation, whose law inverts the model curve exactly, and
         is given positions curve(u); it is restored when the run ends.  Voltage and slew
         limits hold; position limits do not (0 V is below them)."""
-        from piezod.identify import SIGNALS
+        from piezod.offline.identify import SIGNALS
 
         self._need_running()
         self._refresh_trajs()

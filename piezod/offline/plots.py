@@ -22,7 +22,7 @@ def _plt():
 def plot_identification(fit, records, verify, out_dir: str | Path) -> list[Path]:
     """Figure 3 style: measured and modelled loops for the identification and verification
     records; Figure 2 style: the fitted curve against the loop average."""
-    from piezod.identify import _simulate
+    from piezod.offline.identify import _simulate
 
     plt = _plt()
     out = Path(out_dir)

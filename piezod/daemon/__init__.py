@@ -1,0 +1,1 @@
+"""The daemon: its life cycle, its sockets and commands, its configuration."""
