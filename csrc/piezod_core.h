@@ -3,14 +3,16 @@
  * Units are SI throughout: metres, volts, seconds, kilograms, newtons.
  * Every function works on caller-owned structs; nothing here allocates, does I/O or
  * touches globals.  The header is kept free of preprocessor conditionals so that
- * cffi can read it as it is (the build strips nothing but comments).
+ * cffi can read it as it is (the build strips nothing but comments); array lengths are the
+ * constants' expressions, which cffi evaluates.
  */
 
 #define PZ_OK 0
 #define PZ_EINVAL -1
 #define PZ_ERANGE -2
 
-#define PZ_MAX_DELAY 64
+#define PZ_MAX_DELAY 64       /* ticks of command delay the plant can model */
+#define PZ_NOISE_BLOCK 64     /* sensor noise samples drawn at a time (pz_plant_measure) */
 
 /* controller kinds */
 #define PZ_CTRL_OPEN 0
@@ -93,14 +95,14 @@ typedef struct {
     double x, v, h;           /* m, m/s, m */
     double creep;             /* creep state, m */
     double u;                 /* voltage applied now, V */
-    double line[65];          /* delay line of commands, V (PZ_MAX_DELAY + 1) */
+    double line[PZ_MAX_DELAY + 1];   /* delay line of commands, V */
     int head;
     double phi[9], gam[9];    /* exact step of one substep: states (x, v, creep), inputs
                                  (curve(u), h, force), row-major */
     unsigned long long rng;
     double zig_x[129];        /* ziggurat of the sensor noise: layer widths (standard */
     double zig_r[128];        /* deviates) and the inner share of each layer */
-    double ahead[64];         /* sensor noise drawn ahead, m (PZ_NOISE_BLOCK) */
+    double ahead[PZ_NOISE_BLOCK];    /* sensor noise drawn ahead, m */
     int ahead_n, ahead_i;     /* samples in it, next one */
 } pz_plant;
 
@@ -115,7 +117,6 @@ double pz_plant_rest_voltage(const pz_plant_params *p, double x, int *status);
 /* Position with noise and quantisation, m.  The seeded noise stream is drawn PZ_NOISE_BLOCK
  * samples at a time (the same stream in the same order), so that in a batch run its
  * generator runs apart from the closed loop's chain of dependent steps. */
-#define PZ_NOISE_BLOCK 64
 double pz_plant_measure(pz_plant *pl);
 double pz_plant_quantize(const pz_plant *pl, double u); /* what the DAC makes of u, V */
 void pz_plant_step(pz_plant *pl, double u_cmd);          /* one tick with u_cmd held */
@@ -213,7 +214,6 @@ int pz_run_open(pz_plant *pl, const double *u, long n, double *x_meas, double *x
 #define PZ_FAULT_SENSOR_RANGE 2
 #define PZ_FAULT_OVERRUN 3
 #define PZ_FAULT_BACKEND 4
-#define PZ_FAULT_STALL 5
 #define PZ_FAULT_STALE 6      /* no new sensor sample for stale_limit ticks */
 
 #define PZ_REQ_ENABLE 1
@@ -223,7 +223,26 @@ int pz_run_open(pz_plant *pl, const double *u, long n, double *x_meas, double *x
 #define PZ_REQ_HOLD 16        /* abort: hold the present setpoint */
 #define PZ_REQ_STALL 32       /* test hook: the next tick sleeps stall_ns (0: 20 periods) */
 
-#define PZ_REC_FIELDS 12      /* t, x, x_d, e, s, u, h, p_est, late, compute, flags, traj */
+/* one record a tick in the ring: PZ_REC_FIELDS doubles, columns PZ_REC_* (units in
+ * piezod/records.py, which piezod.core.rtloop checks against these) */
+#define PZ_REC_T 0            /* tick time since the loop started, s */
+#define PZ_REC_X 1            /* position read, m */
+#define PZ_REC_XD 2           /* setpoint, m */
+#define PZ_REC_E 3            /* x - x_d, m */
+#define PZ_REC_S 4            /* sliding variable, m/s */
+#define PZ_REC_U 5            /* output, V */
+#define PZ_REC_H 6            /* Bouc-Wen state, m */
+#define PZ_REC_P_EST 7        /* perturbation estimate, N */
+#define PZ_REC_LATE 8         /* wake-up lateness, s */
+#define PZ_REC_COMPUTE 9      /* read to record, s */
+#define PZ_REC_FLAGS 10       /* PZ_FLAG_* | state << PZ_REC_STATE_SHIFT | fault << PZ_REC_FAULT_SHIFT */
+#define PZ_REC_TRAJ 11        /* id of the trajectory playing, 0 = none */
+#define PZ_REC_FIELDS 12
+#define PZ_REC_FLAG_MASK 255
+#define PZ_REC_STATE_SHIFT 8
+#define PZ_REC_STATE_MASK 15
+#define PZ_REC_FAULT_SHIFT 12
+#define PZ_REC_FAULT_MASK 15
 #define PZ_HIST_BINS 4096     /* lateness histogram, 1 us bins */
 
 #define PZ_RT_FIFO_OK 1
@@ -267,9 +286,11 @@ typedef struct {
     long long tick;
     int state, fault, rt_status;
     long long misses, late_max_ns, compute_max_ns, streak;
-    long long hist[4096];
+    long long hist[PZ_HIST_BINS];
     long long traj_id, traj_index, traj_done_id, active_start;
     double x_hold, u;
+    int enable_status;           /* PZ_OK, or pz_ctrl_init's refusal of the last enable */
+    int params_status;           /* PZ_OK, or pz_ctrl_retune's refusal of the last retune */
     /* owner -> loop */
     int requests;
     pz_ctrl_params pending_params;   /* bumpless retune, taken at a tick's start */

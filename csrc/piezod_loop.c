@@ -12,6 +12,14 @@
 #include <time.h>
 #include "piezod_core.h"
 
+_Static_assert(PZ_REC_TRAJ + 1 == PZ_REC_FIELDS, "PZ_REC_* name every column of a record");
+_Static_assert((PZ_FLAG_SAT_HIGH | PZ_FLAG_SAT_LOW | PZ_FLAG_SLEW) <= PZ_REC_FLAG_MASK &&
+               PZ_REC_FLAG_MASK < (1 << PZ_REC_STATE_SHIFT) &&
+               PZ_STATE_DONE <= PZ_REC_STATE_MASK &&
+               (PZ_REC_STATE_MASK << PZ_REC_STATE_SHIFT) < (1 << PZ_REC_FAULT_SHIFT) &&
+               PZ_FAULT_STALE <= PZ_REC_FAULT_MASK,
+               "the flags column packs controller flags, state and fault without overlap");
+
 long long pz_now_ns(void)
 {
     struct timespec ts;
@@ -119,6 +127,7 @@ int pz_loop_init(pz_loop *L)
     L->requests = 0;
     L->pending_seq = L->applied_seq = 0;
     L->params_seq = L->params_applied = 0;
+    L->enable_status = L->params_status = PZ_OK;
     memset(&L->active, 0, sizeof L->active);
     L->u = L->ctrl->u;
     L->x_hold = L->ctrl->fx.z[0];
@@ -205,11 +214,14 @@ static void take_requests(pz_loop *L, double x)
     if ((req & PZ_REQ_DISABLE) && L->state == PZ_STATE_RUNNING)
         L->state = PZ_STATE_IDLE;
     if ((req & PZ_REQ_ENABLE) && L->state == PZ_STATE_IDLE && isfinite(x)) {
-        /* bumpless: the controller restarts at rest where the actuator is */
-        pz_ctrl_init(L->ctrl, &L->ctrl->p, L->ctrl->T, x, L->u);
-        L->x_hold = x;
-        L->active.n = 0;
-        L->state = PZ_STATE_RUNNING;
+        /* bumpless: the controller restarts at rest where the actuator is; a refusal
+         * (parameters the controller does not take) leaves the loop idle */
+        L->enable_status = pz_ctrl_init(L->ctrl, &L->ctrl->p, L->ctrl->T, x, L->u);
+        if (L->enable_status == PZ_OK) {
+            L->x_hold = x;
+            L->active.n = 0;
+            L->state = PZ_STATE_RUNNING;
+        }
     }
     if (req & PZ_REQ_HOLD) {
         if (L->active.n > 0 && L->traj_index < L->active.n)
@@ -220,7 +232,8 @@ static void take_requests(pz_loop *L, double x)
     }
     if (__atomic_load_n(&L->params_seq, __ATOMIC_ACQUIRE) != L->params_applied) {
         double xr = isfinite(x) ? x : L->x_hold;
-        pz_ctrl_retune(L->ctrl, &L->pending_params, xr, L->x_hold);
+        /* a refusal keeps the parameters in force; the owner reads params_status */
+        L->params_status = pz_ctrl_retune(L->ctrl, &L->pending_params, xr, L->x_hold);
         __atomic_store_n(&L->params_applied, L->params_applied + 1, __ATOMIC_RELEASE);
     }
     if (req & PZ_REQ_STALL)
@@ -305,18 +318,19 @@ long long pz_loop_run(pz_loop *L)
             L->compute_max_ns = done - wake;
 
         double *r = L->ring + (L->seq % L->cap) * PZ_REC_FIELDS;
-        r[0] = (next - L->t0_ns) * 1e-9;
-        r[1] = x;
-        r[2] = xd;
-        r[3] = x - xd;
-        r[4] = L->ctrl->s;
-        r[5] = u;
-        r[6] = L->ctrl->h;
-        r[7] = L->ctrl->p_est;
-        r[8] = late * 1e-9;
-        r[9] = (done - wake) * 1e-9;
-        r[10] = (double)(L->ctrl->flags | (L->state << 8) | (L->fault << 12));
-        r[11] = (double)tid;
+        r[PZ_REC_T] = (next - L->t0_ns) * 1e-9;
+        r[PZ_REC_X] = x;
+        r[PZ_REC_XD] = xd;
+        r[PZ_REC_E] = x - xd;
+        r[PZ_REC_S] = L->ctrl->s;
+        r[PZ_REC_U] = u;
+        r[PZ_REC_H] = L->ctrl->h;
+        r[PZ_REC_P_EST] = L->ctrl->p_est;
+        r[PZ_REC_LATE] = late * 1e-9;
+        r[PZ_REC_COMPUTE] = (done - wake) * 1e-9;
+        r[PZ_REC_FLAGS] = (double)(L->ctrl->flags | (L->state << PZ_REC_STATE_SHIFT)
+                                   | (L->fault << PZ_REC_FAULT_SHIFT));
+        r[PZ_REC_TRAJ] = (double)tid;
         __atomic_store_n(&L->seq, L->seq + 1, __ATOMIC_RELEASE);
         L->tick++;
         next += L->period_ns;

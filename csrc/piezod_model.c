@@ -352,12 +352,6 @@ static void plant_transition(pz_plant *pl)
 
 static void zig_init(pz_plant *pl);   /* the noise generator's tables, below */
 
-/* the header spells these arrays' lengths as numbers (the cffi cdef it also is takes no
- * arithmetic): they must stay the constants' */
-_Static_assert(sizeof ((pz_plant *)0)->line == (PZ_MAX_DELAY + 1) * sizeof(double),
-               "pz_plant.line holds PZ_MAX_DELAY + 1 commands");
-_Static_assert(sizeof ((pz_plant *)0)->ahead == PZ_NOISE_BLOCK * sizeof(double),
-               "pz_plant.ahead holds PZ_NOISE_BLOCK samples");
 
 int pz_plant_init(pz_plant *pl, const pz_plant_params *p, double T, double u0,
                   unsigned long long seed)

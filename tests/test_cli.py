@@ -126,7 +126,7 @@ def test_cpu_interrupts_counts_one_cpus_rows_and_nothing_for_a_cpu_not_there():
 
 
 def test_plot_cli_draws_a_recorded_file_and_refuses_others(tmp_path):
-    from piezod.core.rtloop import RECORD_FIELDS
+    from piezod.records import RECORD_FIELDS
 
     f = [n for n, _ in RECORD_FIELDS]
     d = np.zeros((500, len(f)))

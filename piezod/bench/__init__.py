@@ -144,10 +144,10 @@ def bench_loop(rate: float = 1000.0, seconds: float = 5.0, rt_priority: int = 0,
     loop = RtLoop(LoopConfig(rate=rate, ring_seconds=seconds + 1, rt_priority=rt_priority,
                              safe_u=pl.u0, spin=spin), SimBackend(pl), ct)
     loop.start()
-    loop.request(lib.PZ_REQ_ENABLE)
+    loop.enable()
     while loop.seq < n:
         _time.sleep(0.05)
-    loop.request(lib.PZ_REQ_SHUTDOWN)
+    loop.shutdown(hold=False)
     loop.join(5.0)
     rows = loop.records(0, n)
     daemon = _period_stats(ideal + rows[:, 8], period)

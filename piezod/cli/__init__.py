@@ -289,7 +289,7 @@ def _cmd_run(a: argparse.Namespace) -> int:
 def _ready(d) -> None:
     from piezod.core.rtloop import rt_settings
 
-    rt = rt_settings(d.loop.L.rt_status)   # known once the loop has ticked
+    rt = rt_settings(d.loop.rt_status)   # known once the loop has ticked
     what = (f"{d.cfg.plant} (simulated)" if d.backend.name == "sim" else
             f"KPZ101 {d.backend.kpz.link.path} + KSG101 {d.backend.ksg.link.path}")
     who = "" if d.cfg.name == "piezod" else f"{d.cfg.name}: "

@@ -288,7 +288,7 @@ class Client:
     def record(self, seconds: float, path: str | os.PathLike) -> Path:
         """Record `seconds` of every tick's telemetry to an npz file: `data` (rows x
         fields), `fields`, `units`, `rate` (Hz) and `gaps` (rows missed, 0 when complete)."""
-        from piezod.core.rtloop import RECORD_FIELDS
+        from piezod.records import RECORD_FIELDS
 
         rate = float(self.hello()["rate_hz"])
         want = int(round(seconds * rate))

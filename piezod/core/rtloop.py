@@ -11,10 +11,12 @@ import subprocess
 import threading
 import time
 from dataclasses import dataclass
+from enum import IntEnum
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from piezod import records
 from piezod._core import ffi, lib
 from piezod.core.model import Controller
 from piezod.core.realtime import (keep_cpu_awake, keep_cpu_for_loop, numpy_hugepages_off,
@@ -23,22 +25,57 @@ from piezod.core.realtime import (keep_cpu_awake, keep_cpu_for_loop, numpy_hugep
 if TYPE_CHECKING:                   # a backend (piezod.hw) is handed in, never imported
     from piezod.hw.base import Backend
 
-__all__ = ["LoopConfig", "RtLoop", "STATES", "FAULTS", "RECORD_FIELDS", "rt_settings"]
+__all__ = ["LoopConfig", "RtLoop", "State", "Fault", "STATES", "FAULTS", "RECORD_FIELDS",
+           "rt_settings"]
 
 log = logging.getLogger("piezod.core.rtloop")
 
-STATES = {lib.PZ_STATE_IDLE: "idle", lib.PZ_STATE_RUNNING: "running",
-          lib.PZ_STATE_FAULT: "fault", lib.PZ_STATE_SHUTDOWN: "shutdown",
-          lib.PZ_STATE_DONE: "done"}
-FAULTS = {lib.PZ_FAULT_NONE: None, lib.PZ_FAULT_SENSOR_NAN: "sensor reading is not a number",
-          lib.PZ_FAULT_SENSOR_RANGE: "sensor reading outside the plausible range",
-          lib.PZ_FAULT_OVERRUN: "overrun streak", lib.PZ_FAULT_BACKEND: "backend error",
-          lib.PZ_FAULT_STALL: "loop stalled",
-          lib.PZ_FAULT_STALE: "no new sensor sample (stale sensor)"}
-# the ring's columns, with units
-RECORD_FIELDS = (("t", "s"), ("x", "m"), ("x_d", "m"), ("e", "m"), ("s", "m/s"), ("u", "V"),
-                 ("h", "m"), ("p_est", "N"), ("late", "s"), ("compute", "s"), ("flags", "1"),
-                 ("traj", "1"))
+class State(IntEnum):
+    """The loop's state (PZ_STATE_*)."""
+    IDLE = lib.PZ_STATE_IDLE          # output held at (or ramping to) the safe voltage
+    RUNNING = lib.PZ_STATE_RUNNING    # closed loop
+    FAULT = lib.PZ_STATE_FAULT        # ramping to the safe voltage until cleared
+    SHUTDOWN = lib.PZ_STATE_SHUTDOWN  # ramping to the safe voltage, then the loop returns
+    DONE = lib.PZ_STATE_DONE
+
+
+class Fault(IntEnum):
+    """Why the loop is in fault (PZ_FAULT_*)."""
+    NONE = lib.PZ_FAULT_NONE
+    SENSOR_NAN = lib.PZ_FAULT_SENSOR_NAN
+    SENSOR_RANGE = lib.PZ_FAULT_SENSOR_RANGE
+    OVERRUN = lib.PZ_FAULT_OVERRUN
+    BACKEND = lib.PZ_FAULT_BACKEND
+    STALE = lib.PZ_FAULT_STALE
+
+
+STATES = {s.value: s.name.lower() for s in State}
+FAULTS = {Fault.NONE: None, Fault.SENSOR_NAN: "sensor reading is not a number",
+          Fault.SENSOR_RANGE: "sensor reading outside the plausible range",
+          Fault.OVERRUN: "overrun streak", Fault.BACKEND: "backend error",
+          Fault.STALE: "no new sensor sample (stale sensor)"}
+
+
+def _check_record_layout() -> None:
+    """piezod.records (what clients read without the core) must be the header's layout."""
+    want = {"x_d": "XD"}
+    for i, name in enumerate(records.FIELD_NAMES):
+        c = getattr(lib, "PZ_REC_" + want.get(name, name.upper()))
+        if c != i:
+            raise ImportError(f"piezod.records column {name!r} is {i}, the C core's is {c}")
+    pairs = (("FIELDS", len(records.RECORD_FIELDS)), ("FLAG_MASK", records.FLAG_MASK),
+             ("STATE_SHIFT", records.STATE_SHIFT), ("STATE_MASK", records.STATE_MASK),
+             ("FAULT_SHIFT", records.FAULT_SHIFT), ("FAULT_MASK", records.FAULT_MASK))
+    for name, value in pairs:
+        if getattr(lib, "PZ_REC_" + name) != value:
+            raise ImportError(f"piezod.records {name} is {value}, the C core's "
+                              f"PZ_REC_{name} is {getattr(lib, 'PZ_REC_' + name)}")
+    if records.STATE_NAMES != tuple(STATES[i] for i in range(len(STATES))):
+        raise ImportError("piezod.records STATE_NAMES differ from the C core's states")
+
+
+_check_record_layout()
+RECORD_FIELDS = records.RECORD_FIELDS
 
 
 def rt_settings(bits: int) -> dict[str, str]:
@@ -153,6 +190,30 @@ class RtLoop:
     def request(self, bits: int) -> None:
         lib.pz_loop_request(self.L, bits)
 
+    def enable(self) -> None:
+        """Ask for closed loop from where the actuator is (taken at the next tick)."""
+        self.request(lib.PZ_REQ_ENABLE)
+
+    def disable(self) -> None:
+        """Hold the setpoint and ramp to the safe voltage."""
+        self.request(lib.PZ_REQ_HOLD | lib.PZ_REQ_DISABLE)
+
+    def hold(self) -> None:
+        """Abort what plays: hold the present setpoint."""
+        self.request(lib.PZ_REQ_HOLD)
+
+    def clear_fault(self) -> None:
+        self.request(lib.PZ_REQ_CLEAR_FAULT)
+
+    def shutdown(self, hold: bool = True) -> None:
+        """Ramp to the safe voltage and end the loop (holding the setpoint first)."""
+        self.request((lib.PZ_REQ_HOLD if hold else 0) | lib.PZ_REQ_SHUTDOWN)
+
+    def stall(self, seconds: float) -> None:
+        """Test hook: the next tick sleeps `seconds` (s)."""
+        self.L.stall_ns = int(seconds * 1e9)
+        self.request(lib.PZ_REQ_STALL)
+
     def queue(self, x: np.ndarray, v: np.ndarray, a: np.ndarray, start_tick: int,
               traj_id: int) -> bool:
         """Hand a trajectory to the loop; False while the previous one is still queued."""
@@ -173,9 +234,44 @@ class RtLoop:
         tick.  False while a previous set is still queued."""
         return lib.pz_loop_set_params(self.L, params) == lib.PZ_OK
 
+    # -- reading (loop -> owner)
     @property
-    def queued(self) -> bool:
-        return self.L.pending_seq != self.L.applied_seq
+    def tick(self) -> int:
+        """Ticks run so far."""
+        return int(self.L.tick)
+
+    @property
+    def t0_ns(self) -> int:
+        """CLOCK_MONOTONIC (ns) of tick 0: tick k is due at t0_ns + k * period_ns."""
+        return int(self.L.t0_ns)
+
+    @property
+    def period_ns(self) -> int:
+        return int(self.L.period_ns)
+
+    @property
+    def state_code(self) -> State:
+        return State(self.L.state)
+
+    @property
+    def rt_status(self) -> int:
+        """PZ_RT_* bits of the real-time settings (known once the loop has ticked)."""
+        return int(self.L.rt_status)
+
+    @property
+    def enable_refused(self) -> bool:
+        """The controller refused the last enable's parameters (the loop stayed idle)."""
+        return self.L.enable_status != lib.PZ_OK
+
+    @property
+    def params_refused(self) -> bool:
+        """The controller refused the last parameters applied (the old ones stay)."""
+        return self.L.params_status != lib.PZ_OK
+
+    def progress(self) -> tuple[int, int, int, int]:
+        """(playing trajectory id, its index, id of the last one done, its start tick)."""
+        L = self.L
+        return int(L.traj_id), int(L.traj_index), int(L.traj_done_id), int(L.active_start)
 
     # -- reading
     @property

@@ -23,11 +23,11 @@ import numpy as np
 import zmq
 
 from piezod import __version__, core, references
-from piezod._core import lib
 from piezod.gains import default_gains
 from piezod.hw.apt.devices import AptDeviceError
 from piezod.hw.sim import SimBackend
-from piezod.core.rtloop import RECORD_FIELDS, LoopConfig, RtLoop
+from piezod.core.rtloop import LoopConfig, RtLoop
+from piezod.records import RECORD_FIELDS
 from piezod.params import CONTROLLER_KINDS, ControllerParams, ParamError, PlantOptions, load_preset
 from piezod.daemon.sdnotify import Notifier
 from piezod.paths import default_runtime_dir, endpoints
@@ -232,7 +232,7 @@ class Daemon:
     # ------------------------------------------------------------------ helpers
     @property
     def tick(self) -> int:
-        return int(self.loop.L.tick)
+        return self.loop.tick
 
     def _need_running(self) -> None:
         st = self.loop.state
@@ -255,11 +255,11 @@ class Daemon:
     def _refresh_trajs(self) -> None:
         """queued -> running when the loop has switched to it; running -> done when the loop
         finished it or went on to a newer one (ids only grow)."""
-        L = self.loop.L
+        playing, _, done, _ = self.loop.progress()
         for tid, t in self.trajs.items():
-            if t["state"] == "queued" and L.traj_id >= tid:
+            if t["state"] == "queued" and playing >= tid:
                 t["state"] = "running"
-            if t["state"] == "running" and (L.traj_done_id >= tid or L.traj_id > tid):
+            if t["state"] == "running" and (done >= tid or playing > tid):
                 t["state"] = "done"
         self._restore_after_excite()
 
@@ -310,7 +310,6 @@ class Daemon:
 
     def status(self) -> dict[str, Any]:
         self._refresh_trajs()
-        L = self.loop.L
         seq = self.loop.seq
         last = self.loop.records(seq - 1, seq)[0] if seq else np.full(len(RECORD_FIELDS), np.nan)
         active = {k: v["state"] for k, v in self.trajs.items() if v["state"] in ("queued", "running")}
@@ -318,7 +317,8 @@ class Daemon:
         traj = None
         if run is not None:
             t = self.trajs[run]
-            traj = {"id": run, "state": "running", "progress": min(1.0, L.traj_index / t["n"])}
+            traj = {"id": run, "state": "running",
+                    "progress": min(1.0, self.loop.progress()[1] / t["n"])}
         now = time.monotonic()
         fault = self.loop.fault
         if fault and self.backend.fault_reason():
@@ -387,7 +387,7 @@ class Daemon:
         return self._queue(tid, start)
 
     def c_abort(self, p, frames):
-        self.loop.request(lib.PZ_REQ_HOLD)
+        self.loop.hold()
         self._cancel_running()
         return {"held": True}
 
@@ -474,10 +474,9 @@ class Daemon:
     def c_trajectory_status(self, p, frames):
         self._refresh_trajs()
         tid, t = self._traj(p)
-        L = self.loop.L
         progress = 0.0
         if t["state"] == "running":
-            progress = min(1.0, L.traj_index / t["n"])
+            progress = min(1.0, self.loop.progress()[1] / t["n"])
         elif t["state"] == "done":
             progress = 1.0
         return {"id": tid, "state": t["state"], "progress": progress, "samples": t["n"],
@@ -486,18 +485,18 @@ class Daemon:
     def c_enable(self, p, frames):
         if self.loop.state == "fault":
             raise ProtocolError(Code.FAULT, f"the loop is in fault ({self.loop.fault}): clear_fault first")
-        self.loop.request(lib.PZ_REQ_ENABLE)
+        self.loop.enable()
         return self._await_state("running")
 
     def c_disable(self, p, frames):
-        self.loop.request(lib.PZ_REQ_HOLD | lib.PZ_REQ_DISABLE)
+        self.loop.disable()
         self._cancel_running()
         return self._await_state("idle")
 
     def c_clear_fault(self, p, frames):
         if self.loop.state != "fault":
             return {"state": self.loop.state}
-        self.loop.request(lib.PZ_REQ_CLEAR_FAULT)
+        self.loop.clear_fault()
         return self._await_state("idle")
 
     def _await_state(self, want: str) -> dict[str, Any]:
@@ -583,8 +582,7 @@ class Daemon:
         secs = self._float(p, "seconds")
         if not 0 < secs <= 30:
             raise ProtocolError(Code.BAD_PARAMS, "seconds must be in (0, 30]")
-        self.loop.L.stall_ns = int(secs * 1e9)
-        self.loop.request(lib.PZ_REQ_STALL)
+        self.loop.stall(secs)
         return {"stalling": secs}
 
     def c_shutdown(self, p, frames):
@@ -668,7 +666,7 @@ class Daemon:
         for r in self.routers:
             poller.register(r, zmq.POLLIN)
         if not self.loop.wait_ticking(5.0):
-            self.loop.request(lib.PZ_REQ_SHUTDOWN)
+            self.loop.shutdown(hold=False)
             self.loop.join(2.0)
             raise RuntimeError("the control loop did not start ticking within 5 s")
         self.backend.activate(self.loop)
@@ -707,7 +705,7 @@ class Daemon:
                     next_wd = now + wd_every
         finally:
             notify.stopping(f"stopping: ramping the output to {self.cfg.safe_u:g} V")
-            self.loop.request(lib.PZ_REQ_HOLD | lib.PZ_REQ_SHUTDOWN)
+            self.loop.shutdown(hold=True)
             deadline = time.monotonic() + 150.0 / self.cfg.ramp_rate + 2.0
             while self.loop.alive and time.monotonic() < deadline:
                 self._publish()

@@ -35,6 +35,7 @@ from piezod._core import ffi, lib
 from piezod.hw.apt import codec
 from piezod.hw.apt.codec import MsgId
 from piezod.hw.apt.devices import AptDeviceError, AptLink, Kpz101, Ksg101, LinkBudget, find_port
+from piezod.core.rtloop import State
 from piezod.hw.base import Backend
 
 __all__ = ["AptBackend"]
@@ -235,8 +236,8 @@ class AptBackend(Backend):
         Replies are taken whenever they arrive, routed by id.  At most two requests are in
         flight: when the period is close to the round trip, the next request goes out before
         the last reply is in (the link is full duplex; the device answers in order)."""
-        L = self.loop.L
-        P = int(L.period_ns)
+        t0 = self.loop.t0_ns                       # the loop has ticked: its clock is set
+        P = self.loop.period_ns
         offset = 100_000                           # ns after the tick: its voltage is out
         margin = 300_000                           # ns before the tick the sample should be in
         rt_est = (self.budget.ksg_round_trip + 0.3e-3) * 1e9   # ns, refined by measurement
@@ -247,9 +248,9 @@ class AptBackend(Backend):
         # a reply not back within twice the round trip (or a tick) is lost: ask again; the
         # loop's stale-sensor fault (apt.timeout) decides when that has gone on too long
         retry_after = int(max(2.0 * self.budget.ksg_round_trip, self.period) * 1e9)
-        k = (lib.pz_now_ns() - L.t0_ns) // P + 1
-        t_write = L.t0_ns + k * P + offset
-        t_req = L.t0_ns + k * P - int(rt_est) - margin
+        k = (lib.pz_now_ns() - t0) // P + 1
+        t_write = t0 + k * P + offset
+        t_req = t0 + k * P - int(rt_est) - margin
         while not self._stop.is_set():
             # wait for the next action, taking whatever arrives meanwhile
             while True:
@@ -299,14 +300,14 @@ class AptBackend(Backend):
                             self.ksg.link.send(codec.req_tsg_reading())
                             pending.append(lib.pz_now_ns())
                     # the next one: a round trip and the margin before the tick after this
-                    k_next = (now_ns + int(rt_est) + margin - L.t0_ns) // P + 1
-                    t_req = L.t0_ns + k_next * P - int(min(rt_est, P - margin)) - margin
+                    k_next = (now_ns + int(rt_est) + margin - t0) // P + 1
+                    t_req = t0 + k_next * P - int(min(rt_est, P - margin)) - margin
             except AptDeviceError as exc:
                 self._lost(exc)
                 pending.clear()
             # fell behind (the process was not scheduled): skip to the present, never burst
             if lib.pz_now_ns() - t_write > P:
-                t_write = L.t0_ns + ((lib.pz_now_ns() - L.t0_ns) // P + 1) * P + offset
+                t_write = t0 + ((lib.pz_now_ns() - t0) // P + 1) * P + offset
             now = time.monotonic()
             if (self.kpz is None or self.ksg is None) and now >= next_retry:
                 next_retry = now + 0.5
@@ -325,7 +326,7 @@ class AptBackend(Backend):
         """The voltage out; the high-voltage output on only while running (turned on only
         when running without a backend fault) or still ramping down to the safe voltage."""
         assert self.kpz is not None
-        running = int(self.loop.L.state) == lib.PZ_STATE_RUNNING
+        running = self.loop.state_code == State.RUNNING
         u = min(max(u, 0.0), self.voltage_limit)
         if running and not self.hv_on and self.reason is None:
             self.kpz.link.send(self.kpz.set_volts_bytes(u))
