@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from piezod.units import UnitError, parse_quantity
+from piezod.errors import PiezodError
 
 __all__ = [
     "ParamError",
@@ -31,7 +32,7 @@ __all__ = [
 ]
 
 
-class ParamError(ValueError):
+class ParamError(PiezodError, ValueError):
     """A parameter is missing, unknown, of the wrong unit or non-physical (the key is named)."""
 
 

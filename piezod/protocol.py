@@ -13,6 +13,8 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from piezod.errors import PiezodError
+
 __all__ = ["PROTOCOL_VERSION", "MAX_MESSAGE", "is_loopback", "Code", "ProtocolError", "decode_request",
            "encode_request", "encode_reply", "decode_reply", "array_frame", "frame_array"]
 
@@ -36,7 +38,7 @@ class Code(IntEnum):
     INTERNAL = 10          # a bug: the message says what happened
 
 
-class ProtocolError(Exception):
+class ProtocolError(PiezodError):
     """An error to send back as {code, message}."""
 
     def __init__(self, code: Code, message: str) -> None:

@@ -13,11 +13,13 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from piezod.errors import PiezodError
+
 __all__ = ["Limits", "TrajectoryError", "quintic", "move_profile", "stop_profile",
            "validate", "derivatives"]
 
 
-class TrajectoryError(ValueError):
+class TrajectoryError(PiezodError, ValueError):
     """A trajectory breaks a limit; the message names the first offending sample."""
 
     def __init__(self, message: str, index: int | None = None) -> None:

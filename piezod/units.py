@@ -10,10 +10,12 @@ from __future__ import annotations
 import math
 import re
 
+from piezod.errors import PiezodError
+
 __all__ = ["UnitError", "UNITS", "parse_quantity"]
 
 
-class UnitError(ValueError):
+class UnitError(PiezodError, ValueError):
     """A value in a file has no unit, the wrong unit, or is not a number."""
 
 

@@ -10,10 +10,12 @@ from typing import Sequence
 
 import numpy as np
 
+from piezod.errors import PiezodError
+
 __all__ = ["main"]
 
 
-class CliError(Exception):
+class CliError(PiezodError):
     """A bad argument: printed as `piezod: error: ...`, exit status 2."""
 
 

@@ -20,11 +20,12 @@ import zmq
 
 from piezod.protocol import array_frame, decode_reply, encode_request
 from piezod.paths import default_runtime_dir, endpoints
+from piezod.errors import PiezodError
 
 __all__ = ["Client", "DaemonError", "DaemonTimeout", "TelemetryBlock", "TrajectoryResult"]
 
 
-class DaemonError(RuntimeError):
+class DaemonError(PiezodError, RuntimeError):
     """The daemon answered with an error {code, name, message}."""
 
     def __init__(self, code: int, name: str, message: str) -> None:
@@ -32,7 +33,7 @@ class DaemonError(RuntimeError):
         self.code, self.name, self.message = code, name, message
 
 
-class DaemonTimeout(TimeoutError):
+class DaemonTimeout(PiezodError, TimeoutError):
     """No answer from the daemon in time."""
 
 

@@ -13,6 +13,7 @@ import numpy as np
 
 from piezod._core import ffi, lib
 from piezod.params import ControllerParams, Curve, Hysteresis, ModelParams, PlantOptions
+from piezod.errors import PiezodError
 
 __all__ = [
     "CoreError",
@@ -36,7 +37,7 @@ __all__ = [
 ]
 
 
-class CoreError(ValueError):
+class CoreError(PiezodError, ValueError):
     """The C core refused its arguments (it names no key: the Python layer checks first)."""
 
 

@@ -25,6 +25,7 @@ from piezod.params import (CONTROLLER_KINDS, ControllerParams, ParamError, Prese
                            load_preset)
 from piezod.trajectory import Limits
 from piezod.units import UnitError, parse_quantity
+from piezod.errors import PiezodError
 
 __all__ = ["Config", "ConfigError", "Problem", "load_config", "parse_config", "SCHEMA"]
 
@@ -40,7 +41,7 @@ class Problem:
         return f"{where}: {self.key + ': ' if self.key else ''}{self.message}"
 
 
-class ConfigError(ValueError):
+class ConfigError(PiezodError, ValueError):
     def __init__(self, path: str, problems: list[Problem]) -> None:
         self.path, self.problems = path, problems
         super().__init__("\n".join(p.format(path) for p in problems))

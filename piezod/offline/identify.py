@@ -33,6 +33,7 @@ import numpy as np
 from piezod import core, references
 from piezod.params import (Curve, Hysteresis, ModelParams, ParamError, PlantOptions,
                            load_preset)
+from piezod.errors import PiezodError
 
 __all__ = ["Record", "IdentifyError", "excite_offline", "load_record", "save_record",
            "fit_curve", "identify", "model_toml", "SIGNALS"]
@@ -41,7 +42,7 @@ SIGNALS = {"ramp": "id-ramp", "sine": "id-sine", "stepped-sine": "id-stepped-sin
            "verify-ramp": "verify-ramp", "verify-sine": "verify-sine"}
 
 
-class IdentifyError(ValueError):
+class IdentifyError(PiezodError, ValueError):
     """Records that cannot be identified from, and why."""
 
 

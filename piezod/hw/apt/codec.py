@@ -18,6 +18,8 @@ import struct
 from dataclasses import dataclass
 from typing import Iterator
 
+from piezod.errors import PiezodError
+
 __all__ = [
     "HOST", "USB_UNIT", "CHAN", "MsgId", "Frame", "AptError", "AptValueError", "short", "long_",
     "pack", "short_to_host", "LAYOUTS",
@@ -113,7 +115,7 @@ STATUS_BITS = {"piezo_connected": 0x1, "zeroed": 0x10, "zeroing": 0x20,
                "enabled": 0x80000000}
 
 
-class AptError(Exception):
+class AptError(PiezodError):
     """A protocol-level problem (bad frame, unexpected reply, device refusal)."""
 
 
