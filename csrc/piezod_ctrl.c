@@ -143,13 +143,8 @@ static double inverse_step(const pz_curve *c, double x, double u_p, double *inv_
 
 /* the voltage whose curve value minus the model's h (after moving there) is w, to first
  * order: the inverse with h as it is, then one correction, the change of h on the way
- * over the curve's slope.  The correction leaves out that h changes along it too, so it
- * falls short of the exact one by about h' / slope of it: 30 % with pk4fyc2's model, 9 mV
- * of the 31 mV a 70 mV step needs (a one-off check against scipy's brentq).  The exact
- * root of curve(u) - h(u) = w was tried in a one-off build, not kept (a series about the
- * last answer): on pk4fyc2, whose model has a smaller loop than its plant, it tracked
- * worse (IAE +9 % on the ramp, +17 % on the sine, 10 kHz) and was 7 % slower, so the law
- * keeps this form. */
+ * over the curve's slope.  It leaves out that h changes along the way too, so it falls
+ * short of the exact root; why this form is kept: docs/controller.md, "Laws". */
 static double solve_with_h(pz_ctrl *c, double w)
 {
     const pz_ctrl_params *p = &c->p;
@@ -298,9 +293,8 @@ int pz_ctrl_retune(pz_ctrl *c, const pz_ctrl_params *p, double x, double xd)
 /* The batch runner's loop, built twice below: once for the baseline instruction set and,
  * on x86-64 with GCC or clang, once for AVX2 with FMA, where everything it calls is
  * inlined (flatten) and a * b + c is one fused multiply-add: one instruction, rounded
- * once.  On this project's VM bench core's batch tick is 92-96 ns in that build, 103-109
- * ns in the baseline one.  pz_run picks it at run time, so one compiled module serves
- * every x86-64. */
+ * once.  pz_run picks it at run time, so one compiled module serves every x86-64
+ * (`piezod bench core` times both builds). */
 static inline __attribute__((always_inline)) void run_loop(pz_plant *pl, pz_ctrl *c,
                                                            const double *xd,
                                                            const double *xd1,

@@ -12,8 +12,7 @@
  * beta h |du| need no sign of du (a branch on it was mispredicted on about half the
  * plant's ticks under sensor noise), and Estrin's scheme keeps G three multiplies deep.
  * The degree is what that range needs, since each term lengthens the chain every tick
- * waits on (to x^8 with |C du| < 0.05, the batch tick was 6 % longer in an A/B of the two
- * builds).  1 with *dh set, or 0 for any other step (h = 0 with the wrong side guessed,
+ * waits on.  1 with *dh set, or 0 for any other step (h = 0 with the wrong side guessed,
  * crossing, large, n != 1, not finite), which pz_bw_advance takes. */
 static inline int pz_bw_fast(const pz_bw *p, double h, double du, double *dh)
 {

@@ -107,8 +107,7 @@ static double bw_advance_n1(const pz_bw *p, double h, double du)
 {
     double ad = p->alpha * p->d;
     /* du != 0 here.  Its sign is no branch: under sensor noise the drive's step changes
-     * sign on most ticks (64 % on bench core's run), so a branch on it was mispredicted
-     * about half the time; bench core's plant-only tick went from 53.5 to 41.1 ns */
+     * sign on most ticks, so a branch on it would be mispredicted about half the time */
     double sig = copysign(1.0, du);
     double w = fabs(du);                  /* progress along u, V */
     for (int pass = 0; pass < 3 && w > 0.0; pass++) {
@@ -144,8 +143,7 @@ static double bw_rate(const pz_bw *p, double h, double sig)
 
 /* cold: the ticks take pz_bw_step's inline path and come here only for the rare steps (h
  * crossing 0, large steps, n != 1); so marked, the compiler lays their calls out of the
- * hot path: bench core's batch tick in the AVX2 + FMA build went from 96.9 to 92.5 ns
- * (medians of five runs; the baseline build's from 108.6 to 103.5) */
+ * hot path */
 __attribute__((cold)) double pz_bw_advance(const pz_bw *p, double h, double du)
 {
     if (du == 0.0 || !isfinite(du))
@@ -391,9 +389,7 @@ static unsigned long long splitmix(unsigned long long *s)
  * curve for |x| < zig_x[i + 1].  One 64-bit draw gives the layer (its low 7 bits) and a
  * uniform u in [-1, 1) (its top 53 bits); u zig_x[i] is accepted at once with probability
  * zig_r[i] = zig_x[i + 1] / zig_x[i] (97.2 % of draws overall), else the wedge or the
- * tail is sampled exactly.  The polar method it replaced spent a logarithm, a square root
- * and a division on each pair: 16-17 ns of each plant tick (timed against that build),
- * where this takes about 7 (bench core: the plant with its noise less the plant without). */
+ * tail is sampled exactly: no logarithm, square root or division on the common path. */
 #define ZIG_R 3.442619855899          /* start of the tail */
 #define ZIG_V 9.91256303526217e-3     /* area of each layer */
 
@@ -482,8 +478,7 @@ void pz_plant_step(pz_plant *pl, double u_cmd)
     if (p->substeps == 1 && p->creep_gain == 0.0 && p->p_const == 0.0 && p->p_amp == 0.0) {
         /* the common plant: one substep, no creep (its column of phi is (0, 0, 1) and the
          * creep state stays put) and no force.  The terms left out are exact zeros, so
-         * this is the general step below to the last bit, with a third of its work
-         * (bench core: plant 41.0 -> 32.4 ns a tick, batch 140.2 -> 129.3 ns) */
+         * this is the general step below to the last bit, with a third of its work */
         pl->x = P[0] * x + P[1] * v + G[0] * drive + G[1] * h;
         pl->v = P[3] * x + P[4] * v + G[3] * drive + G[4] * h;
         pl->t += pl->T;

@@ -29,7 +29,13 @@ __all__ = [
     "load_model_file",
     "model_from_dict",
     "controller_from_dict",
+    "CONTROLLER_KINDS",
+    "D_LINEAR",
+    "MAX_DELAY_TICKS",
 ]
+
+D_LINEAR = 38.5e-6 / 150.0   # m/V: the paper's d, 38.5 um over 150 V
+MAX_DELAY_TICKS = 64         # the longest transport delay the plant models, ticks (PZ_MAX_DELAY)
 
 
 class ParamError(PiezodError, ValueError):
@@ -77,7 +83,7 @@ class Hysteresis:
     beta: float
     gamma: float
     n: float = 1.0
-    d: float = 38.5e-6 / 150.0
+    d: float = D_LINEAR
 
     def validate(self, where: str = "hysteresis") -> None:
         if not self.n >= 1.0:
@@ -88,11 +94,6 @@ class Hysteresis:
             raise ParamError(f"{where}.alpha must be >= 0 (got {self.alpha:g})")
         if not self.beta + self.gamma > 0.0:
             raise ParamError(f"{where}: beta + gamma must be positive (the loop would not close)")
-
-    @property
-    def passive(self) -> bool:
-        """The well-posed Bouc-Wen class: beta + gamma > 0 and beta >= |gamma|."""
-        return self.beta + self.gamma > 0 and self.beta >= abs(self.gamma)
 
     def bound(self) -> float:
         """|h| never exceeds this (m) from h = 0, for n = 1 and a passive model."""
@@ -168,8 +169,8 @@ class PlantOptions:
             v = getattr(self, key)
             if not (math.isfinite(v) and v >= 0.0):
                 raise ParamError(f"{key} must be >= 0 (got {v:g})")
-        if not 0 <= self.delay_ticks <= 64:
-            raise ParamError(f"delay_ticks must be 0..64 (got {self.delay_ticks})")
+        if not 0 <= self.delay_ticks <= MAX_DELAY_TICKS:
+            raise ParamError(f"delay_ticks must be 0..{MAX_DELAY_TICKS} (got {self.delay_ticks})")
         if self.creep_gain > 0 and not self.creep_tau > 0:
             raise ParamError("creep_tau must be positive when creep_gain is set")
 

@@ -16,9 +16,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from piezod.params import D_LINEAR
+
 __all__ = ["Reference", "Ramp", "Sine", "SteppedSine", "NAMES", "make", "D_LINEAR"]
 
-D_LINEAR = 38.5e-6 / 150.0   # m/V: the paper's d, 38.5 um over 150 V
 
 
 class Reference:

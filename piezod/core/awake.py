@@ -1,9 +1,9 @@
 """Keep one CPU from going idle between the loop's ticks: `python -m piezod.core.awake CPU`.
 
 A CPU with nothing to run halts.  On a virtual machine the loop's wake-up is then the
-host's to deliver, and this project's VM delivered it up to milliseconds late (seen in
-ftrace: the CPU idle, the loop's timer interrupt 1.0 and 3.5 ms after its time); on bare
-metal a halted core wakes from a sleep state.  This helper is a process of its own (its own
+host's to deliver, which can be milliseconds late (README, "Real-time settings": how
+`piezod bench loop --load` measures it); on bare metal a halted core wakes from a sleep
+state.  This helper is a process of its own (its own
 memory map, so the daemon's TLB shootdowns do not reach it) pinned to the CPU at SCHED_IDLE:
 it runs only when nothing else there wants to, and the loop's thread (or any other task)
 takes the CPU from it at once.  It spins in plain bytecode, without the `pause`

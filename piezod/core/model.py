@@ -12,7 +12,8 @@ from enum import IntEnum
 import numpy as np
 
 from piezod._core import ffi, lib
-from piezod.params import ControllerParams, Curve, Hysteresis, ModelParams, PlantOptions
+from piezod.params import (CONTROLLER_KINDS, MAX_DELAY_TICKS, ControllerParams, Curve, Hysteresis,
+                           ModelParams, PlantOptions)
 from piezod.errors import PiezodError
 
 __all__ = [
@@ -60,6 +61,11 @@ class Flags(IntEnum):
 
 
 KIND_NAMES = {"open": Kind.OPEN, "pi": Kind.PI, "smcpe": Kind.SMCPE, "smcpe-pid": Kind.SMCPE_PID}
+# the Python layer's constants are the header's
+if tuple(KIND_NAMES) != CONTROLLER_KINDS:
+    raise ImportError(f"piezod.params.CONTROLLER_KINDS {CONTROLLER_KINDS} != the core's {tuple(KIND_NAMES)}")
+if lib.PZ_MAX_DELAY != MAX_DELAY_TICKS:
+    raise ImportError(f"piezod.params.MAX_DELAY_TICKS {MAX_DELAY_TICKS} != PZ_MAX_DELAY {lib.PZ_MAX_DELAY}")
 
 
 def _check(status: int, what: str) -> None:
@@ -292,8 +298,8 @@ def run_closed_loop(plant: Plant, ctrl: Controller, xd: np.ndarray, xd1: np.ndar
     signals are written into rows of `out`, a C-contiguous float64 array of shape
     (len(TRACE_SIGNALS), n) the caller may pass to reuse (a sweep of runs), else a new one;
     the Trace's arrays are its rows, so a later run into the same block overwrites them.
-    Fresh memory costs a page fault per 4 kB as C first writes it: on this project's VM up
-    to 25 ns more on a 150 ns tick at 10 kHz.  isa="auto" takes the runner's AVX2 + FMA
+    Fresh memory costs a page fault per 4 kB as C first writes it, hence the reuse.
+    isa="auto" takes the runner's AVX2 + FMA
     build where the CPU has them (run_isa()), "baseline" the build any x86-64 runs: their
     results agree but for the last bits, which FMA's single rounding changes."""
     if isa not in _RUNNERS:

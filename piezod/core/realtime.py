@@ -83,8 +83,7 @@ def stop_keep_awake(proc: subprocess.Popen | None) -> None:
 def numpy_hugepages_off() -> str:
     """Stop numpy advising the kernel to back its large arrays (4 MB and up) with huge pages.
     The kernel's khugepaged then collapses them, on any CPU, the loop's too, and a
-    non-preemptible kernel lets it hold that CPU for milliseconds (seen in ftrace under a
-    stream of 1e6-sample uploads).  The documented switch is NUMPY_MADVISE_HUGEPAGE=0, read
+    non-preemptible kernel lets it hold that CPU for milliseconds.  The documented switch is NUMPY_MADVISE_HUGEPAGE=0, read
     when numpy is imported, which the daemon is past; this is the function it sets."""
     try:
         from numpy._core import multiarray

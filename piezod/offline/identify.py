@@ -311,6 +311,19 @@ def identify(records: list[Record], verify: list[Record] | None = None, k: float
     theta = best.x
     model = _model(theta, k, d, curve0, refine_curve)
     h0_fit = theta[n_fixed:] * 1e-6
+    params = _parameters(best, model, k, curve0, refine_curve)
+    fit = {r.name: _quality(model, r, h) for r, h in zip(records, h0_fit)}
+    ver = {r.name: _quality(model, r) for r in (verify or [])}
+    notes = [f"k is not identifiable from position records (only m/k and b/k are): held at "
+             f"{k:g} N/m; m and b follow from the ratios"]
+    return Fit(model=model, parameters=params, fit=fit, verify=ver,
+               seconds=time.perf_counter() - t_start, notes=notes, curve0=curve0)
+
+
+def _parameters(best: Any, model: ModelParams, k: float, curve0: Curve,
+                refine_curve: bool) -> dict[str, dict[str, Any]]:
+    """The fitted physical parameters with their 95 % intervals, from the least-squares
+    result `best` (its Jacobian) by the delta method."""
     # 95 % intervals from the Jacobian: cov = s^2 (J^T J)^-1 in the fitted coordinates
     J = best.jac
     dof = max(1, J.shape[0] - J.shape[1])
@@ -318,7 +331,7 @@ def identify(records: list[Record], verify: list[Record] | None = None, k: float
     try:
         cov = np.linalg.pinv(J.T @ J) * s2
     except np.linalg.LinAlgError:
-        cov = np.full((len(theta), len(theta)), np.nan)
+        cov = np.full((len(best.x), len(best.x)), np.nan)
     sd = np.sqrt(np.abs(np.diag(cov)))
     # to the physical parameters (delta method)
     hy = model.hysteresis
@@ -338,13 +351,7 @@ def identify(records: list[Record], verify: list[Record] | None = None, k: float
     params.update({"m": {"value": model.m, "ci95": 1.96 * sds["m/k"] * k, "unit": "kg"},
                    "b": {"value": model.b, "ci95": 1.96 * sds["b/k"] * k, "unit": "N s/m"},
                    "k": {"value": k, "ci95": float("nan"), "unit": "N/m"}})
-    fit = {r.name: _quality(model, r, h) for r, h in zip(records, h0_fit)}
-    ver = {r.name: _quality(model, r) for r in (verify or [])}
-    notes = [f"k is not identifiable from position records (only m/k and b/k are): held at "
-             f"{k:g} N/m; m and b follow from the ratios"]
-    return Fit(model=model, parameters=params, fit=fit, verify=ver,
-               seconds=time.perf_counter() - t_start, notes=notes, curve0=curve0)
-
+    return params
 
 def _rest_h(curve: Curve, rec: Record) -> float:
     """The h (m) that puts a plant at rest at the record's first sample: curve(u0) - x0,
