@@ -1,0 +1,131 @@
+"""The option table: every table and key, its unit or type, default, bounds and help text."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from piezod.hw.apt.codec import VOLTAGE_LIMITS
+from piezod.params import CONTROLLER_KINDS
+from piezod.trajectory import Limits
+
+__all__ = ["Opt", "SCHEMA", "GAIN_UNITS", "TABLE_HELP", "REMOVED"]
+
+
+@dataclass(frozen=True)
+class Opt:
+    """One option: its unit (a `units.UNITS` kind) or Python type, default, and bounds."""
+
+    kind: str                    # a unit kind, or "str", "int", "bool", "choice"
+    default: Any
+    lo: float | None = None
+    hi: float | None = None
+    choices: tuple[Any, ...] = ()
+    help: str = ""
+
+
+GAIN_UNITS = {"lambda1": "1/s", "lambda2": "1/s^2", "eta": "V", "delta": "m/s", "kp": "V/m",
+              "ki": "V/(m s)", "filter_hz": "Hz"}
+
+SCHEMA: dict[str, dict[str, Opt]] = {
+    "daemon": {
+        "name": Opt("str", "piezod", help="instance name, shown in status"),
+        "backend": Opt("choice", "sim", choices=("sim", "apt")),
+        "rate": Opt("Hz", 1000.0, 100.0, 20000.0, help="control loop rate; with the apt "
+                                                    "backend the default is 80 % of what the "
+                                                    "links carry (312 Hz at a 1 ms latency timer)"),
+        "runtime_dir": Opt("str", "", help="sockets and lock; default $RUNTIME_DIRECTORY"),
+    },
+    "sim": {
+        "plant": Opt("str", "pk4fyc2", help="preset name or model file of the simulated plant"),
+        "noise": Opt("m", 2e-9, 0.0, 1e-6, help="sensor noise, RMS"),
+        "seed": Opt("int", 0, 0, 2**63 - 1),
+    },
+    "apt": {
+        "kpz101": Opt("str", "", help="KPZ101 serial (29xxxxxx) or device path"),
+        "ksg101": Opt("str", "", help="KSG101 serial (59xxxxxx) or device path"),
+        "voltage_limit": Opt("V", 150.0, choices=tuple(VOLTAGE_LIMITS)),
+        "timeout": Opt("s", 0.05, 1e-3, 1.0, help="reply timeout; this long without a new "
+                                                  "gauge sample is a stale-sensor fault"),
+        "latency_timer": Opt("s", 1e-3, 1e-3, 16e-3, help="the FTDI latency timer the udev rule "
+                                                        "sets; bounds the loop rate"),
+        "max_jump": Opt("m", 0.5e-6, 0.0, 1e-4, help="a reading this far from the line through "
+                                                    "the last two is held back until the next "
+                                                    "confirms it (APT has no checksum); 0 = off"),
+        "stuck_samples": Opt("int", 500, 0, 1_000_000, help="identical gauge readings in a row "
+                                                            "that fault; 0 = never"),
+    },
+    "model": {
+        "file": Opt("str", "", help="the controller's nominal model: preset name or model "
+                                    "file; default the simulated plant's preset"),
+    },
+    "controller": {
+        "kind": Opt("choice", "smcpe-pid", choices=CONTROLLER_KINDS),
+        "switching": Opt("choice", "sat", choices=("sat", "sgn")),
+        "hysteresis_compensation": Opt("bool", True),
+        **{k: Opt(u, None, 0.0) for k, u in GAIN_UNITS.items()},
+    },
+    "limits": {
+        "u_min": Opt("V", 0.0, 0.0, 150.0),
+        "u_max": Opt("V", 150.0, 0.0, 150.0),
+        "slew": Opt("V/s", 1e4, 1.0, 1e6),
+        "x_min": Opt("m", Limits.x_min, -1e-3, 1e-3),
+        "x_max": Opt("m", Limits.x_max, -1e-3, 1e-3),
+        "v_max": Opt("m/s", Limits.v_max, 1e-9, 1.0),
+        "a_max": Opt("m/s^2", Limits.a_max, 1e-9, 1e4),
+        "j_max": Opt("m/s^3", Limits.j_max, 1e-9, 1e9),
+        "max_samples": Opt("int", Limits.max_samples, 2, 100_000_000),
+    },
+    "safety": {
+        "safe_voltage": Opt("V", 0.0, 0.0, 150.0, help="where the output rests and ramps to"),
+        "ramp_rate": Opt("V/s", 300.0, 1.0, 1e5, help="ramp towards the safe voltage"),
+        "overrun_limit": Opt("int", 50, 1, 1_000_000, help="consecutive late ticks that fault"),
+        "sensor_min": Opt("m", -5e-6, -1e-3, 1e-3, help="plausible sensor range"),
+        "sensor_max": Opt("m", 45e-6, -1e-3, 1e-3),
+    },
+    "endpoints": {
+        "tcp_command": Opt("str", "", help="extra command endpoint, e.g. \"tcp://127.0.0.1:5555\"; "
+                                           "the ipc sockets in daemon.runtime_dir are always there"),
+        "tcp_telemetry": Opt("str", "", help="extra telemetry endpoint, e.g. \"tcp://127.0.0.1:5556\""),
+        "curve_secret_key": Opt("str", "", help="the server's zmq.auth secret key file; required for "
+                                                "a non-loopback address; $CREDENTIALS_DIRECTORY "
+                                                "expands (LoadCredential=)"),
+        "curve_clients": Opt("str", "", help="directory of authorised client public keys (*.key)"),
+    },
+    "realtime": {
+        "priority": Opt("int", 0, 0, 99, help="SCHED_FIFO priority, 0 = do not ask"),
+        "mlock": Opt("bool", False),
+        "cpu": Opt("int", -1, -1, 4095, help="pin the loop thread, -1 = no"),
+        "spin": Opt("s", 0.0, 0.0, 0.01, help="busy-wait this long before each deadline: "
+                                              "wake-up latency shorter than this leaves the tick "
+                                              "on time; costs this share of each period of one "
+                                              "CPU; below the period"),
+        "keep_awake": Opt("bool", False, help="keep the loop's CPU from going idle between "
+                                              "ticks (a helper process spins there at "
+                                              "SCHED_IDLE); needs cpu; costs that whole CPU"),
+    },
+    "telemetry": {
+        "rate": Opt("Hz", 20.0, 1.0, 1000.0, help="telemetry batches per second"),
+        "status_rate": Opt("Hz", 2.0, 0.1, 100.0),
+        "ring": Opt("s", 10.0, 1.0, 600.0, help="per-tick history kept in memory"),
+    },
+}
+
+TABLE_HELP = {
+    "daemon": "the daemon itself",
+    "sim": "the simulated plant (daemon.backend = \"sim\")",
+    "apt": "Thorlabs KPZ101 + KSG101 over serial APT (daemon.backend = \"apt\")",
+    "model": "the nominal model the controller uses",
+    "controller": "control law and gains; gains not given come from the model preset "
+                  "for the kind (see docs/controller.md)",
+    "limits": "output voltage, slew and trajectory limits",
+    "safety": "safe state and fault thresholds",
+    "endpoints": "TCP endpoints and CURVE security (ipc sockets need neither)",
+    "realtime": "real-time settings, tried at start, a warning when refused",
+    "telemetry": "what the daemon publishes and keeps",
+}
+
+# keys that were options once: refused as unknown, with the reason instead of a did-you-mean
+REMOVED: dict[str, dict[str, str]] = {
+    "daemon": {"state_dir": "removed: nothing read it; delete the line"},
+}
