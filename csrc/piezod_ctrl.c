@@ -13,6 +13,8 @@
 #include <math.h>
 #include <stddef.h>
 #include "piezod_core.h"
+
+#define PZ_PI 3.14159265358979323846
 #include "piezod_inline.h"
 
 static double clampd(double v, double lo, double hi)
@@ -56,8 +58,9 @@ int pz_ctrl_check(const pz_ctrl_params *p, double T)
     }
     if (!(nonneg_finite(p->kp) && nonneg_finite(p->ki)))
         return PZ_EINVAL;
-    /* the filter must sit below the Nyquist frequency of the loop */
-    if (!pos_finite(p->filter_omega) || p->filter_omega * T >= 3.14159)
+    /* the filter must sit below the Nyquist frequency of the loop (piezod.params keeps
+     * FILTER_MAX_FRACTION of the rate, a margin under it) */
+    if (!pos_finite(p->filter_omega) || p->filter_omega * T >= PZ_PI)
         return PZ_EINVAL;
     if (!(isfinite(p->u_min) && isfinite(p->u_max) && p->u_min < p->u_max &&
           p->u_min >= p->curve.u_min && p->u_max <= p->curve.u_max))

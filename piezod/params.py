@@ -32,10 +32,14 @@ __all__ = [
     "CONTROLLER_KINDS",
     "D_LINEAR",
     "MAX_DELAY_TICKS",
+    "FILTER_MAX_FRACTION",
 ]
 
 D_LINEAR = 38.5e-6 / 150.0   # m/V: the paper's d, 38.5 um over 150 V
 MAX_DELAY_TICKS = 64         # the longest transport delay the plant models, ticks (PZ_MAX_DELAY)
+# The C core refuses a filter at or above the loop's Nyquist frequency (filter_omega T >= pi,
+# half the rate); the Python layer keeps this margin below it.
+FILTER_MAX_FRACTION = 0.45   # of the loop rate
 
 
 class ParamError(PiezodError, ValueError):
@@ -233,10 +237,10 @@ class ControllerParams:
         self.validate()
         if not rate > 0:
             raise ParamError(f"rate must be positive (got {rate:g} Hz)")
-        if not self.filter_hz < 0.45 * rate:
+        if not self.filter_hz < FILTER_MAX_FRACTION * rate:
             raise ParamError(
-                f"filter_hz ({self.filter_hz:g} Hz) must be below 0.45 x the loop rate "
-                f"({0.45 * rate:g} Hz at {rate:g} Hz)")
+                f"filter_hz ({self.filter_hz:g} Hz) must be below {FILTER_MAX_FRACTION:g} x the "
+                f"loop rate ({FILTER_MAX_FRACTION * rate:g} Hz at {rate:g} Hz)")
 
     def with_(self, **kw: Any) -> "ControllerParams":
         return replace(self, **kw)
