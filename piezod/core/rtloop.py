@@ -91,10 +91,12 @@ def rt_settings(bits: int) -> dict[str, str]:
 
 @dataclass(frozen=True)
 class LoopConfig:
+    """The loop's settings; these defaults are the only ones outside the config schema."""
+
     rate: float = 1000.0            # Hz
     overrun_limit: int = 50         # consecutive late ticks that fault
-    x_min: float = -5e-6            # plausible sensor range, m
-    x_max: float = 45e-6
+    sensor_min: float = -5e-6       # plausible sensor range, m (readings outside it fault)
+    sensor_max: float = 45e-6       # m
     safe_u: float = 0.0             # V
     ramp_rate: float = 300.0        # V/s towards the safe voltage
     ring_seconds: float = 10.0      # telemetry ring length, s
@@ -103,6 +105,14 @@ class LoopConfig:
     rt_cpu: int = -1
     spin: float = 0.0               # busy-wait before each deadline, s (0 = sleep to it)
     keep_awake: bool = False        # keep rt_cpu from going idle (piezod.core.awake)
+
+
+def _sample(arrs: list[np.ndarray], i: int) -> tuple[float, float, float]:
+    """Sample i (m, m/s, m/s^2) of a trajectory's (x, v, a); past its end, at rest at the last."""
+    x, v, a = arrs
+    if i < len(x):
+        return float(x[i]), float(v[i]), float(a[i])
+    return float(x[-1]), 0.0, 0.0
 
 
 class RtLoop:
@@ -125,7 +135,7 @@ class RtLoop:
         L = ffi.new("pz_loop *")
         L.period_ns = int(round(1e9 / cfg.rate))
         L.overrun_limit = cfg.overrun_limit
-        L.x_min, L.x_max = cfg.x_min, cfg.x_max
+        L.x_min, L.x_max = cfg.sensor_min, cfg.sensor_max
         L.safe_u, L.ramp_rate = cfg.safe_u, cfg.ramp_rate
         L.rt_priority, L.rt_mlock, L.rt_cpu = cfg.rt_priority, int(cfg.rt_mlock), cfg.rt_cpu
         L.spin_ns = int(round(cfg.spin * 1e9))
@@ -234,6 +244,26 @@ class RtLoop:
         tick.  False while a previous set is still queued."""
         return lib.pz_loop_set_params(self.L, params) == lib.PZ_OK
 
+    # -- what the loop has not taken yet
+    @property
+    def requests_pending(self) -> bool:
+        """Requests (enable, disable, hold, clear_fault, ...) made that the loop has not taken
+        yet; it takes them all at the start of its next tick."""
+        return self.L.requests != 0
+
+    @property
+    def params_pending(self) -> bool:
+        """A set_params the loop has not applied yet (its verdict: params_refused after)."""
+        return self.L.params_seq != self.L.params_applied
+
+    def mailbox(self) -> tuple[int, int] | None:
+        """(id, start tick) of the trajectory waiting in the mailbox for its start tick, None
+        when the mailbox is free."""
+        L = self.L
+        if L.pending_seq == L.applied_seq:
+            return None
+        return int(L.pending.id), int(L.pending.start_tick)
+
     # -- reading (loop -> owner)
     @property
     def tick(self) -> int:
@@ -287,16 +317,23 @@ class RtLoop:
         return self.ring[idx].copy()
 
     def setpoint_state(self, at_tick: int) -> tuple[float, float, float]:
-        """The setpoint (m, m/s, m/s^2) the loop will have at `at_tick` if nothing changes."""
+        """The setpoint (m, m/s, m/s^2) the loop will have at `at_tick` if nothing changes:
+        from the mailbox's trajectory once it has taken over, else the playing one's, else
+        the held position."""
         L = self.L
-        for tid, (x, v, a) in reversed(self._keep):
-            if tid == L.traj_id and L.traj_done_id != tid:
-                i = at_tick - L.active_start
-                if 0 <= i < len(x):
-                    return float(x[i]), float(v[i]), float(a[i])
-                if i >= len(x):
-                    return float(x[-1]), 0.0, 0.0
+        arrays = {tid: arrs for tid, arrs in self._keep if len(arrs[0])}
+        box = self.mailbox()
+        if box is not None and at_tick >= box[1] and box[0] in arrays:
+            return _sample(arrays[box[0]], at_tick - box[1])
+        tid = int(L.traj_id)
+        if tid in arrays and L.traj_done_id != tid and at_tick >= L.active_start:
+            return _sample(arrays[tid], at_tick - int(L.active_start))
         return float(L.x_hold), 0.0, 0.0
+
+    @property
+    def capacity(self) -> int:
+        """Rows the telemetry ring holds."""
+        return len(self.ring)
 
     def timing(self) -> dict[str, Any]:
         """Lateness of the wake-ups (period error) p50/p99/max in us, misses, compute max."""

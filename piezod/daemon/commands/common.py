@@ -1,0 +1,73 @@
+"""What several command handlers share: parameter checks, state checks, start ticks, queueing."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from piezod.protocol import Code, ProtocolError
+
+if TYPE_CHECKING:
+    from piezod.daemon.registry import Trajectory
+    from piezod.daemon.server import Daemon
+
+__all__ = ["START_LEAD", "number", "need_running", "start_tick", "queue", "progress", "Params",
+           "Frames"]
+
+Params = dict[str, Any]
+Frames = list[bytes]
+
+START_LEAD = 0.02        # s from a command to the tick its trajectory starts at
+
+
+def number(params: Params, key: str, default: float | None = None) -> float:
+    """params[key] as a finite float (or `default`); BAD_PARAMS otherwise."""
+    v = params.get(key, default)
+    if v is None:
+        raise ProtocolError(Code.BAD_PARAMS, f"missing parameter {key!r}")
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+        raise ProtocolError(Code.BAD_PARAMS, f"{key} must be a finite number")
+    return float(v)
+
+
+def need_running(d: Daemon) -> None:
+    """FAULT or NOT_ENABLED unless the loop runs closed loop."""
+    loop = d.loop
+    st = loop.state
+    if st == "fault":
+        raise ProtocolError(Code.FAULT, f"the loop is in fault ({loop.fault}): clear_fault first")
+    if st != "running":
+        why = (": the controller refused the last enable_output" if loop.enable_refused else
+               ": enable_output first")
+        raise ProtocolError(Code.NOT_ENABLED, f"the output is {st}{why}")
+
+
+def start_tick(d: Daemon, at: float | None = None) -> int:
+    """The tick a trajectory asked for now starts at: START_LEAD ahead, and START_LEAD after
+    the one in the loop's mailbox (so the serve loop has time to hand it over); not before
+    daemon time `at` (s).  BUSY while the mailbox holds one an abort stopped (the loop will
+    hold it when it takes it, so no plan can start from it)."""
+    lead = max(2, int(START_LEAD * d.rate))
+    start = d.loop.tick + lead
+    box = d.loop.mailbox()
+    if box is not None:
+        if box[0] <= d.registry.held_upto:
+            raise ProtocolError(Code.BUSY, f"aborted trajectory {box[0]} waits in the loop's "
+                                           f"mailbox until {box[1] / d.rate:.3f} s")
+        start = max(start, box[1] + lead)
+    return start if at is None else max(start, int(round(at * d.rate)))
+
+
+def queue(d: Daemon, t: Trajectory, start: int) -> dict[str, Any]:
+    """Queue `t` from tick `start` (it supersedes what is active): to the loop now when its
+    mailbox is free, else it waits in the registry for the serve loop to hand it over."""
+    handed = d.loop.queue(t.x, t.v, t.a, start, t.id)
+    d.registry.queue(t, start, handed)
+    return {"id": t.id, "start_time": start / d.rate, "duration": t.n / d.rate,
+            "samples": t.n}
+
+
+def progress(d: Daemon, t: Trajectory) -> float:
+    """How much of a running trajectory has played, 0-1."""
+    return min(1.0, d.loop.progress()[1] / t.n) if t.n else 1.0

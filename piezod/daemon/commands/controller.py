@@ -1,0 +1,103 @@
+"""Controller gains: set_controller, and the loop's verdict on each retune.
+
+The loop applies new gains at its next tick, and the C controller may refuse them
+(`RtLoop.params_refused`); then the previous gains stay in force.  The daemon learns the
+verdict in its serve loop (`check_retune`): a refusal puts the previous gains back as
+`Daemon.cp` and is reported in status as `controller_refused`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from piezod import core
+from piezod.daemon.commands.common import Frames, Params
+from piezod.gains import default_gains
+from piezod.params import ControllerParams, ParamError
+from piezod.protocol import Code, ProtocolError
+
+if TYPE_CHECKING:
+    from piezod.daemon.server import Daemon
+
+__all__ = ["set_controller", "Retune", "apply_gains", "check_retune"]
+
+log = logging.getLogger("piezod")
+
+
+@dataclass(frozen=True)
+class Retune:
+    """Gains handed to the loop whose verdict is not known yet."""
+
+    old: ControllerParams
+    new: ControllerParams
+
+
+def apply_gains(d: Daemon, new: ControllerParams) -> None:
+    """Hand `new` to the loop; BUSY while the previous change is not applied yet."""
+    check_retune(d)
+    struct = d.ctrl.params_struct(new)
+    if not d.loop.set_params(struct):
+        raise ProtocolError(Code.BUSY, "the previous controller change is not applied yet")
+    d.retune = Retune(d.cp, new)
+    d.cp = new
+
+
+def check_retune(d: Daemon) -> None:
+    """Once the loop has applied the last gains: keep them, or, refused, go back to the old."""
+    r = d.retune
+    if r is None or d.loop.params_pending:
+        return
+    d.retune = None
+    if not d.loop.params_refused:
+        d.controller_refused = None
+        return
+    d.cp = r.old
+    d.controller_refused = (f"the controller refused the {r.new.kind} gains; the previous "
+                            f"{r.old.kind} gains stay in force")
+    log.warning(d.controller_refused)
+    if d.excite is not None and d.excite.restore is r.old:   # the excitation's open loop
+        d.loop.hold()
+        d.registry.abort()
+        d.excite = None
+
+
+def _gains(d: Daemon, params: Params) -> ControllerParams:
+    """The gains asked for: the present ones (or a new kind's defaults) with params over them."""
+    cp = d.cp
+    extra = sorted(set(params) - set(cp.to_dict()))
+    if extra:
+        raise ProtocolError(Code.BAD_PARAMS, f"unknown parameter {extra[0]!r}")
+    kw = {}
+    for k, v in params.items():
+        want = type(getattr(cp, k))
+        if want is float and isinstance(v, int) and not isinstance(v, bool):
+            v = float(v)
+        if not isinstance(v, want) or (want is float and not np.isfinite(v)):
+            raise ProtocolError(Code.BAD_PARAMS, f"{k} must be {want.__name__}")
+        kw[k] = v
+    base = cp if kw.get("kind", cp.kind) == cp.kind else default_gains(kw["kind"])
+    return dataclasses.replace(base, **kw)
+
+
+def set_controller(d: Daemon, params: Params, frames: Frames) -> dict[str, Any]:
+    """New gains, applied bumplessly at the next tick; only while no trajectory is active."""
+    from piezod.daemon.commands.excite import restore_after_excite
+
+    d.refresh()
+    restore_after_excite(d)
+    busy = d.registry.active()
+    if busy:
+        raise ProtocolError(Code.BUSY, f"trajectory {busy[0].id} is {busy[0].state.value}: "
+                                       f"change the controller while holding")
+    new = _gains(d, params)
+    try:
+        d.ctrl.params_struct(new)
+    except (ParamError, core.CoreError) as exc:
+        raise ProtocolError(Code.BAD_PARAMS, str(exc)) from None
+    apply_gains(d, new)
+    return new.to_dict()

@@ -1,0 +1,101 @@
+"""excite: an open-loop identification signal (the paper's 2.2.3) in volts.
+
+The controller switches to open loop without hysteresis compensation, whose law inverts the
+model curve exactly, and is given positions curve(u).  The serve loop restores the gains
+once the run has ended (`restore_after_excite`); reading status does not.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from piezod import core, references
+from piezod.daemon.commands.common import (Frames, Params, need_running, number, queue,
+                                           start_tick)
+from piezod.daemon.commands.controller import apply_gains
+from piezod.daemon.registry import FINISHED, Trajectory
+from piezod.params import ControllerParams
+from piezod.protocol import Code, ProtocolError
+
+if TYPE_CHECKING:
+    from piezod.daemon.server import Daemon
+
+__all__ = ["excite", "ExciteRun", "restore_after_excite", "SIGNALS"]
+
+# the paper's identification ("id-...", named without the prefix) and verification signals,
+# as piezod.offline.identify.SIGNALS names them (the daemon may not import offline)
+SIGNALS = {n.removeprefix("id-"): n for n in references.NAMES if n.startswith(("id-", "verify-"))}
+APPROACH_RATE = 50.0     # V/s from the held voltage to the signal's first
+MAX_SETTLE = 10.0        # s
+
+
+@dataclass(frozen=True)
+class ExciteRun:
+    """An excitation that plays, and the gains to restore after it."""
+
+    trajectory: Trajectory
+    restore: ControllerParams
+
+
+def restore_after_excite(d: Daemon) -> None:
+    """The gains from before the excitation back, once it is done or cancelled (retried on
+    the next call while the loop has not applied a previous change)."""
+    run = d.excite
+    if run is None or run.trajectory.state not in FINISHED:
+        return
+    try:
+        apply_gains(d, run.restore)
+    except ProtocolError:
+        return
+    d.excite = None
+
+
+def _volts(d: Daemon, sig: str, settle: float) -> tuple[np.ndarray, int]:
+    """The voltages a tick (V): a ramp from the held voltage, `settle` s there, the signal;
+    and the length of that prefix."""
+    cp = d.cp
+    ref = references.make(SIGNALS[sig])
+    n = int(round(ref.duration * d.rate))
+    u = ref.volts(np.arange(n) / d.rate)[0]
+    if u.min() < cp.u_min - 1e-9 or u.max() > cp.u_max + 1e-9:
+        raise ProtocolError(Code.LIMIT, f"{sig} spans {u.min():g}-{u.max():g} V, outside the "
+                                        f"voltage limits {cp.u_min:g}-{cp.u_max:g} V")
+    u = np.clip(u, cp.u_min, cp.u_max)      # the signals' ends round to 1e-17 V
+    # from the voltage the open law will hold (the model inverse of the held setpoint)
+    s0 = d.loop.setpoint_state(start_tick(d))
+    u_hold = core.curve_inverse(d.ctrl.model.curve, float(s0[0]), strict=False)
+    n_ramp = max(1, int(abs(u[0] - u_hold) / APPROACH_RATE * d.rate))
+    pre = np.concatenate([np.linspace(u_hold, u[0], n_ramp),
+                          np.full(int(settle * d.rate), u[0])])
+    return np.concatenate([pre, u]), len(pre)
+
+
+def excite(d: Daemon, params: Params, frames: Frames) -> dict[str, Any]:
+    """Voltage and slew limits hold; position limits do not (0 V is below them)."""
+    need_running(d)
+    d.refresh()
+    restore_after_excite(d)
+    if d.registry.active():
+        raise ProtocolError(Code.BUSY, "a trajectory is running: stop it first")
+    if d.excite is not None:
+        raise ProtocolError(Code.BUSY, "the last excitation's gains are not restored yet")
+    sig = params.get("signal")
+    if sig not in SIGNALS:
+        raise ProtocolError(Code.BAD_PARAMS, f"signal must be one of {', '.join(SIGNALS)}")
+    settle = number(params, "settle", 1.0)
+    if not 0.0 <= settle <= MAX_SETTLE:
+        raise ProtocolError(Code.BAD_PARAMS, f"settle must be 0-{MAX_SETTLE:g} s")
+    volts, prefix = _volts(d, sig, settle)
+    x = d.ctrl.model.curve(volts)           # the cubic, evaluated on the whole array
+    zeros = np.zeros_like(x)
+    old = d.cp
+    apply_gains(d, dataclasses.replace(old, kind="open", hysteresis_compensation=False))
+    t = d.registry.new("excite", x, zeros, zeros)
+    d.excite = ExciteRun(t, old)
+    out = queue(d, t, start_tick(d))
+    out.update(prefix=prefix, signal=sig)
+    return out

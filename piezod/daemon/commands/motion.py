@@ -1,0 +1,42 @@
+"""Setpoint moves: move_to, stop, abort."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+from piezod.daemon.commands.common import Frames, Params, need_running, number, queue, start_tick
+from piezod.protocol import Code, ProtocolError
+from piezod.trajectory import move_profile, stop_profile
+
+if TYPE_CHECKING:
+    from piezod.daemon.server import Daemon
+
+__all__ = ["move_to", "stop", "abort"]
+
+
+def move_to(d: Daemon, params: Params, frames: Frames) -> dict[str, Any]:
+    """A quintic move from the setpoint state at its start tick to x (m), within the limits."""
+    need_running(d)
+    x = number(params, "x")
+    lim = d.cfg.limits
+    if not lim.x_min <= x <= lim.x_max:
+        raise ProtocolError(Code.LIMIT, f"x = {x:.6g} m is outside the position limits "
+                                        f"[{lim.x_min:g}, {lim.x_max:g}] m")
+    start = start_tick(d)
+    t = d.registry.new("move", *move_profile(d.loop.setpoint_state(start), x, lim, d.rate))
+    return queue(d, t, start)
+
+
+def stop(d: Daemon, params: Params, frames: Frames) -> dict[str, Any]:
+    """Decelerate smoothly to rest from the setpoint state at the start tick."""
+    need_running(d)
+    start = start_tick(d)
+    t = d.registry.new("stop", *stop_profile(d.loop.setpoint_state(start), d.cfg.limits, d.rate))
+    return queue(d, t, start)
+
+
+def abort(d: Daemon, params: Params, frames: Frames) -> dict[str, Any]:
+    """Hold the present setpoint now; nothing queued so far plays."""
+    d.loop.hold()
+    d.registry.abort()
+    return {"held": True}

@@ -1,0 +1,122 @@
+"""Trajectories: load_trajectory, start_trajectory, cancel_trajectory, trajectory_status."""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from piezod import references
+from piezod.daemon.commands.common import (Frames, Params, need_running, number, progress, queue,
+                                           start_tick)
+from piezod.daemon.commands.motion import stop
+from piezod.daemon.registry import TrajState, Trajectory
+from piezod.protocol import Code, ProtocolError, frame_array
+from piezod.trajectory import TrajectoryError, derivatives, move_profile, validate
+
+if TYPE_CHECKING:
+    from piezod.daemon.server import Daemon
+
+__all__ = ["load_trajectory", "start_trajectory", "cancel_trajectory", "trajectory_status"]
+
+MATCH_X = 5e-9           # m: how close the first sample must be to the setpoint it starts from
+MATCH_V = 1e-6           # m/s
+
+
+def _named(d: Daemon, params: Params) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The samples (m, m/s, m/s^2) of a named reference with its parameters."""
+    name, args = params["name"], params.get("params", {})
+    if not isinstance(name, str) or name not in references.NAMES:
+        raise ProtocolError(Code.BAD_PARAMS, f"name must be one of {', '.join(references.NAMES)}")
+    if not isinstance(args, dict):
+        raise ProtocolError(Code.BAD_PARAMS, "params must be a map")
+    ref = references.make(name)
+    allowed = [f.name for f in dataclasses.fields(ref)]
+    for k in args:
+        if k not in allowed:
+            near = difflib.get_close_matches(str(k), allowed, n=1)
+            raise ProtocolError(Code.BAD_PARAMS, (
+                f"{name} has no parameter {k!r}" + (f" (did you mean {near[0]!r}?)" if near else "")
+                + f"; it has {', '.join(allowed)}"))
+    try:
+        ref = dataclasses.replace(ref, **{k: (tuple(v) if isinstance(v, list) else v)
+                                          for k, v in args.items()})
+    except (TypeError, ValueError) as exc:
+        raise ProtocolError(Code.BAD_PARAMS, f"{name}: {exc}") from None
+    _, x, v, a = ref.sample(d.rate)
+    return x, v, a
+
+
+def _uploaded(d: Daemon, params: Params, frames: Frames) -> tuple[np.ndarray, ...]:
+    """The samples of an upload: x (m), and v (m/s), a (m/s^2) given or derived."""
+    x = frame_array(params["x"], frames, "x")
+    if "v" in params and "a" in params:
+        return x, frame_array(params["v"], frames, "v"), frame_array(params["a"], frames, "a")
+    return (x, *derivatives(x, d.rate))
+
+
+def load_trajectory(d: Daemon, params: Params, frames: Frames) -> dict[str, Any]:
+    """Validate and keep a trajectory; a rejected one changes nothing."""
+    if "name" in params:
+        x, v, a = _named(d, params)
+    elif "x" in params:
+        x, v, a = _uploaded(d, params, frames)
+    else:
+        raise ProtocolError(Code.BAD_PARAMS, "give either name (a named reference) or x (samples)")
+    try:
+        validate(x, v, a, d.cfg.limits, d.rate)
+    except TrajectoryError as exc:
+        raise ProtocolError(Code.LIMIT, str(exc)) from None
+    t = d.registry.new("upload", np.array(x), np.array(v), np.array(a))
+    return {"id": t.id, "samples": t.n, "duration": t.n / d.rate}
+
+
+def _prepend_approach(d: Daemon, t: Trajectory, s0: tuple[float, float, float]) -> None:
+    """A move from the setpoint state s0 (m, m/s, m/s^2) to t's first sample, put before it."""
+    if abs(t.v[0]) > MATCH_V:
+        raise ProtocolError(Code.LIMIT, "an approach move needs a trajectory that starts at rest")
+    ax, av, aa = move_profile(s0, float(t.x[0]), d.cfg.limits, d.rate)
+    t.approach = len(ax)
+    t.x, t.v, t.a = np.concatenate([ax, t.x]), np.concatenate([av, t.v]), np.concatenate([aa, t.a])
+
+
+def start_trajectory(d: Daemon, params: Params, frames: Frames) -> dict[str, Any]:
+    """Play a loaded trajectory from daemon time `at` (s) or as soon as possible; its first
+    sample must continue the setpoint unless `approach` asks for a move to it first."""
+    need_running(d)
+    t = d.registry.get(params.get("id"))
+    if t.state is not TrajState.LOADED:
+        raise ProtocolError(Code.BUSY, f"trajectory {t.id} is {t.state.value}")
+    at = number(params, "at") if params.get("at") is not None else None
+    start = start_tick(d, at)
+    s0 = d.loop.setpoint_state(start)
+    if abs(t.x[0] - s0[0]) > MATCH_X or abs(t.v[0] - s0[1]) > MATCH_V:
+        if not params.get("approach", False):
+            raise ProtocolError(Code.LIMIT, (
+                f"the trajectory starts at {t.x[0]:.6g} m, {t.v[0]:.3g} m/s; the setpoint "
+                f"at its start will be {s0[0]:.6g} m, {s0[1]:.3g} m/s: pass approach=true "
+                f"for an approach move"))
+        _prepend_approach(d, t, s0)
+    out = queue(d, t, start)
+    out["approach"] = t.approach
+    return out
+
+
+def cancel_trajectory(d: Daemon, params: Params, frames: Frames) -> dict[str, Any]:
+    """A queued or running trajectory ends with a smooth stop (as `stop`)."""
+    t = d.registry.get(params.get("id"))
+    d.refresh()
+    if t.active:
+        return stop(d, {}, frames)
+    raise ProtocolError(Code.BUSY, f"trajectory {t.id} is {t.state.value}")
+
+
+def trajectory_status(d: Daemon, params: Params, frames: Frames) -> dict[str, Any]:
+    d.refresh()
+    t = d.registry.get(params.get("id"))
+    done = {TrajState.RUNNING: None, TrajState.DONE: 1.0}.get(t.state, 0.0)
+    return {"id": t.id, "state": t.state.value,
+            "progress": progress(d, t) if done is None else done, "samples": t.n,
+            "start_time": None if t.start_tick is None else t.start_tick / d.rate}
