@@ -18,7 +18,7 @@ import numpy as np
 
 from piezod.params import D_LINEAR
 
-__all__ = ["Reference", "Ramp", "Sine", "SteppedSine", "NAMES", "make", "D_LINEAR"]
+__all__ = ["Reference", "Ramp", "Sine", "SteppedSine", "NAMES", "ID_SIGNALS", "make", "D_LINEAR"]
 
 
 
@@ -171,6 +171,10 @@ def _paper_refs() -> dict[str, Reference]:
 
 
 NAMES = tuple(_paper_refs())
+# the identification signals (docs/identification.md) by their short names: the references
+# excite plays in open loop and offline identification simulates
+ID_SIGNALS = {**{n.removeprefix("id-"): n for n in NAMES if n.startswith("id-")},
+              **{n: n for n in NAMES if n.startswith("verify-")}}
 
 
 def make(name: str) -> Reference:

@@ -38,8 +38,7 @@ from piezod.errors import PiezodError
 __all__ = ["Record", "IdentifyError", "excite_offline", "load_record", "save_record",
            "fit_curve", "identify", "model_toml", "SIGNALS"]
 
-SIGNALS = {"ramp": "id-ramp", "sine": "id-sine", "stepped-sine": "id-stepped-sine",
-           "verify-ramp": "verify-ramp", "verify-sine": "verify-sine"}
+SIGNALS = references.ID_SIGNALS
 
 
 class IdentifyError(PiezodError, ValueError):

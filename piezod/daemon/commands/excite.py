@@ -27,8 +27,7 @@ if TYPE_CHECKING:
 __all__ = ["excite", "ExciteRun", "restore_after_excite", "SIGNALS"]
 
 # the paper's identification ("id-...", named without the prefix) and verification signals,
-# as piezod.offline.identify.SIGNALS names them (the daemon may not import offline)
-SIGNALS = {n.removeprefix("id-"): n for n in references.NAMES if n.startswith(("id-", "verify-"))}
+SIGNALS = references.ID_SIGNALS
 APPROACH_RATE = 50.0     # V/s from the held voltage to the signal's first
 MAX_SETTLE = 10.0        # s
 
