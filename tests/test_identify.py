@@ -2,9 +2,8 @@
 trip identify -> model file -> simulate, and excitation through a real daemon."""
 
 import json
-import subprocess
-import sys
-import tempfile
+import signal
+import time
 
 import numpy as np
 import pytest
@@ -14,7 +13,7 @@ from piezod.client import Client
 from piezod.offline.identify import (IdentifyError, Record, excite_offline, fit_curve, identify,
                              load_record, model_toml, save_record)
 from piezod.params import Curve, load_model_file, load_preset
-from test_daemon import start_daemon, stop_daemon
+from helpers import piezod_cli, piezod_popen, start_sim_daemon, stop_daemon
 
 
 @pytest.fixture(scope="module")
@@ -61,26 +60,23 @@ def test_model_file_round_trip_and_simulate(tmp_path, pk4_records):
     m = load_model_file(path).plant
     assert m.hysteresis.alpha == pytest.approx(fit.model.hysteresis.alpha, rel=1e-7)
     assert m.curve.p3 == pytest.approx(fit.model.curve.p3, rel=1e-7)
-    r = subprocess.run([sys.executable, "-m", "piezod.cli", "simulate", "--plant", str(path),
-                        "--reference", "sine", "--rate", "1000", "--noise", "2e-9", "--json"],
-                       capture_output=True, text=True, timeout=120, cwd=tempfile.gettempdir())
+    r = piezod_cli("simulate", "--plant", path, "--reference", "sine", "--rate", "1000",
+                   "--noise", "2e-9", "--json", timeout=120)
     assert r.returncode == 0, r.stderr
     assert 0 < json.loads(r.stdout)["iae"] < 1e-6
 
 
+@pytest.mark.timing            # the fit's own wall-clock time is bounded (out["seconds"])
 def test_cli_excite_identify_json(tmp_path):
     files = []
     for s in ("ramp", "sine", "stepped-sine", "verify-sine"):
         f = tmp_path / f"{s}.npz"
-        r = subprocess.run([sys.executable, "-m", "piezod.cli", "excite", "--offline", "--signal",
-                            s, "--out", str(f)], capture_output=True, text=True, timeout=60,
-                           cwd=tempfile.gettempdir())
+        r = piezod_cli("excite", "--offline", "--signal", s, "--out", f)
         assert r.returncode == 0, r.stderr
         files.append(str(f))
-    r = subprocess.run([sys.executable, "-m", "piezod.cli", "identify", *files[:3], "--verify",
-                        files[3], "--out", str(tmp_path / "m.toml"), "--json", "--starts", "1",
-                        "--k", "294.31", "--plot", str(tmp_path / "plots")],
-                       capture_output=True, text=True, timeout=300, cwd=tempfile.gettempdir())
+    r = piezod_cli("identify", *files[:3], "--verify", files[3], "--out", tmp_path / "m.toml",
+                   "--json", "--starts", "1", "--k", "294.31", "--plot", tmp_path / "plots",
+                   timeout=300)
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert out["fit"]["nrmse_pct"] < 0.05 and out["verify"]["nrmse_pct"] < 0.05
@@ -142,9 +138,7 @@ def test_bad_records_are_refused_with_the_reason(tmp_path, case, words):
 def test_identify_cli_refuses_bad_files_with_exit_2(tmp_path):
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"not a zip")
-    r = subprocess.run([sys.executable, "-m", "piezod.cli", "identify", str(bad), "--out",
-                        str(tmp_path / "m.toml")], capture_output=True, text=True, timeout=60,
-                       cwd=tempfile.gettempdir())
+    r = piezod_cli("identify", bad, "--out", tmp_path / "m.toml")
     assert r.returncode == 2 and "not a readable npz record" in r.stderr
     assert not (tmp_path / "m.toml").exists()
 
@@ -152,7 +146,7 @@ def test_identify_cli_refuses_bad_files_with_exit_2(tmp_path):
 def test_excite_through_a_real_daemon_applies_the_signal_in_open_loop(tmp_path):
     from piezod.offline.excite import excite_daemon
 
-    proc = start_daemon(tmp_path)
+    proc = start_sim_daemon(tmp_path)
     try:
         with Client(runtime_dir=tmp_path) as c:
             before = c.call("get_controller")
@@ -163,9 +157,9 @@ def test_excite_through_a_real_daemon_applies_the_signal_in_open_loop(tmp_path):
             assert np.max(np.abs(rec.u - want)) < 1e-6           # volts, exactly the signal
             assert np.ptp(rec.x) > 30e-6                          # the stage went through its loop
             # the controller comes back once the run is over
-            deadline = __import__("time").monotonic() + 5
+            deadline = time.monotonic() + 5
             while c.call("get_controller")["kind"] != before["kind"]:
-                assert __import__("time").monotonic() < deadline
+                assert time.monotonic() < deadline
             p = save_record(rec, tmp_path / "d.npz")
             back = load_record(p)
             assert back.rate == 1000.0 and back.meta["units"] == {"t": "s", "u": "V", "x": "m"}
@@ -175,18 +169,13 @@ def test_excite_through_a_real_daemon_applies_the_signal_in_open_loop(tmp_path):
 
 
 def test_interrupted_excitation_disables_the_output(tmp_path):
-    import signal
-    import time
-
-    proc = start_daemon(tmp_path)
+    proc = start_sim_daemon(tmp_path)
     try:
         # Ctrl-C's default action for the child, whatever this run inherited: a shell runs a
         # background job with SIGINT ignored, and Python then leaves it ignored
-        ex = subprocess.Popen([sys.executable, "-m", "piezod.cli", "excite", "--signal", "sine",
-                               "--out", str(tmp_path / "x.npz"), "--runtime-dir", str(tmp_path)],
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                              cwd=tempfile.gettempdir(),
-                              preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+        ex = piezod_popen("excite", "--signal", "sine", "--out", tmp_path / "x.npz",
+                          "--runtime-dir", tmp_path,
+                          preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
         with Client(runtime_dir=tmp_path) as c:
             deadline = time.monotonic() + 20
             while not (c.status()["trajectory"] and c.status()["voltage"] > 20.0):

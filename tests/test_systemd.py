@@ -6,7 +6,6 @@ import shutil
 import socket
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -16,7 +15,7 @@ import pytest
 
 from piezod.client import Client
 from piezod.daemon.sdnotify import Notifier
-from test_daemon import sigterm_and_watch_the_ramp
+from helpers import piezod_popen, sigterm_and_watch_the_ramp
 
 ROOT = Path(__file__).resolve().parent.parent
 UNITS = ["piezod.service", "piezod@.service"]
@@ -134,9 +133,7 @@ def test_daemon_speaks_the_notify_protocol(tmp_path):
     env = dict(os.environ, NOTIFY_SOCKET=str(tmp_path / "notify"),
                WATCHDOG_USEC=str(int(wd * 1e6)), PIEZOD_TEST_HOOKS="1")
     env.pop("WATCHDOG_PID", None)
-    proc = subprocess.Popen([sys.executable, "-m", "piezod.cli", "run", "--sim", "--rate", "1000",
-                             "--runtime-dir", str(rd)], env=env, cwd=tempfile.gettempdir(),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = piezod_popen("run", "--sim", "--rate", "1000", "--runtime-dir", rd, env=env)
     try:
         ns.wait_for("READY=1", 30)
         # READY means the command socket answers now, without retries

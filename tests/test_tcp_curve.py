@@ -2,15 +2,12 @@
 public addresses without CURVE.  Real daemon subprocesses, real sockets."""
 
 import socket
-import subprocess
-import sys
-import tempfile
 
 import pytest
 import zmq.auth
 
 from piezod.client import Client
-from piezod.testing.daemon import start_daemon, stop_daemon
+from helpers import piezod_cli, start_config_daemon, stop_daemon, write_config
 
 
 def free_port():
@@ -20,9 +17,7 @@ def free_port():
 
 
 def start(cfg_text, tmp_path):
-    cfg = tmp_path / "piezod.toml"
-    cfg.write_text(cfg_text)
-    return start_daemon(["--config", str(cfg)], tmp_path / "rt")
+    return start_config_daemon(write_config(tmp_path, cfg_text), tmp_path / "rt")
 
 
 def test_loopback_tcp_without_keys(tmp_path):
@@ -75,10 +70,8 @@ def test_curve_admits_only_authorised_keys(tmp_path):
 
 
 def test_public_address_without_curve_is_refused(tmp_path):
-    cfg = tmp_path / "piezod.toml"
-    cfg.write_text(f'[daemon]\nruntime_dir = "{tmp_path / "rt"}"\n[endpoints]\n'
-                   f'tcp_command = "tcp://0.0.0.0:{free_port()}"\n')
-    r = subprocess.run([sys.executable, "-m", "piezod.cli", "run", "--config", str(cfg)],
-                       capture_output=True, text=True, timeout=60, cwd=tempfile.gettempdir())
+    cfg = write_config(tmp_path, f'[daemon]\nruntime_dir = "{tmp_path / "rt"}"\n[endpoints]\n'
+                                 f'tcp_command = "tcp://0.0.0.0:{free_port()}"\n')
+    r = piezod_cli("run", "--config", cfg)
     assert r.returncode == 2
     assert f"{cfg}:4: endpoints.tcp_command" in r.stderr and "needs CURVE" in r.stderr

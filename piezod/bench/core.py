@@ -1,0 +1,101 @@
+"""`piezod bench core`: the C controller step beside the pure-Python reference, and the batch
+simulation speed (figures, no pass/fail)."""
+
+from __future__ import annotations
+
+import statistics
+import time
+from typing import Any
+
+import numpy as np
+
+from piezod import core, references
+from piezod.gains import default_gains
+from piezod.offline import pyref
+from piezod.params import PlantOptions, load_preset
+
+__all__ = ["bench_core"]
+
+
+def _median_time(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def bench_core(repeats: int = 7, plant: str = "pk4fyc2", rate: float = 10000.0,
+               python_steps: int = 20000) -> dict[str, Any]:
+    """C controller step (ns), the same step in pure Python (ns), their ratio, and batch
+    plant + controller speed as a multiple of real time, medians over `repeats` runs.  The
+    batch is timed in the runner's build this CPU takes (batch_isa) and, beside it, in the
+    baseline build."""
+    preset = load_preset(plant)
+    cp = default_gains("smcpe-pid")
+    ref = references.make("sine")
+    t, xd, xd1, xd2 = ref.sample(rate)
+    n = len(t)
+    opts = PlantOptions(noise_rms=2e-9)
+    # recorded positions for the controller-only timings: a closed-loop run's measurements
+    pl = core.Plant(preset.plant, opts, rate, x0=float(xd[0]), seed=1)
+    ctrl = core.Controller(cp, preset.model, rate, float(xd[0]), pl.u0)
+    closed = core.run_closed_loop(pl, ctrl, xd, xd1, xd2)
+    x_meas, u_applied = closed.x, closed.u
+
+    def c_steps() -> None:
+        c = core.Controller(cp, preset.model, rate, float(xd[0]), pl.u0)
+        core.run_controller(c, x_meas, xd, xd1, xd2)
+
+    # the runs write into caller-owned arrays, as a sweep of runs would; fresh ones cost a
+    # page fault per 4 kB on first write, timed apart as batch_fresh_ns_per_tick
+    trace_out = np.empty((len(core.TRACE_SIGNALS), n))
+    open_out = np.empty((3, n))
+
+    def plant_only(o: PlantOptions = opts) -> None:   # the same voltages, open loop
+        p = core.Plant(preset.plant, o, rate, x0=float(xd[0]), seed=1)
+        core.run_open_loop(p, u_applied, out=open_out)
+
+    def batch(out: np.ndarray | None = trace_out, isa: str = "auto") -> None:
+        p = core.Plant(preset.plant, opts, rate, x0=float(xd[0]), seed=1)
+        c = core.Controller(cp, preset.model, rate, float(xd[0]), p.u0)
+        core.run_closed_loop(p, c, xd, xd1, xd2, out=out, isa=isa)
+
+    m = min(python_steps, n)
+    xs, r0, r1, r2 = (a[:m].tolist() for a in (x_meas, xd, xd1, xd2))
+
+    def py_steps() -> None:
+        c = pyref.PyController(cp, preset.model, rate, xs[0], pl.u0)
+        step = c.step
+        for i in range(m):
+            step(xs[i], r0[i], r1[i], r2[i])
+
+    c_s = _median_time(c_steps, repeats)
+    b_s = _median_time(batch, repeats)
+    bf_s = _median_time(lambda: batch(None), repeats)
+    bb_s = _median_time(lambda: batch(isa="baseline"), repeats)
+    pl_s = _median_time(plant_only, repeats)
+    pq_s = _median_time(lambda: plant_only(PlantOptions()), repeats)   # without sensor noise
+    p_s = _median_time(py_steps, max(3, repeats // 2))
+    step_ns = c_s / n * 1e9
+    python_step_ns = p_s / m * 1e9
+    return {
+        "step_ns": step_ns,
+        "python_step_ns": python_step_ns,
+        "speedup": python_step_ns / step_ns,
+        "batch_ns_per_tick": b_s / n * 1e9,
+        "batch_fresh_ns_per_tick": bf_s / n * 1e9,
+        "batch_isa": core.run_isa(),
+        "batch_baseline_ns_per_tick": bb_s / n * 1e9,
+        "plant_ns_per_tick": pl_s / n * 1e9,
+        "plant_noiseless_ns_per_tick": pq_s / n * 1e9,
+        "realtime_factor": (n / rate) / b_s,
+        "baseline_realtime_factor": (n / rate) / bb_s,
+        "rate_hz": rate,
+        "ticks": n,
+        "repeats": repeats,
+        "controller": "smcpe-pid",
+        "plant": plant,
+        "substeps": opts.substeps_for(preset.plant, rate),
+    }
