@@ -141,3 +141,91 @@ def test_plot_cli_draws_a_recorded_file_and_refuses_others(tmp_path):
     r = piezod("plot", str(txt), "--out", str(tmp_path / "x.png"), check=False)
     assert r.returncode == 2 and "not an npz file" in r.stderr
     assert not (tmp_path / "x.png").exists()
+
+
+def test_each_quantity_is_named_with_its_unit():
+    r = piezod("simulate", "--dac-lsb", "-1", check=False)
+    assert r.returncode == 2 and "argument --dac-lsb: must be >= 0 V, got '-1'" in r.stderr
+    r = piezod("run", "--sim", "--spin", "x", check=False)
+    assert r.returncode == 2 and "argument --spin: expected seconds, got 'x'" in r.stderr
+    r = piezod("bench", "loop", "--spin", "-1", check=False)
+    assert r.returncode == 2 and "argument --spin: must be >= 0 s, got '-1'" in r.stderr
+    r = piezod("simulate", "--sensor-lsb", "inf", check=False)
+    assert r.returncode == 2 and "argument --sensor-lsb: must be >= 0 m, got 'inf'" in r.stderr
+
+
+def test_emulate_hands_every_argument_to_the_emulator():
+    r = piezod("emulate", "--help")
+    assert r.stdout.startswith("usage: piezod emulate") and "--link-dir" in r.stdout
+    r = piezod("emulate", "--latency", "1", check=False)
+    assert r.returncode == 2 and "usage: piezod emulate" in r.stderr and "--latency" in r.stderr
+
+
+def test_a_bug_is_not_reported_as_a_user_error(monkeypatch, capsys):
+    import piezod.cli
+    from piezod.cli import daemon
+
+    for exc in (ValueError("a bug"), KeyError("a bug"), RuntimeError("a bug")):
+        def handler(a, exc=exc):
+            raise exc
+        monkeypatch.setattr(daemon, "_cmd_check_config", handler)
+        with pytest.raises(type(exc), match="a bug"):
+            piezod.cli.main(["check-config", "any.toml"])
+        assert "piezod: error" not in capsys.readouterr().err
+
+
+def test_a_piezod_error_is_one_line_and_status_2(monkeypatch, capsys):
+    import piezod.cli
+    from piezod.cli import daemon
+    from piezod.daemon.config import parse_config
+    from piezod.errors import PiezodError
+    from piezod.params import ParamError
+
+    def raiser(exc):
+        def handler(a):
+            raise exc
+        return handler
+
+    for exc in (ParamError("bad gain"), PiezodError("bad gain")):
+        monkeypatch.setattr(daemon, "_cmd_check_config", raiser(exc))
+        assert piezod.cli.main(["check-config", "any.toml"]) == 2
+        assert capsys.readouterr().err == "piezod: error: bad gain\n"
+    with pytest.raises(PiezodError) as ei:       # a ConfigError: a line per problem
+        parse_config('[daemon]\nrate = "1 Hz"\nbogus = 1\n', "x.toml")
+    monkeypatch.setattr(daemon, "_cmd_check_config", raiser(ei.value))
+    assert piezod.cli.main(["check-config", "any.toml"]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 2 and all(e.startswith("piezod: error: x.toml:") for e in err)
+    assert "daemon.rate" in err[0] and "daemon.bogus" in err[1]
+
+
+def test_safe_off_ramps_to_the_configured_safe_voltage_then_disables(tmp_path):
+    # the daemon's shutdown leaves the output at safety.safe_voltage, disabled: so does safe-off
+    import time
+
+    from piezod.hw.apt.connect import make_link
+    from piezod.hw.apt.devices import Kpz101
+    from piezod.testing.apt import EmulatorProcess, apt_config
+
+    emu = EmulatorProcess(tmp_path / "dev")
+    try:
+        cfg = apt_config(tmp_path, emu, 250.0,
+                         extra='[safety]\nsafe_voltage = "20 V"\nramp_rate = "100 V/s"\n')
+
+        def kpz101():
+            return Kpz101(make_link(emu.paths["KPZ101"], "KPZ101", 0.05).open(), 150.0)
+
+        kpz = kpz101()                       # left high and enabled, as after a crash
+        kpz.link.send(kpz.set_volts_bytes(80.0))
+        kpz.enable(True)
+        kpz.link.close()
+        t0 = time.monotonic()
+        r = piezod("safe-off", "--config", str(cfg))
+        took = time.monotonic() - t0
+        assert "output 20.000 V, disabled" in r.stdout
+        assert took > 60.0 / 100.0           # ramped at 100 V/s, not set at once
+        kpz = kpz101()
+        assert abs(kpz.read_volts() - 20.0) < 0.01 and not kpz.status().has("enabled")
+        kpz.link.close()
+    finally:
+        emu.close()

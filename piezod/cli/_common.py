@@ -1,0 +1,120 @@
+"""What the command groups share: CliError, the argument converters, the client's flags.
+
+Nothing heavy is imported here: every command's parser is built on every run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+
+from piezod.errors import PiezodError
+
+__all__ = ["CliError", "add_commands", "client", "client_opts", "metres", "nonneg", "param",
+           "positive", "runtime_dir", "say"]
+
+
+class CliError(PiezodError):
+    """A bad argument: printed as `piezod: error: ...`, exit status 2."""
+
+
+def add_commands(table: dict, subparsers, names: tuple[str, ...]) -> None:
+    """Add the commands `names` of a group's `table` (name: adder), all of them if none."""
+    for name in names or table:
+        table[name](subparsers)
+
+
+def positive(kind: type, what: str):
+    """A converter to a finite `kind` (int or float) > 0; `what` names it in the errors."""
+    def conv(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{what} must be a number, got {text!r}") from None
+        if not v > 0 or not math.isfinite(v):
+            raise argparse.ArgumentTypeError(f"{what} must be positive, got {text!r}")
+        return v
+    return conv
+
+
+def nonneg(units: str, symbol: str):
+    """A converter to a finite float >= 0 in `units` ("metres", symbol "m")."""
+    def conv(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {units}, got {text!r}") from None
+        if not (v >= 0 and math.isfinite(v)):
+            raise argparse.ArgumentTypeError(f"must be >= 0 {symbol}, got {text!r}")
+        return v
+    return conv
+
+
+def metres(text: str) -> float:
+    """A position: metres as a bare number, or with a unit ("20 um")."""
+    from piezod.units import UnitError, parse_quantity
+
+    try:
+        return float(text)
+    except ValueError:
+        pass
+    try:
+        return parse_quantity("position", text, "m")
+    except UnitError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def param(text: str) -> tuple[str, object]:
+    """KEY=VALUE for a named reference: a number, or numbers separated by commas."""
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    k, v = text.split("=", 1)
+    try:
+        vals = [float(p) for p in v.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{k}: {v!r} is not a number or a list of numbers") from None
+    return k.strip(), (vals if "," in v else vals[0])
+
+
+def say(msg: str) -> None:
+    """Progress, on stderr (stdout carries the result)."""
+    print(msg, file=sys.stderr, flush=True)
+
+
+def client_opts(q: argparse.ArgumentParser) -> None:
+    """The flags of every command that talks to a daemon."""
+    q.add_argument("--runtime-dir", help="the daemon's runtime directory "
+                   "(default $RUNTIME_DIRECTORY, $XDG_RUNTIME_DIR/piezod, /run/piezod)")
+    q.add_argument("--timeout", type=positive(float, "--timeout"), default=5.0,
+                   help="seconds to wait for an answer")
+    q.add_argument("--endpoint", help="command endpoint instead of the runtime directory's, "
+                   "e.g. tcp://127.0.0.1:5555")
+    q.add_argument("--telemetry-endpoint", help="telemetry endpoint, e.g. tcp://127.0.0.1:5556")
+    q.add_argument("--server-key", metavar="FILE", help="CURVE: the server's public key file")
+    q.add_argument("--client-key", metavar="FILE", help="CURVE: this client's secret key file")
+
+
+def runtime_dir(a: argparse.Namespace):
+    """--runtime-dir, else the default one (piezod.paths), as a Path."""
+    from pathlib import Path
+
+    from piezod.paths import default_runtime_dir
+
+    return Path(a.runtime_dir) if a.runtime_dir else default_runtime_dir()
+
+
+def client(a: argparse.Namespace):
+    """A piezod.client.Client from the flags of client_opts."""
+    from piezod.client import Client
+
+    try:
+        return Client(a.endpoint, runtime_dir=runtime_dir(a), timeout=a.timeout,
+                      telemetry_endpoint=a.telemetry_endpoint, server_key=a.server_key,
+                      client_key=a.client_key)
+    except ValueError as exc:
+        # the key files are the user's: Client and zmq.auth.load_certificate refuse one with
+        # a plain ValueError (one key without the other, no key in the file)
+        if not (a.server_key or a.client_key):
+            raise
+        raise CliError(str(exc)) from None

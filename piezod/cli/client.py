@@ -1,0 +1,128 @@
+"""Commands to a running daemon: status, move, trajectory, record, shutdown."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from piezod.cli._common import (CliError, add_commands, client, client_opts, metres, param,
+                                positive, say)
+
+__all__ = ["register"]
+
+
+def _cmd_status(a: argparse.Namespace) -> int:
+    with client(a) as c:
+        st = c.status()
+    if a.json:
+        print(json.dumps(st))
+    else:
+        tm = st["timing"]
+        print(f"{st['state']} | {st['controller']} at {st['rate_hz']:g} Hz | "
+              f"position {st['position'] * 1e6:.4f} um, setpoint {st['setpoint'] * 1e6:.4f} um, "
+              f"{st['voltage']:.2f} V | jitter p99 {tm['p99_us']:.0f} us, misses {tm['misses']}"
+              + (f" | FAULT: {st['fault']}" if st["fault"] else ""))
+    return 0
+
+
+def _cmd_move(a: argparse.Namespace) -> int:
+    from piezod.client import DaemonError
+
+    with client(a) as c:
+        try:
+            if c.status()["state"] == "idle":
+                c.enable()
+            r = c.move_to(a.x, wait=not a.no_wait)
+        except DaemonError as exc:
+            raise CliError(str(exc)) from None
+    print(f"moved to {a.x * 1e6:.4f} um in {r['duration']:.3f} s")
+    return 0
+
+
+def _cmd_trajectory(a: argparse.Namespace) -> int:
+    from piezod.client import DaemonError
+
+    with client(a) as c:
+        try:
+            if c.status()["state"] == "idle":
+                c.enable()
+            params = dict(a.param or [])
+            if a.wait:
+                r = c.run_trajectory(a.name, progress=None if a.json else say, **params)
+                print(json.dumps({"id": r.id, "state": r.state, "iae": r.iae,
+                                  "max_abs": r.max_abs}) if a.json else
+                      f"trajectory {r.id} {r.state}: IAE {r.iae:.4e} m s, "
+                      f"max |e| {r.max_abs * 1e6:.4f} um")
+            else:
+                info = c.load_trajectory(a.name, **params)
+                s = c.call("start_trajectory", {"id": info["id"], "approach": True})
+                print(f"trajectory {s['id']} starts at {s['start_time']:.3f} s, "
+                      f"lasts {s['duration']:.3f} s")
+        except DaemonError as exc:
+            raise CliError(str(exc)) from None
+    return 0
+
+
+def _cmd_record(a: argparse.Namespace) -> int:
+    with client(a) as c:
+        path = c.record(a.seconds, a.file)
+    print(f"recorded {a.seconds:g} s to {path}")
+    return 0
+
+
+def _cmd_shutdown(a: argparse.Namespace) -> int:
+    with client(a) as c:
+        c.call("shutdown")
+    return 0
+
+
+def _add_status(sub) -> None:
+    st = sub.add_parser("status", help="the daemon's state")
+    client_opts(st)
+    st.add_argument("--json", action="store_true")
+    st.set_defaults(func=_cmd_status)
+
+
+def _add_move(sub) -> None:
+    mv = sub.add_parser("move", help="move to a position (metres, or e.g. '20 um')")
+    client_opts(mv)
+    mv.add_argument("x", type=metres)
+    mv.add_argument("--no-wait", action="store_true")
+    mv.set_defaults(func=_cmd_move)
+
+
+def _add_trajectory(sub) -> None:
+    from piezod import references
+
+    tj = sub.add_parser("trajectory", help="run a named reference")
+    client_opts(tj)
+    tj.add_argument("name", choices=references.NAMES)
+    tj.add_argument("-p", "--param", type=param, action="append", metavar="KEY=VALUE",
+                    help="a parameter of the reference in its own units (volts, seconds, Hz), "
+                         "e.g. -p freq=0.4 -p cycles=2, -p levels=10,140,10")
+    tj.add_argument("--wait", action="store_true")
+    tj.add_argument("--json", action="store_true")
+    tj.set_defaults(func=_cmd_trajectory)
+
+
+def _add_record(sub) -> None:
+    rc = sub.add_parser("record", help="record telemetry to an npz file")
+    client_opts(rc)
+    rc.add_argument("--seconds", type=positive(float, "--seconds"), required=True)
+    rc.add_argument("file")
+    rc.set_defaults(func=_cmd_record)
+
+
+def _add_shutdown(sub) -> None:
+    sd = sub.add_parser("shutdown", help="ramp the output down and stop the daemon")
+    client_opts(sd)
+    sd.set_defaults(func=_cmd_shutdown)
+
+
+COMMANDS = {"status": _add_status, "move": _add_move, "trajectory": _add_trajectory,
+            "record": _add_record, "shutdown": _add_shutdown}
+
+
+def register(subparsers, *names: str) -> None:
+    """Add the commands `names` (default all, in this order) to `subparsers`."""
+    add_commands(COMMANDS, subparsers, names)

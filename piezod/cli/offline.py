@@ -1,0 +1,252 @@
+"""Commands without a daemon (except `excite`'s default): simulate, experiments, excite,
+identify, plot."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from piezod.cli._common import (CliError, add_commands, client, client_opts, nonneg, positive,
+                                say)
+
+__all__ = ["register"]
+
+_TRACE_UNITS = {"t": "s", "x": "m", "x_true": "m", "x_d": "m", "e": "m", "s": "m/s", "u": "V",
+                "h": "m", "p_est": "N", "rate": "Hz"}
+
+
+def _cmd_simulate(a: argparse.Namespace) -> int:
+    from piezod.gains import default_gains
+    from piezod.offline.simulate import simulate
+    from piezod.params import PlantOptions, load_preset
+
+    preset = load_preset(a.plant)
+    cp = preset.gains.get(a.controller) or default_gains(a.controller)
+    if a.no_hysteresis:
+        cp = cp.with_(hysteresis_compensation=False)
+    if a.switching:
+        cp = cp.with_(switching=a.switching)
+    if a.eta is not None:
+        cp = cp.with_(eta=a.eta)
+    opts = PlantOptions(noise_rms=a.noise, delay_ticks=a.delay, dac_lsb=a.dac_lsb,
+                        sensor_lsb=a.sensor_lsb)
+    r = simulate(preset, cp, a.reference, a.rate, seed=a.seed, options=opts)
+    m = r.metrics
+    if a.out:
+        import numpy as np
+
+        tr = r.trace
+        np.savez_compressed(a.out, t=tr.t, x=tr.x, x_true=tr.x_true, x_d=tr.x_d, e=tr.e, s=tr.s,
+                            u=tr.u, h=tr.h, p_est=tr.p_est, rate=tr.rate,
+                            units=json.dumps(_TRACE_UNITS))
+    if a.plot:
+        from piezod.offline.plots import plot_run
+
+        tr = r.trace
+        plot_run(tr.t, tr.x, tr.x_d, tr.u, a.plot,
+                 title=f"{a.reference}: {a.controller} on {preset.name} at {a.rate:g} Hz")
+    if a.json:
+        print(json.dumps({**m, "plant": preset.name, "controller": a.controller,
+                          "reference": a.reference, "rate": a.rate, "noise": a.noise,
+                          "seed": a.seed}))
+    else:
+        print(f"{a.reference} | {a.controller} | {preset.name} | {a.rate:g} Hz | "
+              f"noise {a.noise:g} m RMS | seed {a.seed}")
+        print(f"  IAE            {m['iae']:.4e} m s")
+        print(f"  RMS error      {m['rms'] * 1e6:.4f} um")
+        print(f"  max |e|        {m['max_abs'] * 1e6:.4f} um  (after {m['settle']:g} s)")
+        print(f"  peak-to-peak   {m['p2p'] * 1e6:.4f} um")
+        print(f"  du RMS         {m['du_rms']:.4f} V per tick (chattering)")
+        print(f"  voltage range  {m['u_min']:.2f} .. {m['u_max']:.2f} V")
+    return 0
+
+
+def _cmd_experiments(a: argparse.Namespace) -> int:
+    from piezod.offline.experiments import format_table, run_experiments
+
+    rows = run_experiments(plant=a.plant, rate=a.rate, noise=a.noise, seed=a.seed,
+                           plot_dir=a.plot_dir)
+    if a.json:
+        print(json.dumps(rows))
+    else:
+        print(f"Section 3 on {a.plant} at {a.rate:g} Hz, {a.noise:g} m RMS sensor noise")
+        print(format_table(rows))
+    return 0
+
+
+def _cmd_excite(a: argparse.Namespace) -> int:
+    from piezod.offline.identify import excite_offline, save_record
+
+    if a.offline:
+        rec = excite_offline(a.plant, a.signal, a.rate, a.noise, a.seed)
+    else:
+        from piezod.offline.excite import excite_daemon
+
+        with client(a) as c:
+            rec = excite_daemon(c, a.signal, progress=say)
+    path = save_record(rec, a.out)
+    print(f"{a.signal}: {len(rec.t)} samples at {rec.rate:g} Hz "
+          f"({'simulated ' + rec.meta['plant'] if a.offline else 'through the daemon'}) -> {path}")
+    return 0
+
+
+def _cmd_identify(a: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from piezod.offline.identify import IdentifyError, identify, load_record, model_toml
+
+    try:
+        recs = [load_record(p) for p in a.files]
+        ver = [load_record(p) for p in a.verify or []]
+        fit = identify(recs, ver, k=a.k, starts=a.starts, passive=not a.non_passive,
+                       progress=None if a.json else say)
+    except IdentifyError as exc:
+        raise CliError(str(exc)) from None
+    Path(a.out).write_text(model_toml(fit.model, fit))
+    try:
+        fit.model.validate()
+    except Exception as exc:      # still written: the user decides, but is told
+        print(f"piezod: warning: the identified model fails a check: {exc}", file=sys.stderr)
+    plots = []
+    if a.plot:
+        from piezod.offline.plots import plot_identification
+
+        plots = [str(p) for p in plot_identification(fit, recs, ver, a.plot)]
+    s = fit.summary()
+    if a.json:
+        print(json.dumps({**s, "out": a.out, "plots": plots}))
+        return 0
+    print(f"identified from {len(recs)} record(s) in {s['seconds']:.1f} s -> {a.out}")
+    for name, p in fit.parameters.items():
+        print(f"  {name:6s} {p['value']: .6g} {p['unit']:6s} +- {p['ci95']:.2g} (95 %)")
+    for kind in ("fit", "verify"):
+        for name, q in s[kind]["records"].items():
+            print(f"  {kind:6s} {name:14s} NRMSE {q['nrmse_pct']:.4f} %  "
+                  f"max |e| {q['max_abs_m'] * 1e9:.1f} nm")
+    for n in s["notes"]:
+        print(f"  note: {n}")
+    for p in plots:
+        print(f"  plot: {p}")
+    return 0
+
+
+def _read_run(path: str):
+    """(t s, x m, x_d m, u V) of a `piezod record`, `simulate --out` or `excite` file."""
+    import zipfile
+
+    import numpy as np
+
+    if not zipfile.is_zipfile(path):
+        raise CliError(f"{path}: not an npz file (plot takes piezod record, simulate --out "
+                       f"or excite files)")
+    try:
+        z = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise CliError(f"{path}: not a readable npz file ({exc})") from None
+    with z:
+        if "data" in z.files and "fields" in z.files:          # piezod record
+            f = [str(v) for v in z["fields"]]
+            d = z["data"]
+            if not len(d):
+                raise CliError(f"{path}: the record is empty")
+            return tuple(d[:, f.index(k)] for k in ("t", "x", "x_d", "u"))
+        if all(k in z.files for k in ("t", "x", "x_d", "u")):   # simulate --out
+            return z["t"], z["x"], z["x_d"], z["u"]
+        if all(k in z.files for k in ("t", "x", "u")):          # excite: open loop
+            return z["t"], z["x"], z["x"], z["u"]
+        raise CliError(f"{path}: has neither data+fields (piezod record) nor t, x, u "
+                       f"arrays (found {', '.join(z.files)})")
+
+
+def _cmd_plot(a: argparse.Namespace) -> int:
+    """The figure set of a recorded or simulated run: `piezod record`, `simulate --out` or
+    `excite` files."""
+    t, x, xd, u = _read_run(a.file)
+    from piezod.offline.plots import plot_run
+
+    out = plot_run(t, x, xd, u, a.out, title=a.title or str(a.file))
+    print(f"{a.file}: {len(t)} samples -> {out}")
+    return 0
+
+
+def _add_simulate(sub) -> None:
+    from piezod import references
+    from piezod.params import PRESETS
+
+    s = sub.add_parser("simulate", help="closed-loop run on the simulated plant")
+    s.add_argument("--plant", default="pk4fyc2",
+                   help=f"preset ({', '.join(PRESETS)}) or a model TOML file")
+    s.add_argument("--controller", default="smcpe-pid", choices=["open", "pi", "smcpe", "smcpe-pid"])
+    s.add_argument("--reference", default="sine", choices=references.NAMES)
+    s.add_argument("--rate", type=positive(float, "--rate"), default=10000.0, help="loop rate, Hz")
+    s.add_argument("--noise", type=nonneg("metres", "m"), default=0.0, help="sensor noise, m RMS")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--delay", type=int, default=0, help="transport delay, ticks (0-64)")
+    s.add_argument("--dac-lsb", type=nonneg("volts", "V"), default=0.0, help="DAC quantum, V")
+    s.add_argument("--sensor-lsb", type=nonneg("metres", "m"), default=0.0,
+                   help="sensor quantum, m")
+    s.add_argument("--switching", choices=["sat", "sgn"])
+    s.add_argument("--eta", type=float, help="switching gain, V")
+    s.add_argument("--no-hysteresis", action="store_true", help="leave h out of the law (3.1)")
+    s.add_argument("--json", action="store_true")
+    s.add_argument("--plot", metavar="FILE.png")
+    s.add_argument("--out", metavar="FILE.npz")
+    s.set_defaults(func=_cmd_simulate)
+
+
+def _add_experiments(sub) -> None:
+    e = sub.add_parser("experiments", help="rerun the paper's Section 3")
+    e.add_argument("--plant", default="pk4fyc2")
+    e.add_argument("--rate", type=positive(float, "--rate"), default=10000.0)
+    e.add_argument("--noise", type=nonneg("metres", "m"), default=2e-9)
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--json", action="store_true")
+    e.add_argument("--plot-dir", metavar="DIR")
+    e.set_defaults(func=_cmd_experiments)
+
+
+def _add_excite(sub) -> None:
+    ex = sub.add_parser("excite", help="record an identification signal (open loop)")
+    client_opts(ex)
+    ex.add_argument("--signal", required=True,
+                    choices=["ramp", "sine", "stepped-sine", "verify-ramp", "verify-sine"])
+    ex.add_argument("--out", required=True, metavar="FILE.npz")
+    ex.add_argument("--offline", action="store_true", help="the C simulator, no daemon")
+    ex.add_argument("--plant", default="pk4fyc2", help="offline: preset or model file")
+    ex.add_argument("--noise", type=nonneg("metres", "m"), default=2e-9, help="offline: m RMS")
+    ex.add_argument("--seed", type=int, default=0)
+    ex.add_argument("--rate", type=positive(float, "--rate"), default=1000.0, help="offline: Hz")
+    ex.set_defaults(func=_cmd_excite)
+
+
+def _add_identify(sub) -> None:
+    idf = sub.add_parser("identify", help="fit the model to recorded runs")
+    idf.add_argument("files", nargs="+", metavar="FILE")
+    idf.add_argument("--verify", nargs="+", metavar="FILE")
+    idf.add_argument("--out", required=True, metavar="MODEL.toml")
+    idf.add_argument("--plot", metavar="DIR")
+    idf.add_argument("--json", action="store_true")
+    idf.add_argument("--k", type=positive(float, "--k"),
+                     help="stiffness to hold k at, N/m (not identifiable; default the paper's)")
+    idf.add_argument("--starts", type=positive(int, "--starts"), default=3)
+    idf.add_argument("--non-passive", action="store_true",
+                     help="allow beta < |gamma| (the paper's Table 1 reads so)")
+    idf.set_defaults(func=_cmd_identify)
+
+
+def _add_plot(sub) -> None:
+    pl = sub.add_parser("plot", help="the figure set of a recorded or simulated run")
+    pl.add_argument("file")
+    pl.add_argument("--out", required=True, metavar="PNG")
+    pl.add_argument("--title")
+    pl.set_defaults(func=_cmd_plot)
+
+
+COMMANDS = {"simulate": _add_simulate, "experiments": _add_experiments, "excite": _add_excite,
+            "identify": _add_identify, "plot": _add_plot}
+
+
+def register(subparsers, *names: str) -> None:
+    """Add the commands `names` (default all, in this order) to `subparsers`."""
+    add_commands(COMMANDS, subparsers, names)
