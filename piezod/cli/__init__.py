@@ -40,12 +40,16 @@ def _report(exc: PiezodError) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one command; its exit status.  An error piezod raises on purpose (PiezodError) is
-    one line and status 2; any other exception is a bug and keeps its traceback."""
+    one line and status 2, as is an OSError (a file or device named on the command line that
+    cannot be opened); any other exception is a bug and keeps its traceback."""
     a = _parser().parse_args(list(sys.argv[1:] if argv is None else argv))
     try:
         return a.func(a)
     except PiezodError as exc:
         _report(exc)
+        return 2
+    except OSError as exc:            # a path or device named on the command line
+        print(f"piezod: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130

@@ -10,6 +10,7 @@ import sys
 import time
 
 from piezod.cli._common import CliError, add_commands, nonneg, positive
+from piezod.params import CONTROLLER_KINDS
 
 __all__ = ["register"]
 
@@ -127,7 +128,7 @@ def _add_run(sub) -> None:
     r.add_argument("--sim", action="store_true", help="on the simulated plant")
     r.add_argument("--rate", type=positive(float, "--rate"), help="loop rate, Hz (default 1000)")
     r.add_argument("--plant", help="simulated plant: preset or model file (default pk4fyc2)")
-    r.add_argument("--controller", choices=["open", "pi", "smcpe", "smcpe-pid"])
+    r.add_argument("--controller", choices=CONTROLLER_KINDS)
     r.add_argument("--noise", type=nonneg("metres", "m"),
                    help="sensor noise, m RMS (default 2e-9)")
     r.add_argument("--seed", type=int)

@@ -9,6 +9,7 @@ import sys
 
 from piezod.cli._common import (CliError, add_commands, client, client_opts, nonneg, positive,
                                 say)
+from piezod.params import CONTROLLER_KINDS, MAX_DELAY_TICKS
 
 __all__ = ["register"]
 
@@ -177,12 +178,12 @@ def _add_simulate(sub) -> None:
     s = sub.add_parser("simulate", help="closed-loop run on the simulated plant")
     s.add_argument("--plant", default="pk4fyc2",
                    help=f"preset ({', '.join(PRESETS)}) or a model TOML file")
-    s.add_argument("--controller", default="smcpe-pid", choices=["open", "pi", "smcpe", "smcpe-pid"])
+    s.add_argument("--controller", default="smcpe-pid", choices=CONTROLLER_KINDS)
     s.add_argument("--reference", default="sine", choices=references.NAMES)
     s.add_argument("--rate", type=positive(float, "--rate"), default=10000.0, help="loop rate, Hz")
     s.add_argument("--noise", type=nonneg("metres", "m"), default=0.0, help="sensor noise, m RMS")
     s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--delay", type=int, default=0, help="transport delay, ticks (0-64)")
+    s.add_argument("--delay", type=int, default=0, help=f"transport delay, ticks (0-{MAX_DELAY_TICKS})")
     s.add_argument("--dac-lsb", type=nonneg("volts", "V"), default=0.0, help="DAC quantum, V")
     s.add_argument("--sensor-lsb", type=nonneg("metres", "m"), default=0.0,
                    help="sensor quantum, m")

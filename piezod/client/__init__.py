@@ -22,7 +22,12 @@ from piezod.protocol import array_frame, decode_reply, encode_request
 from piezod.paths import default_runtime_dir, endpoints
 from piezod.errors import PiezodError
 
-__all__ = ["Client", "DaemonError", "DaemonTimeout", "TelemetryBlock", "TrajectoryResult"]
+__all__ = ["ClientError", "Client", "DaemonError", "DaemonTimeout", "TelemetryBlock",
+           "TrajectoryResult"]
+
+
+class ClientError(PiezodError, ValueError):
+    """The client's own arguments are wrong (before anything is sent)."""
 
 
 class DaemonError(PiezodError, RuntimeError):
@@ -89,13 +94,13 @@ class Client:
         self._curve: tuple[bytes, bytes, bytes] | None = None
         if server_key or client_key:
             if not (server_key and client_key):
-                raise ValueError("CURVE needs both server_key and client_key")
+                raise ClientError("CURVE needs both server_key and client_key")
             from zmq.auth import load_certificate
 
             server_public, _ = load_certificate(server_key)
             public, secret = load_certificate(client_key)
             if not secret:
-                raise ValueError(f"{client_key} holds no secret key")
+                raise ClientError(f"{client_key} holds no secret key")
             self._curve = (server_public, public, secret)
         self.timeout, self.retries = timeout, retries
         self.ctx = zmq.Context.instance()
@@ -196,7 +201,7 @@ class Client:
         if name is not None:
             return self.call("load_trajectory", {"name": name, "params": params})
         if x is None:
-            raise ValueError("give a name or x")
+            raise ClientError("give a name or x")
         frames, p = [], {}
         for key, arr in (("x", x), ("v", v), ("a", a)):
             if arr is not None:

@@ -104,7 +104,7 @@ def curve_inverse(c: Curve, x: float, strict: bool = True) -> float:
     u = lib.pz_curve_inverse(_curve_struct(c), x, st)
     if strict and st[0] != lib.PZ_OK:
         lo, hi = curve_eval(c, c.u_min), curve_eval(c, c.u_max)
-        raise ValueError(f"position {x:.6g} m is outside the curve's range [{lo:.6g}, {hi:.6g}] m")
+        raise CoreError(f"position {x:.6g} m is outside the curve's range [{lo:.6g}, {hi:.6g}] m")
     return u
 
 
@@ -157,7 +157,7 @@ class Plant:
         st = ffi.new("int *")
         u0 = lib.pz_plant_rest_voltage(self._params, x0, st)
         if st[0] != lib.PZ_OK:
-            raise ValueError(f"start position {x0:.6g} m cannot be held at rest on this plant")
+            raise CoreError(f"start position {x0:.6g} m cannot be held at rest on this plant")
         self.struct = ffi.new("pz_plant *")
         _check(lib.pz_plant_init(self.struct, self._params, 1.0 / rate, u0, seed & (2**64 - 1)),
                "plant init")
@@ -277,7 +277,7 @@ def _out_rows(out: np.ndarray | None, names: tuple[str, ...], n: int) -> np.ndar
     if not (isinstance(out, np.ndarray) and out.dtype == np.float64 and out.shape == shape
             and out.flags.c_contiguous and out.flags.writeable):
         got = f"{out.dtype} {out.shape}" if isinstance(out, np.ndarray) else type(out).__name__
-        raise ValueError(f"out must be a writeable C-contiguous float64 array of shape {shape} "
+        raise CoreError(f"out must be a writeable C-contiguous float64 array of shape {shape} "
                          f"(one row per signal of {', '.join(names)}); got {got}")
     return out
 
@@ -303,13 +303,13 @@ def run_closed_loop(plant: Plant, ctrl: Controller, xd: np.ndarray, xd1: np.ndar
     build where the CPU has them (run_isa()), "baseline" the build any x86-64 runs: their
     results agree but for the last bits, which FMA's single rounding changes."""
     if isa not in _RUNNERS:
-        raise ValueError(f"isa must be one of {sorted(_RUNNERS)} (got {isa!r})")
+        raise CoreError(f"isa must be one of {sorted(_RUNNERS)} (got {isa!r})")
     xd = np.ascontiguousarray(xd, dtype=np.float64)
     xd1 = np.ascontiguousarray(xd1, dtype=np.float64)
     xd2 = np.ascontiguousarray(xd2, dtype=np.float64)
     n = len(xd)
     if not (len(xd1) == n and len(xd2) == n):
-        raise ValueError("x_d, x_d' and x_d'' must have the same length")
+        raise CoreError("x_d, x_d' and x_d'' must have the same length")
     bufs = dict(zip(TRACE_SIGNALS, _out_rows(out, TRACE_SIGNALS, n)))
     tr = ffi.new("pz_trace *")
     for k, a in bufs.items():
@@ -327,7 +327,7 @@ def run_controller(ctrl: Controller, x: np.ndarray, xd: np.ndarray, xd1: np.ndar
     arrs = [np.ascontiguousarray(a, dtype=np.float64) for a in (x, xd, xd1, xd2)]
     n = len(arrs[0])
     if any(len(a) != n for a in arrs):
-        raise ValueError("x, x_d, x_d' and x_d'' must have the same length")
+        raise CoreError("x, x_d, x_d' and x_d'' must have the same length")
     u = np.empty(n)
     _check(lib.pz_ctrl_run(ctrl.struct, *(_ptr(a) for a in arrs), n, _ptr(u)), "controller run")
     return u

@@ -18,7 +18,7 @@ import numpy as np
 
 from piezod import records
 from piezod._core import ffi, lib
-from piezod.core.model import Controller
+from piezod.core.model import Controller, CoreError
 from piezod.core.realtime import (keep_cpu_awake, keep_cpu_for_loop, numpy_hugepages_off,
                                    stop_keep_awake)
 
@@ -120,12 +120,12 @@ class RtLoop:
 
     def __init__(self, cfg: LoopConfig, backend: Backend, ctrl: Controller) -> None:
         if not 100.0 <= cfg.rate <= 20000.0:
-            raise ValueError(f"rate {cfg.rate:g} Hz is outside 100-20000 Hz")
+            raise CoreError(f"rate {cfg.rate:g} Hz is outside 100-20000 Hz")
         if not (cfg.spin >= 0.0 and round(cfg.spin * 1e9) < round(1e9 / cfg.rate)):
-            raise ValueError(f"spin {cfg.spin * 1e6:g} us must be >= 0 and shorter than the "
+            raise CoreError(f"spin {cfg.spin * 1e6:g} us must be >= 0 and shorter than the "
                              f"period ({1e6 / cfg.rate:g} us)")
         if cfg.keep_awake and cfg.rt_cpu < 0:
-            raise ValueError("keep_awake needs the loop's CPU (rt_cpu)")
+            raise CoreError("keep_awake needs the loop's CPU (rt_cpu)")
         self.cfg, self.backend, self.ctrl = cfg, backend, ctrl
         cap = max(1024, int(cfg.ring_seconds * cfg.rate))
         # written now, page by page: zeros from calloc are pages still to be faulted in, and
@@ -146,7 +146,7 @@ class RtLoop:
         L.ring = ffi.cast("double *", ffi.from_buffer(self.ring))
         L.cap = cap
         if lib.pz_loop_init(L) != lib.PZ_OK:
-            raise ValueError("loop configuration refused by the C core")
+            raise CoreError("loop configuration refused by the C core")
         self.L = L
         self._keep: list[Any] = []     # trajectory arrays the loop may still read
         self._thread: threading.Thread | None = None
