@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from piezod.daemon.config import ConfigError, SCHEMA, example_text, parse_config
+from piezod.daemon.config.example import SERVICE
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = ROOT / "systemd" / "piezod.toml.example"
@@ -43,10 +44,15 @@ def test_example_file_is_current_and_valid_uncommented():
     for table, opts in SCHEMA.items():
         assert f"[{table}]" in text
         for key in opts:
-            assert f"#{key} = " in text, f"{table}.{key} missing from the example"
+            want = f"{key} = " if (table, key) in SERVICE else f"#{key} = "
+            assert f"\n{want}" in text, f"{table}.{key} missing from the example"
     uncommented = re.sub(r"(?m)^#([a-z0-9_]+ = )", r"\1", text)
     cfg = parse_config(uncommented, str(EXAMPLE))
+    # the service asks for real time; everything else is at its default
+    assert cfg.get("realtime.priority") == 50 and cfg.get("realtime.mlock") is True
     defaults = parse_config("").values
+    for (table, key), (v, _) in SERVICE.items():
+        defaults[table][key] = v
     for k, v in vars(parse_config("").controller).items():
         got = getattr(cfg.controller, k)
         assert got == (pytest.approx(v, rel=1e-12) if isinstance(v, float) else v), k

@@ -183,3 +183,58 @@ def test_daemon_speaks_the_notify_protocol(tmp_path):
             proc.kill()
         proc.wait()
         ns.close()
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed")
+def test_systemd_install_writes_units_for_this_installation_that_verify(tmp_path):
+    """`piezod systemd install --root DIR`: every file in its place, the units' ExecStart
+    naming the piezod beside this interpreter, and systemd-analyze content with them."""
+    exe = Path(sys.executable).parent / "piezod"
+    root = tmp_path / "root"
+    dry = subprocess.run([str(exe), "systemd", "install", "--root", str(root), "--dry-run"],
+                         capture_output=True, text=True, timeout=60)
+    assert dry.returncode == 0, dry.stderr
+    assert dry.stdout.count("would write") == 5 and not root.exists()
+    r = subprocess.run([str(exe), "systemd", "install", "--root", str(root)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    for rel in ("etc/systemd/system/piezod.service", "etc/systemd/system/piezod@.service",
+                "usr/lib/sysusers.d/piezod.conf", "etc/udev/rules.d/70-piezod.rules",
+                "etc/piezod/piezod.toml.example"):
+        assert (root / rel).is_file(), rel
+    for name in UNITS:
+        text = (root / "etc/systemd/system" / name).read_text()
+        assert "/usr/local/bin/piezod" not in text
+        assert f"ExecStart={exe} run --config" in text
+        target = tmp_path / (name.replace("@.", "@stage-x.") if "@." in name else name)
+        target.write_text(text)
+        v = subprocess.run(["systemd-analyze", "verify", str(target)], capture_output=True,
+                           text=True, timeout=60)
+        assert v.returncode == 0 and not v.stderr.strip(), f"{name}: {v.stderr}"
+    # a user's edited example is kept; the units are rewritten
+    (root / "etc/piezod/piezod.toml.example").write_text("# mine\n")
+    r = subprocess.run([str(exe), "systemd", "install", "--root", str(root)],
+                       capture_output=True, text=True, timeout=60)
+    assert "kept" in r.stdout
+    assert (root / "etc/piezod/piezod.toml.example").read_text() == "# mine\n"
+
+
+def test_systemd_show_names_a_given_exe_and_refuses_a_relative_one():
+    exe = Path(sys.executable).parent / "piezod"
+    r = subprocess.run([str(exe), "systemd", "show", "piezod@.service",
+                        "--exe", "/opt/pz/bin/piezod"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0
+    assert "ExecStart=/opt/pz/bin/piezod run --config /etc/piezod/%i.toml" in r.stdout
+    r = subprocess.run([str(exe), "systemd", "show", "piezod.service", "--exe", "bin/piezod"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "absolute" in r.stderr
+
+
+def test_version_is_the_package_metadata():
+    from importlib.metadata import version
+
+    import piezod
+
+    exe = Path(sys.executable).parent / "piezod"
+    r = subprocess.run([str(exe), "--version"], capture_output=True, text=True, timeout=60)
+    assert r.stdout.strip() == f"piezod {version('piezod')}" == f"piezod {piezod.__version__}"

@@ -6,7 +6,7 @@ import argparse
 import sys
 from typing import Sequence
 
-from piezod.cli import bench, client, daemon, emulate, offline
+from piezod.cli import bench, client, daemon, emulate, offline, service
 from piezod.cli._common import CliError
 from piezod.errors import PiezodError
 
@@ -16,11 +16,15 @@ __all__ = ["CliError", "main"]
 _ORDER = ((offline, ("simulate", "experiments")), (daemon, ("run",)),
           (offline, ("excite", "identify", "plot")), (daemon, ("check-config",)),
           (emulate, ("emulate",)), (daemon, ("safe-off",)),
-          (client, ("status", "move", "trajectory", "record", "shutdown")), (bench, ("bench",)))
+          (client, ("status", "move", "trajectory", "record", "shutdown")), (bench, ("bench",)),
+          (service, ("systemd",)))
 
 
 def _parser() -> argparse.ArgumentParser:
+    from piezod import __version__
+
     p = argparse.ArgumentParser(prog="piezod", description=__doc__)
+    p.add_argument("--version", action="version", version=f"piezod {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
     for group, names in _ORDER:
         group.register(sub, *names)

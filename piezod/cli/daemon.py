@@ -60,10 +60,11 @@ def _ready(d) -> None:
             f"KPZ101 {d.backend.kpz.link.path} + KSG101 {d.backend.ksg.link.path}")
     who = "" if d.cfg.name == "piezod" else f"{d.cfg.name}: "
     print(f"piezod: {who}serving {what} at {d.rate:g} Hz in {d.cfg.runtime_dir}", flush=True)
-    for k, v in rt.items():
-        if v == "refused":
-            print(f"piezod: warning: {k} was refused; running without it", file=sys.stderr,
-                  flush=True)
+    refused = [k for k, v in rt.items() if v == "refused"]
+    if refused:                           # one line, whatever was refused
+        print(f"piezod: warning: {', '.join(refused)} refused (no privilege for real time?); "
+              f"running without {'it' if len(refused) == 1 else 'them'}", file=sys.stderr,
+              flush=True)
 
 
 def _cmd_check_config(a: argparse.Namespace) -> int:
