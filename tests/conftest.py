@@ -14,8 +14,10 @@ from __future__ import annotations
 
 import ast
 import inspect
+import os
 import textwrap
 import types
+from pathlib import Path
 
 import pytest
 
@@ -26,6 +28,18 @@ E2E_FIXTURES = {"daemon", "client", "rig"}      # test_daemon.py's daemon, test_
 E2E_NAMES = {"subprocess", "Popen", "multiprocessing"}
 E2E_PACKAGES = ("piezod.testing",)
 CLOCKS = {"monotonic", "monotonic_ns", "perf_counter", "perf_counter_ns", "time", "time_ns"}
+
+
+def pytest_sessionstart(session):
+    """With PIEZOD_TEST_INSTALLED=1 (CI), the package under test must be the installed one."""
+    if os.environ.get("PIEZOD_TEST_INSTALLED") == "1":
+        import piezod
+
+        tree = Path(__file__).resolve().parent.parent
+        where = Path(piezod.__file__).resolve()
+        if tree in where.parents:
+            raise pytest.UsageError(f"piezod is imported from the source tree ({where}), "
+                                    f"not from the installed wheel")
 
 
 @pytest.fixture(scope="session")
