@@ -288,6 +288,8 @@ typedef struct {
     long long misses, late_max_ns, compute_max_ns, streak;
     long long hist[PZ_HIST_BINS];
     long long traj_id, traj_index, traj_done_id, active_start;
+    long long traj_withdrawn_id;     /* last trajectory taken back from the mailbox unplayed
+                                      * (hold, enable, fault, shutdown) */
     double x_hold, u;
     int enable_status;           /* PZ_OK, or pz_ctrl_init's refusal of the last enable */
     int params_status;           /* PZ_OK, or pz_ctrl_retune's refusal of the last retune */

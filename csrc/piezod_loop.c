@@ -121,7 +121,7 @@ int pz_loop_init(pz_loop *L)
     L->fault = PZ_FAULT_NONE;
     L->misses = L->late_max_ns = L->compute_max_ns = L->streak = 0;
     memset(L->hist, 0, sizeof L->hist);
-    L->traj_id = L->traj_done_id = 0;
+    L->traj_id = L->traj_done_id = L->traj_withdrawn_id = 0;
     L->traj_index = 0;
     L->active_start = 0;
     L->requests = 0;
@@ -184,11 +184,22 @@ static int rt_setup(pz_loop *L)
     return st;
 }
 
+/* a trajectory waiting in the mailbox for its start tick is taken back: it never plays */
+static void withdraw_pending(pz_loop *L)
+{
+    long long seq = __atomic_load_n(&L->pending_seq, __ATOMIC_ACQUIRE);
+    if (seq != L->applied_seq) {
+        L->traj_withdrawn_id = L->pending.id;
+        __atomic_store_n(&L->applied_seq, seq, __ATOMIC_RELEASE);
+    }
+}
+
 static void fault(pz_loop *L, int why)
 {
     if (L->state == PZ_STATE_RUNNING || L->state == PZ_STATE_IDLE) {
         L->state = PZ_STATE_FAULT;
         L->fault = why;
+        withdraw_pending(L);
     }
 }
 
@@ -201,9 +212,13 @@ static double ramp_to_safe(const pz_loop *L, double T)
 
 static void take_requests(pz_loop *L, double x)
 {
-    int req = __atomic_exchange_n(&L->requests, 0, __ATOMIC_ACQUIRE);
+    /* the bits are cleared once applied, so an owner that sees none pending also sees
+     * their effect (state, setpoint, trajectory) */
+    int req = __atomic_load_n(&L->requests, __ATOMIC_ACQUIRE);
     if (req & PZ_REQ_SHUTDOWN) {
+        withdraw_pending(L);
         L->state = PZ_STATE_SHUTDOWN;
+        __atomic_fetch_and(&L->requests, ~req, __ATOMIC_RELEASE);
         return;
     }
     if ((req & PZ_REQ_CLEAR_FAULT) && L->state == PZ_STATE_FAULT) {
@@ -218,8 +233,12 @@ static void take_requests(pz_loop *L, double x)
          * (parameters the controller does not take) leaves the loop idle */
         L->enable_status = pz_ctrl_init(L->ctrl, &L->ctrl->p, L->ctrl->T, x, L->u);
         if (L->enable_status == PZ_OK) {
+            /* a fresh start: nothing from before plays on, and what is dropped is reported */
             L->x_hold = x;
+            if (L->active.n > 0)
+                L->traj_done_id = L->active.id;
             L->active.n = 0;
+            withdraw_pending(L);
             L->state = PZ_STATE_RUNNING;
         }
     }
@@ -229,6 +248,7 @@ static void take_requests(pz_loop *L, double x)
         if (L->active.n > 0)
             L->traj_done_id = L->active.id;
         L->active.n = 0;
+        withdraw_pending(L);
     }
     if (__atomic_load_n(&L->params_seq, __ATOMIC_ACQUIRE) != L->params_applied) {
         double xr = isfinite(x) ? x : L->x_hold;
@@ -238,6 +258,8 @@ static void take_requests(pz_loop *L, double x)
     }
     if (req & PZ_REQ_STALL)
         sleep_until(pz_now_ns() + (L->stall_ns > 0 ? L->stall_ns : 20 * L->period_ns));
+    if (req)
+        __atomic_fetch_and(&L->requests, ~req, __ATOMIC_RELEASE);
     /* a queued trajectory takes over at its start tick; the present one plays until then */
     if (__atomic_load_n(&L->pending_seq, __ATOMIC_ACQUIRE) != L->applied_seq &&
         L->tick >= L->pending.start_tick) {

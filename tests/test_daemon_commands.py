@@ -182,20 +182,18 @@ def test_a_trajectory_asked_for_while_the_mailbox_is_full_waits_in_python(d):
 def test_an_aborted_trajectory_in_the_mailbox_never_plays_on(d):
     enabled(d)
     taken(d)
-    x0 = d.loop.setpoint_state(d.loop.tick)[0]
+    assert finished(d, call(d, "move_to", x=10e-6)["id"])   # inside the limits, wherever
+    x0 = d.loop.setpoint_state(d.loop.tick)[0]             # earlier tests left the stage
     x = np.concatenate([np.full(50, x0), x0 + 0.25e-6 * (1 - np.cos(np.linspace(0, np.pi, 350)))])
     up = call(d, "load_trajectory", frames=[x.tobytes()],
               x={"frame": 1, "dtype": "<f8", "shape": [400]})
     a = call(d, "start_trajectory", id=up["id"], at=d.loop.tick / RATE + 0.5, approach=True)
     assert d.loop.mailbox() is not None
     call(d, "abort")
-    assert d.settling()                                    # ordered commands park meanwhile
-    with pytest.raises(ProtocolError) as ei:               # and cannot plan from it
-        call(d, "move_to", x=x0)
-    assert ei.value.code == Code.BUSY and "mailbox" in ei.value.message
-    until(lambda: d.loop.mailbox() is None and not d.settling(), d=d, what="taken and held")
+    # the loop takes it back from its mailbox with the hold: it never plays
+    until(lambda: d.loop.mailbox() is None and not d.settling(), d=d, what="taken back")
     playing, _, done, _ = d.loop.progress()
-    assert playing == a["id"] and done == a["id"]           # held as soon as it was taken
+    assert d.loop.withdrawn_id == a["id"] and playing < a["id"]
     assert abs(d.loop.setpoint_state(d.loop.tick)[0] - x0) < 0.05e-6
     assert call(d, "trajectory_status", id=a["id"])["state"] == "cancelled"
     assert finished(d, call(d, "move_to", x=x0 + 1e-6)["id"])

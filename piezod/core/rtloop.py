@@ -256,6 +256,12 @@ class RtLoop:
         """A set_params the loop has not applied yet (its verdict: params_refused after)."""
         return self.L.params_seq != self.L.params_applied
 
+    @property
+    def withdrawn_id(self) -> int:
+        """Id of the last trajectory the loop took back from its mailbox unplayed (a hold,
+        an enable, a fault or a shutdown before its start tick)."""
+        return int(self.L.traj_withdrawn_id)
+
     def mailbox(self) -> tuple[int, int] | None:
         """(id, start tick) of the trajectory waiting in the mailbox for its start tick, None
         when the mailbox is free."""

@@ -116,11 +116,16 @@ class Registry:
         t.handed, self.waiting = True, None
         return t
 
-    def refresh(self, playing: int, done: int) -> None:
+    def refresh(self, playing: int, done: int, withdrawn: int = 0) -> None:
         """States from the loop's progress: `playing` is the id it last switched to, `done`
-        the id of the last one it finished or replaced.  Queued -> running once it plays,
-        running -> done once finished or replaced by a newer one."""
+        the id of the last one it finished or replaced, `withdrawn` the last it took back
+        from its mailbox unplayed.  Queued -> running once it plays, or cancelled once
+        withdrawn; running -> done once finished or replaced by a newer one."""
         for t in list(self._active.values()):
+            if t.state is TrajState.QUEUED and t.handed and t.id == withdrawn:
+                t.state = TrajState.CANCELLED
+                del self._active[t.id]
+                continue
             if t.state is TrajState.QUEUED and t.handed and playing >= t.id:
                 t.state = TrajState.RUNNING
             if t.state is TrajState.RUNNING and (done >= t.id or playing > t.id):

@@ -137,7 +137,7 @@ class Daemon:
     def refresh(self) -> None:
         """The trajectories' states from the loop's progress (bookkeeping only)."""
         playing, _, done, _ = self.loop.progress()
-        self.registry.refresh(playing, done)
+        self.registry.refresh(playing, done, self.loop.withdrawn_id)
 
     def settling(self) -> bool:
         """Whether the loop has yet to take requests made, or to stop a trajectory an abort
@@ -157,7 +157,7 @@ class Daemon:
         back after an excitation."""
         loop, reg = self.loop, self.registry
         playing, _, done, _ = loop.progress()
-        reg.refresh(playing, done)
+        reg.refresh(playing, done, loop.withdrawn_id)
         t = reg.handoff(lambda t: loop.queue(t.x, t.v, t.a, t.start_tick, t.id))
         if t is not None and t.start_tick is not None and loop.tick > t.start_tick:
             log.warning("trajectory %d reached the loop %d ticks after its start tick",
