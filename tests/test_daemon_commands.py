@@ -316,3 +316,33 @@ def test_a_refused_retune_puts_the_previous_gains_back_and_says_so():
     check_retune(fake)
     assert fake.cp is old and fake.retune is None
     assert "refused the smcpe gains" in fake.controller_refused
+
+
+@pytest.mark.parametrize("kind", ["xx", "", "SMCPE"])
+def test_an_unknown_controller_kind_is_bad_params_and_changes_nothing(d, kind):
+    before = call(d, "get_controller")
+    with pytest.raises(ProtocolError) as ei:
+        call(d, "set_controller", kind=kind)
+    assert ei.value.code == Code.BAD_PARAMS and "kind must be one of" in ei.value.message
+    assert call(d, "get_controller") == before
+
+
+def test_commands_parked_at_shutdown_are_answered_busy(d):
+    """A parked command still gets a coded reply when the daemon goes away."""
+    from piezod.daemon.dispatch import _Request
+
+    class Outbox:                       # stands in for the ROUTER socket: what was sent
+        sent: list = []
+
+        def send_multipart(self, parts):
+            self.sent.append(parts)
+
+    box = Outbox()
+    req = _Request(box, [b"client"], 7, d.commands["enable_output"], {}, [], time.monotonic() + 1)
+    d.dispatch.parked.append(req)
+    d.dispatch.refuse_parked("the daemon is shutting down")
+    assert not d.dispatch.parked and len(box.sent) == 1
+    route, raw = box.sent[0]
+    reply = decode_reply(raw)
+    assert route == b"client" and reply["id"] == 7 and reply["ok"] is False
+    assert reply["error"]["code"] == Code.BUSY and "shutting down" in reply["error"]["message"]

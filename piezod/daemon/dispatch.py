@@ -98,6 +98,14 @@ class Dispatcher:
                 return
             self._run(self.parked.popleft())
 
+    def refuse_parked(self, why: str) -> None:
+        """Answer every parked command BUSY with `why` (the daemon is going away)."""
+        while self.parked:
+            req = self.parked.popleft()
+            self.d.stats["errors"] += 1
+            req.sock.send_multipart([*req.route,
+                                     encode_reply(req.rid, error=ProtocolError(Code.BUSY, why))])
+
     def _run(self, req: _Request) -> None:
         stats = self.d.stats
         try:

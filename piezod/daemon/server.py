@@ -250,6 +250,7 @@ class Daemon:
         """Ramp down with telemetry flowing, then the last status, then close the sockets."""
         assert self.net is not None and self.telemetry is not None
         notify.stopping(f"stopping: ramping the output to {self.cfg.loop.safe_u:g} V")
+        self.dispatch.refuse_parked("the daemon is shutting down")
         self.stop_loop(meanwhile=self.telemetry.publish)
         self.telemetry.publish()
         try:

@@ -18,7 +18,7 @@ import numpy as np
 from piezod import core
 from piezod.daemon.commands.common import Frames, Params
 from piezod.gains import default_gains
-from piezod.params import ControllerParams, ParamError
+from piezod.params import CONTROLLER_KINDS, ControllerParams, ParamError
 from piezod.protocol import Code, ProtocolError
 
 if TYPE_CHECKING:
@@ -80,7 +80,11 @@ def _gains(d: Daemon, params: Params) -> ControllerParams:
         if not isinstance(v, want) or (want is float and not np.isfinite(v)):
             raise ProtocolError(Code.BAD_PARAMS, f"{k} must be {want.__name__}")
         kw[k] = v
-    base = cp if kw.get("kind", cp.kind) == cp.kind else default_gains(kw["kind"])
+    kind = kw.get("kind", cp.kind)
+    if kind not in CONTROLLER_KINDS:
+        raise ProtocolError(Code.BAD_PARAMS, f"kind must be one of {', '.join(CONTROLLER_KINDS)} "
+                                             f"(got {kind!r})")
+    base = cp if kind == cp.kind else default_gains(kind)
     return dataclasses.replace(base, **kw)
 
 
