@@ -346,3 +346,38 @@ def test_commands_parked_at_shutdown_are_answered_busy(d):
     reply = decode_reply(raw)
     assert route == b"client" and reply["id"] == 7 and reply["ok"] is False
     assert reply["error"]["code"] == Code.BUSY and "shutting down" in reply["error"]["message"]
+
+
+def test_after_a_fault_mid_trajectory_the_next_move_starts_where_the_stage_is(d):
+    """The loop drops a trajectory a fault interrupted when it is enabled again, and says so:
+    the next plan starts from the held position, not from the dead trajectory's samples."""
+    enabled(d)
+    taken(d)
+    assert finished(d, call(d, "move_to", x=10e-6)["id"])
+    up = d.commands["load_trajectory"].handler(d, {"name": "sine"}, [])
+    t = call(d, "start_trajectory", id=up["id"], approach=True)
+    until(lambda: call(d, "trajectory_status", id=t["id"])["state"] == "running", d=d,
+          what="running")
+    d.loop.stall(0.2)                   # 200 late ticks in a row: an overrun fault
+    until(lambda: d.loop.state == "fault", d=d, what="fault")
+    tick = d.loop.tick                  # the late ticks caught up, or they fault it again
+    until(lambda: d.loop.tick > tick + 300 and d.loop.records(d.loop.seq - 1, d.loop.seq)[0][8]
+          < 1e-3, d=d, what="on time again")
+    call(d, "clear_fault")
+    until(lambda: d.loop.state == "idle", d=d, what="idle")
+    r = call(d, "enable_output")
+    until(lambda: d.loop.state == "running", d=d,
+          what=f"running again ({r}, {d.loop.state}, refused {d.loop.enable_refused}, "
+               f"fault {d.loop.fault})")
+    taken(d)
+    playing, _, done, _ = d.loop.progress()
+    assert done >= t["id"]                               # reported, not left playing
+    assert call(d, "trajectory_status", id=t["id"])["state"] in ("done", "cancelled")
+    held = d.loop.setpoint_state(d.loop.tick)[0]
+    x_now = d.loop.records(d.loop.seq - 1, d.loop.seq)[0][1]
+    assert abs(held - x_now) < 1e-6                      # the hold is where the stage is
+    seq0 = d.loop.seq
+    m = call(d, "move_to", x=held + 1e-6)
+    assert finished(d, m["id"])
+    xd = d.loop.records(seq0, d.loop.seq)[:, 2]          # from the hold through the move
+    assert np.max(np.abs(np.diff(xd))) < 0.05e-6         # no step in the setpoint
