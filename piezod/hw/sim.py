@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from piezod._core import ffi, lib
 from piezod.core import Plant
+from piezod.core.mailbox import sim_fns
 from piezod.hw.base import Backend
 
 __all__ = ["SimBackend"]
@@ -18,8 +18,7 @@ class SimBackend(Backend):
 
     def __init__(self, plant: Plant) -> None:
         self.plant = plant
-        self.c_read = ffi.addressof(lib, "pz_sim_read")
-        self.c_write = ffi.addressof(lib, "pz_sim_write")
+        self.c_read, self.c_write = sim_fns()
         self.c_ctx = plant.struct
 
     def configure(self) -> tuple[float, float]:

@@ -1,1 +1,1 @@
-"""Thorlabs APT: codec, device drivers, the apt backend and a device emulator."""
+"""Thorlabs APT: codec, device drivers, the apt backend and a device emulator (docs/apt.md)."""

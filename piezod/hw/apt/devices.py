@@ -24,7 +24,6 @@ __all__ = ["find_port", "AptLink", "Kpz101", "Ksg101", "LinkBudget", "AptDeviceE
 log = logging.getLogger("piezod.hw.apt")
 
 VID, PID = 0x0403, 0xFAF0
-MODELS = {"29": "KPZ101", "59": "KSG101"}
 
 
 class AptDeviceError(AptError):
@@ -42,8 +41,8 @@ def find_port(spec: str, model: str) -> str:
         return spec
     from serial.tools import list_ports
 
-    prefix = {v: k for k, v in MODELS.items()}[model]
-    if not (len(spec) == 8 and spec.isdigit() and spec.startswith(prefix)):
+    if not codec.serial_matches(spec, model):
+        prefix = codec.SERIAL_PREFIX[model]
         raise AptDeviceError(f"{model} serial {spec!r} must be 8 digits starting {prefix}")
     found = [p for p in list_ports.comports() if p.vid == VID and p.pid == PID]
     for p in found:
@@ -276,12 +275,13 @@ class Ksg101:
         travel = codec.decode(L.request(codec.req_max_travel(), MsgId.PZ_GET_MAXTRAVEL))
         if not travel:
             raise AptDeviceError("KSG101 reports a max travel of 0: is a strain gauge connected?")
-        self.max_travel = travel * 100e-9
+        self.max_travel = travel * codec.MAX_TRAVEL_UNIT
 
     def read(self) -> float:
         r = codec.decode(self.link.request(codec.req_tsg_reading(), MsgId.PZ_GET_TSG_READING))
         return codec.reading_to_metres(r.reading, self.max_travel)
 
-    def zero(self, timeout: float = 30.0) -> None:
-        """Zero the reading at the present position (can take many seconds)."""
+    def zero(self) -> None:
+        """Zero the reading at the present position.  Only sends the request: the device
+        can take seconds, and the readings show when it is done."""
         self.link.send(codec.set_zero())
