@@ -7,7 +7,6 @@ import sys
 import tempfile
 from pathlib import Path
 
-import pytest
 
 HEAVY = ("zmq", "piezod._core", "serial", "matplotlib", "scipy")
 EXAMPLE = Path(__file__).resolve().parent.parent / "systemd" / "piezod.toml.example"
@@ -35,8 +34,6 @@ def test_safe_off_on_the_simulated_plant_loads_none_of_them():
     assert loaded_after("safe-off", "--config", str(EXAMPLE)) == {"rc": 0, "heavy": []}
 
 
-@pytest.mark.xfail(reason="piezod.daemon.config.checks._apt_max_rate imports "
-                   "piezod.hw.apt.devices (LinkBudget), which imports serial at its top")
 def test_check_config_of_the_apt_backend_loads_none_of_them(tmp_path):
     apt = tmp_path / "apt.toml"
     apt.write_text('[daemon]\nbackend = "apt"\nrate = "250 Hz"\n'

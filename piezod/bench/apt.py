@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from piezod.hw.apt import codec
-from piezod.hw.apt.devices import LinkBudget
+from piezod.hw.apt.link_budget import LinkBudget
 from piezod.testing.apt import EmulatorProcess, apt_config
 from piezod.testing.daemon import start_daemon, stop_daemon
 from piezod.client import Client

@@ -41,7 +41,7 @@ def cross_check(cfg: Config, add: Add, bad: set[str]) -> None:
 # ---------------------------------------------------------------- derivations
 
 def _apt_max_rate(v: dict[str, dict[str, Any]]) -> float:
-    from piezod.hw.apt.devices import LinkBudget
+    from piezod.hw.apt.link_budget import LinkBudget
     return LinkBudget(latency_timer=v["apt"]["latency_timer"]).max_rate
 
 

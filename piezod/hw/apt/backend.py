@@ -36,7 +36,8 @@ from piezod.core.rtloop import State
 from piezod.hw.apt import codec
 from piezod.hw.apt.codec import MsgId
 from piezod.hw.apt.connect import Connector, make_link
-from piezod.hw.apt.devices import AptDeviceError, AptLink, Kpz101, Ksg101, LinkBudget
+from piezod.hw.apt.devices import AptDeviceError, AptLink, Kpz101, Ksg101
+from piezod.hw.apt.link_budget import LinkBudget
 from piezod.hw.apt.output import HvOutput
 from piezod.hw.apt.pipeline import RateMeter, ReadingPipeline
 from piezod.hw.apt.sample_filter import SampleFilter, Verdict

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import collections
 
-from piezod.hw.apt.devices import LinkBudget
+from piezod.hw.apt.link_budget import LinkBudget
 
 __all__ = ["ReadingPipeline", "RateMeter", "MARGIN"]
 
