@@ -15,6 +15,7 @@ import zmq
 from piezod.client import Client, DaemonError
 from piezod.testing.daemon import start_daemon as _start, stop_daemon
 from piezod.protocol import Code, encode_request
+from helpers import sigterm_and_watch_the_ramp
 
 RATE = 1000.0
 
@@ -198,25 +199,6 @@ def test_second_daemon_on_the_same_runtime_dir_fails_clearly(daemon):
                         str(daemon)], capture_output=True, text=True, timeout=30,
                        cwd=tempfile.gettempdir())
     assert r.returncode == 2 and "another piezod holds" in r.stderr
-
-
-def sigterm_and_watch_the_ramp(proc, c):
-    """SIGTERM the daemon and return the voltages of its shutdown ramp from telemetry
-    (the rows in PZ_STATE_SHUTDOWN), up to the first 0 V."""
-    sub = c.subscribe(timeout=3.0)
-    next(sub)
-    proc.send_signal(signal.SIGTERM)
-    u, state = [], []
-    try:
-        for b in sub:
-            u.extend(b["u"])
-            state.extend((b["flags"].astype(int) >> 8) & 0xF)
-            if u and u[-1] == 0.0:
-                break
-    except TimeoutError:
-        pass
-    assert u and u[-1] == 0.0, "the output did not reach 0 V in telemetry"
-    return np.array(u)[np.array(state) == 3]
 
 
 def test_sigterm_ramps_the_output_down_and_exits_0(tmp_path):

@@ -208,10 +208,12 @@ def _add_experiments(sub) -> None:
 
 
 def _add_excite(sub) -> None:
+    from piezod.references import ID_SIGNALS
+
     ex = sub.add_parser("excite", help="record an identification signal (open loop)")
     client_opts(ex)
     ex.add_argument("--signal", required=True,
-                    choices=["ramp", "sine", "stepped-sine", "verify-ramp", "verify-sine"])
+                    choices=list(ID_SIGNALS))
     ex.add_argument("--out", required=True, metavar="FILE.npz")
     ex.add_argument("--offline", action="store_true", help="the C simulator, no daemon")
     ex.add_argument("--plant", default="pk4fyc2", help="offline: preset or model file")
