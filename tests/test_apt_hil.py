@@ -76,6 +76,12 @@ def test_paper_sine_and_ramp_track_over_the_apt_links(rig):
     emu, c, _ = rig
     hello = c.hello()
     assert hello["backend"] == "apt" and hello["rate_hz"] == RATE
+    # The default gains are past their delay limit over these links (about two ticks of
+    # loop delay at 250 Hz: issue 17) and limit-cycle, by 0.4-13 um on this project's VM
+    # depending on its stalls. This test is of the path, so it closes the loop with
+    # lambda1 = 300 1/s, which holds there. What it bounds is the recorded error (each
+    # sample against the reference at its tick), not the stage's true error.
+    c.call("set_controller", {"lambda1": 300.0})
     c.enable()
     # bounds for a 250 Hz loop closed over the links (one tick of sensor delay):
     # the simulated plant at 1 kHz reaches ~1e-7 m s; see docs/apt.md for the figures
@@ -85,8 +91,11 @@ def test_paper_sine_and_ramp_track_over_the_apt_links(rig):
     st = c.status()
     b = st["backend"]
     assert st["state"] == "running" and b["connected"] and b["output_enabled"]
-    assert 0.9 * RATE < b["sensor_hz"] <= 1.02 * RATE
-    assert 0.9 * RATE < b["actuator_hz"] <= 1.02 * RATE
+    # a reading and a write a tick: over the whole run, not the last second's window, whose
+    # counts by arrival bunch by a few percent on a busy machine (256.9 Hz seen at 250 Hz)
+    assert 0.9 * RATE < b["sensor_hz"] and 0.9 * RATE < b["actuator_hz"]
+    ticks = st["timing"]["ticks"]
+    assert b["samples"] <= 1.05 * ticks and b["writes"] <= 1.05 * ticks, (b, ticks)
     assert b["unrequested"] >= 1               # the frame after enabling was routed, not taken as a reply
 
 
