@@ -17,7 +17,7 @@ from pathlib import Path
 PKG = Path(__file__).resolve().parent.parent / "piezod"
 
 MODELS = {"units", "params", "gains", "metrics", "protocol", "paths", "records", "errors",
-          "trajectory", "references", "presets"}
+          "trajectory", "references", "presets", "loop_config"}
 ALL = {"models", "core", "hw", "daemon", "client", "offline", "testing", "bench", "cli"}
 # the layers each layer may import (its own included); "_core" is the compiled core
 ALLOWED = {

@@ -10,7 +10,6 @@ import logging
 import subprocess
 import threading
 import time
-from dataclasses import dataclass
 from enum import IntEnum
 from typing import TYPE_CHECKING, Any
 
@@ -19,6 +18,7 @@ import numpy as np
 from piezod import records
 from piezod._core import ffi, lib
 from piezod.core.model import Controller, CoreError
+from piezod.loop_config import LoopConfig
 from piezod.core.realtime import (keep_cpu_awake, keep_cpu_for_loop, numpy_hugepages_off,
                                    stop_keep_awake)
 
@@ -87,24 +87,6 @@ def rt_settings(bits: int) -> dict[str, str]:
         out[name] = "in force" if bits & ok else ("refused" if bits & no else "not asked")
     out["timer_slack"] = "1 ns" if bits & lib.PZ_RT_SLACK_OK else "default"
     return out
-
-
-@dataclass(frozen=True)
-class LoopConfig:
-    """The loop's settings; these defaults are the only ones outside the config schema."""
-
-    rate: float = 1000.0            # Hz
-    overrun_limit: int = 50         # consecutive late ticks that fault
-    sensor_min: float = -5e-6       # plausible sensor range, m (readings outside it fault)
-    sensor_max: float = 45e-6       # m
-    safe_u: float = 0.0             # V
-    ramp_rate: float = 300.0        # V/s towards the safe voltage
-    ring_seconds: float = 10.0      # telemetry ring length, s
-    rt_priority: int = 0            # SCHED_FIFO priority, 0 = do not ask
-    rt_mlock: bool = False
-    rt_cpu: int = -1
-    spin: float = 0.0               # busy-wait before each deadline, s (0 = sleep to it)
-    keep_awake: bool = False        # keep rt_cpu from going idle (piezod.core.awake)
 
 
 def _sample(arrs: list[np.ndarray], i: int) -> tuple[float, float, float]:

@@ -112,7 +112,10 @@ def check_apt_devices(cfg: Config, add: Add, bad: set[str]) -> None:
     v = cfg.values
     if v["daemon"]["backend"] != "apt":
         return
-    for dev, prefix in (("kpz101", "29"), ("ksg101", "59")):
+    from piezod.hw.apt.codec import SERIAL_PREFIX
+
+    for dev in ("kpz101", "ksg101"):
+        prefix = str(SERIAL_PREFIX[dev.upper()])
         s = v["apt"][dev]
         if not s:
             add(("apt", dev), f"required when daemon.backend = \"apt\" "

@@ -5,7 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from piezod.hw.apt.codec import VOLTAGE_LIMITS
+from piezod.hw.apt.codec import SERIAL_PREFIX, VOLTAGE_LIMITS
+from piezod.loop_config import LoopConfig
 from piezod.params import CONTROLLER_KINDS
 from piezod.trajectory import Limits
 
@@ -27,11 +28,13 @@ class Opt:
 GAIN_UNITS = {"lambda1": "1/s", "lambda2": "1/s^2", "eta": "V", "delta": "m/s", "kp": "V/m",
               "ki": "V/(m s)", "filter_hz": "Hz"}
 
+_L = LoopConfig()                  # the loop's defaults are the file's
+
 SCHEMA: dict[str, dict[str, Opt]] = {
     "daemon": {
         "name": Opt("str", "piezod", help="instance name, shown in status"),
         "backend": Opt("choice", "sim", choices=("sim", "apt")),
-        "rate": Opt("Hz", 1000.0, 100.0, 20000.0, help="control loop rate; with the apt "
+        "rate": Opt("Hz", _L.rate, 100.0, 20000.0, help="control loop rate; with the apt "
                                                     "backend the default is 80 % of what the "
                                                     "links carry (312 Hz at a 1 ms latency timer)"),
         "runtime_dir": Opt("str", "", help="sockets and lock; default $RUNTIME_DIRECTORY"),
@@ -42,8 +45,8 @@ SCHEMA: dict[str, dict[str, Opt]] = {
         "seed": Opt("int", 0, 0, 2**63 - 1),
     },
     "apt": {
-        "kpz101": Opt("str", "", help="KPZ101 serial (29xxxxxx) or device path"),
-        "ksg101": Opt("str", "", help="KSG101 serial (59xxxxxx) or device path"),
+        "kpz101": Opt("str", "", help=f"KPZ101 serial ({SERIAL_PREFIX['KPZ101']}xxxxxx) or device path"),
+        "ksg101": Opt("str", "", help=f"KSG101 serial ({SERIAL_PREFIX['KSG101']}xxxxxx) or device path"),
         "voltage_limit": Opt("V", 150.0, choices=tuple(VOLTAGE_LIMITS)),
         "timeout": Opt("s", 0.05, 1e-3, 1.0, help="reply timeout; this long without a new "
                                                   "gauge sample is a stale-sensor fault"),
@@ -77,11 +80,11 @@ SCHEMA: dict[str, dict[str, Opt]] = {
         "max_samples": Opt("int", Limits.max_samples, 2, 100_000_000),
     },
     "safety": {
-        "safe_voltage": Opt("V", 0.0, 0.0, 150.0, help="where the output rests and ramps to"),
-        "ramp_rate": Opt("V/s", 300.0, 1.0, 1e5, help="ramp towards the safe voltage"),
-        "overrun_limit": Opt("int", 50, 1, 1_000_000, help="consecutive late ticks that fault"),
-        "sensor_min": Opt("m", -5e-6, -1e-3, 1e-3, help="plausible sensor range"),
-        "sensor_max": Opt("m", 45e-6, -1e-3, 1e-3),
+        "safe_voltage": Opt("V", _L.safe_u, 0.0, 150.0, help="where the output rests and ramps to"),
+        "ramp_rate": Opt("V/s", _L.ramp_rate, 1.0, 1e5, help="ramp towards the safe voltage"),
+        "overrun_limit": Opt("int", _L.overrun_limit, 1, 1_000_000, help="consecutive late ticks that fault"),
+        "sensor_min": Opt("m", _L.sensor_min, -1e-3, 1e-3, help="plausible sensor range"),
+        "sensor_max": Opt("m", _L.sensor_max, -1e-3, 1e-3),
     },
     "endpoints": {
         "tcp_command": Opt("str", "", help="extra command endpoint, e.g. \"tcp://127.0.0.1:5555\"; "
@@ -93,21 +96,21 @@ SCHEMA: dict[str, dict[str, Opt]] = {
         "curve_clients": Opt("str", "", help="directory of authorised client public keys (*.key)"),
     },
     "realtime": {
-        "priority": Opt("int", 0, 0, 99, help="SCHED_FIFO priority, 0 = do not ask"),
-        "mlock": Opt("bool", False),
-        "cpu": Opt("int", -1, -1, 4095, help="pin the loop thread, -1 = no"),
-        "spin": Opt("s", 0.0, 0.0, 0.01, help="busy-wait this long before each deadline: "
+        "priority": Opt("int", _L.rt_priority, 0, 99, help="SCHED_FIFO priority, 0 = do not ask"),
+        "mlock": Opt("bool", _L.rt_mlock),
+        "cpu": Opt("int", _L.rt_cpu, -1, 4095, help="pin the loop thread, -1 = no"),
+        "spin": Opt("s", _L.spin, 0.0, 0.01, help="busy-wait this long before each deadline: "
                                               "wake-up latency shorter than this leaves the tick "
                                               "on time; costs this share of each period of one "
                                               "CPU; below the period"),
-        "keep_awake": Opt("bool", False, help="keep the loop's CPU from going idle between "
+        "keep_awake": Opt("bool", _L.keep_awake, help="keep the loop's CPU from going idle between "
                                               "ticks (a helper process spins there at "
                                               "SCHED_IDLE); needs cpu; costs that whole CPU"),
     },
     "telemetry": {
         "rate": Opt("Hz", 20.0, 1.0, 1000.0, help="telemetry batches per second"),
         "status_rate": Opt("Hz", 2.0, 0.1, 100.0),
-        "ring": Opt("s", 10.0, 1.0, 600.0, help="per-tick history kept in memory"),
+        "ring": Opt("s", _L.ring_seconds, 1.0, 600.0, help="per-tick history kept in memory"),
     },
 }
 
