@@ -91,12 +91,12 @@ def test_paper_sine_and_ramp_track_over_the_apt_links(rig):
     st = c.status()
     b = st["backend"]
     assert st["state"] == "running" and b["connected"] and b["output_enabled"]
-    # a reading and a write a tick, counted over the whole run: the last second's rates
-    # (sensor_hz, actuator_hz) swing by 3-20 % with this VM's stalls (256.9 and 205 Hz seen
-    # at 250 Hz in clean-clone CI runs)
+    # a reading a tick and at most a write a tick, counted over the whole run: the last
+    # second's rates (sensor_hz, actuator_hz) swing by 3-20 % with this VM's stalls (256.9
+    # and 205 Hz seen at 250 Hz in clean-clone CI runs); a write is skipped when it is late
     ticks = st["timing"]["ticks"]
-    for n in ("samples", "writes"):
-        assert 0.85 * ticks <= b[n] <= 1.05 * ticks, (n, b[n], ticks)
+    assert 0.85 * ticks <= b["samples"] <= 1.05 * ticks, (b["samples"], ticks)
+    assert 0.5 * ticks <= b["writes"] <= 1.05 * ticks, (b["writes"], ticks)
     assert b["unrequested"] >= 1               # the frame after enabling was routed, not taken as a reply
 
 
