@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from piezod.cli._common import (CliError, add_commands, client, client_opts, metres, param,
+from piezod.cli._common import (add_commands, client, client_opts, metres, param,
                                 positive, say)
 
 __all__ = ["register"]
@@ -26,40 +26,31 @@ def _cmd_status(a: argparse.Namespace) -> int:
 
 
 def _cmd_move(a: argparse.Namespace) -> int:
-    from piezod.client import DaemonError
-
+    # a DaemonError is a PiezodError: main reports it as one line, status 2
     with client(a) as c:
-        try:
-            if c.status()["state"] == "idle":
-                c.enable()
-            r = c.move_to(a.x, wait=not a.no_wait)
-        except DaemonError as exc:
-            raise CliError(str(exc)) from None
+        if c.status()["state"] == "idle":
+            c.enable()
+        r = c.move_to(a.x, wait=not a.no_wait)
     print(f"moved to {a.x * 1e6:.4f} um in {r['duration']:.3f} s")
     return 0
 
 
 def _cmd_trajectory(a: argparse.Namespace) -> int:
-    from piezod.client import DaemonError
-
     with client(a) as c:
-        try:
-            if c.status()["state"] == "idle":
-                c.enable()
-            params = dict(a.param or [])
-            if a.wait:
-                r = c.run_trajectory(a.name, progress=None if a.json else say, **params)
-                print(json.dumps({"id": r.id, "state": r.state, "iae": r.iae,
-                                  "max_abs": r.max_abs}) if a.json else
-                      f"trajectory {r.id} {r.state}: IAE {r.iae:.4e} m s, "
-                      f"max |e| {r.max_abs * 1e6:.4f} um")
-            else:
-                info = c.load_trajectory(a.name, **params)
-                s = c.call("start_trajectory", {"id": info["id"], "approach": True})
-                print(f"trajectory {s['id']} starts at {s['start_time']:.3f} s, "
-                      f"lasts {s['duration']:.3f} s")
-        except DaemonError as exc:
-            raise CliError(str(exc)) from None
+        if c.status()["state"] == "idle":
+            c.enable()
+        params = dict(a.param or [])
+        if a.wait:
+            r = c.run_trajectory(a.name, progress=None if a.json else say, **params)
+            print(json.dumps({"id": r.id, "state": r.state, "iae": r.iae,
+                              "max_abs": r.max_abs}) if a.json else
+                  f"trajectory {r.id} {r.state}: IAE {r.iae:.4e} m s, "
+                  f"max |e| {r.max_abs * 1e6:.4f} um")
+        else:
+            info = c.load_trajectory(a.name, **params)
+            s = c.call("start_trajectory", {"id": info["id"], "approach": True})
+            print(f"trajectory {s['id']} starts at {s['start_time']:.3f} s, "
+                  f"lasts {s['duration']:.3f} s")
     return 0
 
 

@@ -96,9 +96,9 @@ def _ramp(kpz, u: float, target: float, rate: float) -> None:
 
 
 def _cmd_safe_off(a: argparse.Namespace) -> int:
-    """The unit's ExecStopPost= backstop: the output ramped to the configured safe voltage and
-    disabled, as the daemon leaves it, even after a crash (the daemon is gone, so the port is
-    free)."""
+    """The unit's ExecStopPost= backstop: the output ramped down to the configured safe voltage
+    (never up to it: it is disabled next) and disabled, as the daemon leaves it, even after a
+    crash (the daemon is gone, so the port is free)."""
     from piezod.daemon.config import load_config, parse_config
 
     cfg = load_config(a.config) if a.config else parse_config("", "<defaults>")
@@ -112,8 +112,10 @@ def _cmd_safe_off(a: argparse.Namespace) -> int:
     safe = min(max(cfg.get("safety.safe_voltage"), 0.0), limit)            # V
     try:
         kpz = Kpz101(make_link(spec, "KPZ101", cfg.get("apt.timeout")).open(), limit)
-        _ramp(kpz, kpz.read_volts(), safe, cfg.get("safety.ramp_rate"))
-        kpz.link.send(kpz.set_volts_bytes(safe))
+        u = kpz.read_volts()
+        target = min(u, safe)               # down to the safe voltage, never up to it
+        _ramp(kpz, u, target, cfg.get("safety.ramp_rate"))
+        kpz.link.send(kpz.set_volts_bytes(target))
         kpz.enable(False)
         left = kpz.read_volts()
         kpz.link.close()

@@ -29,10 +29,6 @@ class Mailbox:
         self.c_write = ffi.addressof(lib, "pz_mailbox_write")
         self.c_ctx = self._mb
 
-    @property
-    def stale_limit(self) -> int:
-        return int(self._mb.stale_limit)
-
     def post(self, x: float) -> None:
         """A new sample (m) for the loop's next read."""
         lib.pz_mailbox_post(self._mb, x)

@@ -156,12 +156,12 @@ class Daemon:
         mailbox is free; a hold for one an abort stopped; the retune verdict; the gains
         back after an excitation."""
         loop, reg = self.loop, self.registry
-        playing, _, done, _ = loop.progress()
-        reg.refresh(playing, done, loop.withdrawn_id)
+        self.refresh()
         t = reg.handoff(lambda t: loop.queue(t.x, t.v, t.a, t.start_tick, t.id))
         if t is not None and t.start_tick is not None and loop.tick > t.start_tick:
             log.warning("trajectory %d reached the loop %d ticks after its start tick",
                         t.id, loop.tick - t.start_tick)
+        playing, _, done, _ = loop.progress()
         if reg.must_hold(playing, done):
             loop.hold()
         check_retune(self)

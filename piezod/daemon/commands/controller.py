@@ -37,10 +37,11 @@ class Retune:
     new: ControllerParams
 
 
-def apply_gains(d: Daemon, new: ControllerParams) -> None:
-    """Hand `new` to the loop; BUSY while the previous change is not applied yet."""
+def apply_gains(d: Daemon, new: ControllerParams, struct: Any = None) -> None:
+    """Hand `new` (its `pz_ctrl_params` if already built) to the loop; BUSY while the
+    previous change is not applied yet."""
     check_retune(d)
-    struct = d.ctrl.params_struct(new)
+    struct = d.ctrl.params_struct(new) if struct is None else struct
     if not d.loop.set_params(struct):
         raise ProtocolError(Code.BUSY, "the previous controller change is not applied yet")
     d.retune = Retune(d.cp, new)
@@ -100,8 +101,8 @@ def set_controller(d: Daemon, params: Params, frames: Frames) -> dict[str, Any]:
                                        f"change the controller while holding")
     new = _gains(d, params)
     try:
-        d.ctrl.params_struct(new)
+        struct = d.ctrl.params_struct(new)
     except (ParamError, core.CoreError) as exc:
         raise ProtocolError(Code.BAD_PARAMS, str(exc)) from None
-    apply_gains(d, new)
+    apply_gains(d, new, struct)
     return new.to_dict()

@@ -53,9 +53,9 @@ def restore_after_excite(d: Daemon) -> None:
     d.excite = None
 
 
-def _volts(d: Daemon, sig: str, settle: float) -> tuple[np.ndarray, int]:
-    """The voltages a tick (V): a ramp from the held voltage, `settle` s there, the signal;
-    and the length of that prefix."""
+def _volts(d: Daemon, sig: str, settle: float, start: int) -> tuple[np.ndarray, int]:
+    """The voltages a tick (V) from tick `start`: a ramp from the held voltage, `settle` s
+    there, the signal; and the length of that prefix."""
     cp = d.cp
     ref = references.make(SIGNALS[sig])
     n = int(round(ref.duration * d.rate))
@@ -65,7 +65,7 @@ def _volts(d: Daemon, sig: str, settle: float) -> tuple[np.ndarray, int]:
                                         f"voltage limits {cp.u_min:g}-{cp.u_max:g} V")
     u = np.clip(u, cp.u_min, cp.u_max)      # the signals' ends round to 1e-17 V
     # from the voltage the open law will hold (the model inverse of the held setpoint)
-    s0 = d.loop.setpoint_state(start_tick(d))
+    s0 = d.loop.setpoint_state(start)
     u_hold = core.curve_inverse(d.ctrl.model.curve, float(s0[0]), strict=False)
     n_ramp = max(1, int(abs(u[0] - u_hold) / APPROACH_RATE * d.rate))
     pre = np.concatenate([np.linspace(u_hold, u[0], n_ramp),
@@ -88,13 +88,14 @@ def excite(d: Daemon, params: Params, frames: Frames) -> dict[str, Any]:
     settle = number(params, "settle", 1.0)
     if not 0.0 <= settle <= MAX_SETTLE:
         raise ProtocolError(Code.BAD_PARAMS, f"settle must be 0-{MAX_SETTLE:g} s")
-    volts, prefix = _volts(d, sig, settle)
+    start = start_tick(d)
+    volts, prefix = _volts(d, sig, settle, start)
     x = d.ctrl.model.curve(volts)           # the cubic, evaluated on the whole array
     zeros = np.zeros_like(x)
     old = d.cp
     apply_gains(d, dataclasses.replace(old, kind="open", hysteresis_compensation=False))
     t = d.registry.new("excite", x, zeros, zeros)
     d.excite = ExciteRun(t, old)
-    out = queue(d, t, start_tick(d))
+    out = queue(d, t, start)
     out.update(prefix=prefix, signal=sig)
     return out
