@@ -2,10 +2,9 @@
 so it must not load ZeroMQ, the C core or pyserial."""
 
 import json
-import subprocess
-import sys
-import tempfile
 from pathlib import Path
+
+from helpers import python_c
 
 
 HEAVY = ("zmq", "piezod._core", "serial", "matplotlib", "scipy")
@@ -17,8 +16,7 @@ def loaded_after(*argv: str) -> dict:
             f"rc = piezod.cli.main({list(argv)!r})\n"
             f"heavy = [m for m in {HEAVY!r} if m in sys.modules]\n"
             "print(json.dumps({'rc': rc, 'heavy': heavy}))")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
-                       cwd=tempfile.gettempdir())
+    r = python_c(code, timeout=120)
     assert r.returncode == 0, r.stderr
     return json.loads(r.stdout.splitlines()[-1])
 

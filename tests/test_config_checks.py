@@ -1,8 +1,6 @@
 """The configuration's cross-checks: endpoints that cannot both bind, removed keys, checks that
 read derived values, and constants taken from their one source."""
 
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -11,6 +9,7 @@ from piezod.daemon.config import SCHEMA, ConfigError, parse_config
 from piezod.daemon.config.checks import bind_address
 from piezod.hw.apt.codec import VOLTAGE_LIMITS
 from piezod.params import CONTROLLER_KINDS
+from helpers import python_c
 
 ROOT = Path(__file__).resolve().parent.parent
 APT = '[daemon]\nbackend = "apt"\n[apt]\nkpz101 = "29000001"\nksg101 = "59000001"\n'
@@ -99,5 +98,5 @@ def test_checking_a_file_does_not_load_the_compiled_core():
     code = ("import sys; from piezod.daemon.config import load_config; "
             f"load_config({str(ROOT / 'systemd' / 'piezod.toml.example')!r}); "
             "assert 'piezod._core' not in sys.modules, 'the core was loaded'")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    r = python_c(code)            # from a neutral directory: the installed package, not the tree
     assert r.returncode == 0, r.stderr
