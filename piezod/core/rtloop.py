@@ -272,11 +272,6 @@ class RtLoop:
         return State(self.L.state)
 
     @property
-    def running(self) -> bool:
-        """Closed loop (an int compare: the APT I/O thread asks this on every write)."""
-        return self.L.state == lib.PZ_STATE_RUNNING
-
-    @property
     def rt_status(self) -> int:
         """PZ_RT_* bits of the real-time settings (known once the loop has ticked)."""
         return int(self.L.rt_status)

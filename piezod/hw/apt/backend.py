@@ -32,9 +32,10 @@ import time
 from typing import Any
 
 from piezod.core.mailbox import BACKEND_ERROR, Mailbox, now_ns
+from piezod.core.rtloop import State
 from piezod.hw.apt import codec
 from piezod.hw.apt.codec import MsgId
-from piezod.hw.apt.connect import Connector
+from piezod.hw.apt.connect import Connector, make_link
 from piezod.hw.apt.devices import AptDeviceError, AptLink, Kpz101, Ksg101
 from piezod.hw.apt.link_budget import LinkBudget
 from piezod.hw.apt.output import HvOutput
@@ -82,6 +83,7 @@ class AptBackend(Backend):
         self._meter = RateMeter()
 
     # ------------------------------------------------------------------ set-up
+    _link = staticmethod(make_link)                # `piezod safe-off` opens its link with it
 
     @property
     def notes(self) -> list[str]:
@@ -221,7 +223,7 @@ class AptBackend(Backend):
         P = self.loop.period_ns
         pipe = self.pipeline
         last_useq = -1
-        self._meter.update(time.monotonic(), self._io_counts)
+        self._meter.update(time.monotonic(), self._io_counts())
         k = (now_ns() - t0) // P + 1
         t_write = t0 + k * P + WRITE_OFFSET
         t_req = pipe.first_request(t0 + k * P)
@@ -232,10 +234,10 @@ class AptBackend(Backend):
                 if now >= t_write:
                     u, useq = self.mailbox.take()      # the voltage this tick left
                     if self.kpz is not None:
-                        new = useq != last_useq
-                        self.output.drive(self.kpz, u, new, self.loop.running,
-                                          self.reason is not None)
-                        self.counts["writes"] += new
+                        running = self.loop.state_code == State.RUNNING
+                        if self.output.drive(self.kpz, u, useq != last_useq, running,
+                                             self.reason is not None):
+                            self.counts["writes"] += 1
                         last_useq = useq
                     t_write += P
                 if self._zero.is_set() and self.ksg is not None:
@@ -294,6 +296,6 @@ class AptBackend(Backend):
         one-second windows."""
         if (self.kpz is None or self.ksg is None) and self.connector.due(now):
             self._reconnect()
-        rates = self._meter.update(now, self._io_counts)
+        rates = self._meter.update(now, self._io_counts())
         if rates is not None:
             self._rates = {**rates, "round_trip_ms": self.pipeline.rt_est / 1e6}

@@ -16,7 +16,7 @@ class HvOutput:
     def clip(self, u: float) -> float:
         return min(max(u, 0.0), self.voltage_limit)
 
-    def drive(self, kpz: Kpz101, u: float, new: bool, running: bool, faulted: bool) -> None:
+    def drive(self, kpz: Kpz101, u: float, new: bool, running: bool, faulted: bool) -> bool:
         """One tick's voltage out (sent when `new`); enabled when the loop starts running
         (never while faulted), disabled when it is stopped at the safe voltage.  Whether a
         voltage was written."""
@@ -30,6 +30,7 @@ class HvOutput:
         if self.on and not running and u <= self.safe_u + 1e-6:
             kpz.enable(False)
             self.on = False
+        return new
 
     def shut(self, kpz: Kpz101, u: float) -> None:
         """The last (safe) voltage out and the output disabled, at shutdown."""

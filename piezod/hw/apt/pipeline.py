@@ -9,8 +9,6 @@ out before the last reply is in (the link is full duplex; the device answers in 
 
 from __future__ import annotations
 
-from typing import Callable
-
 import collections
 
 from piezod.hw.apt.link_budget import LinkBudget
@@ -72,15 +70,13 @@ class RateMeter:
         self.window = window
         self.start: tuple[float, dict[str, int]] | None = None
 
-    def update(self, now: float, counts: Callable[[], dict[str, int]]) -> dict[str, float] | None:
-        """The rates of the counters `counts()` reads since the window began, once it is over
-        (else None, and `counts` is not called: this runs on every pass of the I/O thread)."""
+    def update(self, now: float, counts: dict[str, int]) -> dict[str, float] | None:
+        """The rates of `counts` since the window began, once it is over (else None)."""
         if self.start is None:
-            self.start = (now, counts())
+            self.start = (now, dict(counts))
             return None
         t, c0 = self.start
         if now - t < self.window:
             return None
-        c = counts()
-        self.start = (now, c)
-        return {k: (c[k] - c0[k]) / (now - t) for k in c}
+        self.start = (now, dict(counts))
+        return {k: (counts[k] - c0[k]) / (now - t) for k in counts}
