@@ -28,6 +28,7 @@
 #define PZ_FLAG_SAT_HIGH 1
 #define PZ_FLAG_SAT_LOW 2
 #define PZ_FLAG_SLEW 4
+#define PZ_FLAG_ENVELOPE 8      /* the loop's envelope cut the setpoint or the output (loop only) */
 
 /* ---- voltage -> displacement curve (paper 2.2.1): x = p1 u^3 + p2 u^2 + p3 u + p4 ---- */
 typedef struct {
@@ -256,8 +257,28 @@ int pz_run_open(pz_plant *pl, const double *u, long n, double *x_meas, double *x
 typedef struct {
     int (*read)(void *ctx, double *x);   /* position, m; 0 = ok */
     int (*write)(void *ctx, double u);   /* voltage, V; 0 = ok */
+    /* optional: the voltage the actuator is at, as the device reports it (V); 0 = known.
+     * Outside closed loop the loop ramps from it, so a device that was reset, replugged or
+     * left enabled by someone else never sees a step.  NULL: what was last written. */
+    int (*readback)(void *ctx, double *u);
     void *ctx;
 } pz_backend;
+
+/* The actuator's hard bounds, from the configuration, applied by the loop to every setpoint
+ * and every output whatever their source (trajectory, move, hold, ramp, enable, fault,
+ * shutdown).  A value outside a range only moves back towards it (a setpoint may start
+ * outside, at rest at 0 V), and never faster than the rate limit: no step, by construction. */
+typedef struct {
+    double x_min, x_max;     /* setpoint range, m */
+    double v_max;            /* setpoint speed, m/s: a larger change in one tick is cut */
+    double u_min, u_max;     /* output range, V */
+    double slew;             /* output slew, V/s */
+} pz_envelope;
+/* PZ_OK if the bounds are finite, ordered and the rates positive */
+int pz_envelope_check(const pz_envelope *e);
+/* `want` bounded against `last`: into [lo, hi] (never farther out than last), within
+ * `step` of last; a non-finite want gives last.  *cut is set when it was changed. */
+double pz_bound(double want, double last, double lo, double hi, double step, int *cut);
 
 typedef struct {
     const double *x, *x1, *x2;   /* m, m/s, m/s^2, one sample per tick (owner-owned) */
@@ -271,8 +292,9 @@ typedef struct {
     long long period_ns;
     int overrun_limit;           /* consecutive late ticks that fault */
     double x_min, x_max;         /* plausible sensor range, m */
-    double safe_u;               /* safe voltage, V */
-    double ramp_rate;            /* V/s towards the safe voltage */
+    double safe_u;               /* safe voltage, V (inside env's output range) */
+    double ramp_rate;            /* V/s towards the safe voltage (env.slew bounds it too) */
+    pz_envelope env;             /* hard bounds on every setpoint and output */
     int rt_priority;             /* SCHED_FIFO priority, 0 = do not ask */
     int rt_mlock, rt_cpu;        /* mlockall if 1; CPU to pin to, -1 = none */
     long long spin_ns;           /* busy-wait this long before each deadline, 0 = sleep to it */
@@ -291,6 +313,8 @@ typedef struct {
     long long traj_withdrawn_id;     /* last trajectory taken back from the mailbox unplayed
                                       * (hold, enable, fault, shutdown) */
     double x_hold, u;
+    double xd_last;              /* the last setpoint, as the envelope let it through, m */
+    long long setpoint_cuts, output_cuts;   /* ticks the envelope changed either */
     int enable_status;           /* PZ_OK, or pz_ctrl_init's refusal of the last enable */
     int params_status;           /* PZ_OK, or pz_ctrl_retune's refusal of the last retune */
     /* owner -> loop */
@@ -333,7 +357,15 @@ typedef struct {
     long long u_seq;             /* voltages left */
     long long seen_seq;          /* the loop's own */
     int stale, stale_limit;
+    double u_actual;             /* the voltage the device is at, V (I/O thread -> loop) */
+    long long u_actual_seq;      /* voltages posted so far */
+    long long seen_actual_seq;   /* the loop's own: a posting is taken once */
 } pz_mailbox;
+/* The device's voltage as read back or last written with its output on (0 when off), V;
+ * the loop takes each posting once (readback fails until a new one comes), so a silent I/O
+ * thread leaves the loop ramping from its own last voltage */
+void pz_mailbox_post_actual(pz_mailbox *mb, double u);
+int pz_mailbox_readback(void *mb, double *u);
 void pz_mailbox_post(pz_mailbox *mb, double x);
 void pz_mailbox_set_error(pz_mailbox *mb, int error);
 /* the newest voltage and its sequence number */

@@ -13,7 +13,8 @@
 #include "piezod_core.h"
 
 _Static_assert(PZ_REC_TRAJ + 1 == PZ_REC_FIELDS, "PZ_REC_* name every column of a record");
-_Static_assert((PZ_FLAG_SAT_HIGH | PZ_FLAG_SAT_LOW | PZ_FLAG_SLEW) <= PZ_REC_FLAG_MASK &&
+_Static_assert((PZ_FLAG_SAT_HIGH | PZ_FLAG_SAT_LOW | PZ_FLAG_SLEW | PZ_FLAG_ENVELOPE)
+                   <= PZ_REC_FLAG_MASK &&
                PZ_REC_FLAG_MASK < (1 << PZ_REC_STATE_SHIFT) &&
                PZ_STATE_DONE <= PZ_REC_STATE_MASK &&
                (PZ_REC_STATE_MASK << PZ_REC_STATE_SHIFT) < (1 << PZ_REC_FAULT_SHIFT) &&
@@ -102,6 +103,48 @@ int pz_mailbox_read(void *ctx, double *x)
     return s > 0 ? 0 : PZ_BACKEND_STALE;
 }
 
+void pz_mailbox_post_actual(pz_mailbox *mb, double u)
+{
+    __atomic_store(&mb->u_actual, &u, __ATOMIC_RELAXED);
+    __atomic_fetch_add(&mb->u_actual_seq, 1, __ATOMIC_RELEASE);
+}
+
+int pz_mailbox_readback(void *ctx, double *u)
+{
+    pz_mailbox *mb = ctx;
+    long long s = __atomic_load_n(&mb->u_actual_seq, __ATOMIC_ACQUIRE);
+    if (s == mb->seen_actual_seq)       /* nothing new: the loop goes on from its own */
+        return PZ_BACKEND_STALE;
+    mb->seen_actual_seq = s;
+    __atomic_load(&mb->u_actual, u, __ATOMIC_RELAXED);
+    return 0;
+}
+
+int pz_envelope_check(const pz_envelope *e)
+{
+    return (isfinite(e->x_min) && isfinite(e->x_max) && e->x_min < e->x_max &&
+            isfinite(e->v_max) && e->v_max > 0.0 && isfinite(e->u_min) &&
+            isfinite(e->u_max) && e->u_min < e->u_max && isfinite(e->slew) && e->slew > 0.0)
+               ? PZ_OK : PZ_EINVAL;
+}
+
+double pz_bound(double want, double last, double lo, double hi, double step, int *cut)
+{
+    double v = isfinite(want) ? want : last;
+    double a = last < lo ? last : lo, b = last > hi ? last : hi;   /* never farther out */
+    if (v < a)
+        v = a;
+    else if (v > b)
+        v = b;
+    if (v > last + step)
+        v = last + step;
+    else if (v < last - step)
+        v = last - step;
+    if (!(v == want))
+        *cut = 1;
+    return v;
+}
+
 int pz_mailbox_write(void *ctx, double u)
 {
     pz_mailbox *mb = ctx;
@@ -114,7 +157,9 @@ int pz_loop_init(pz_loop *L)
 {
     if (L->period_ns <= 0 || !L->ctrl || !L->ring || L->cap < 2 || !L->backend.read ||
         !L->backend.write || L->overrun_limit < 1 || !(L->ramp_rate > 0.0) ||
-        L->spin_ns < 0 || L->spin_ns >= L->period_ns)
+        L->spin_ns < 0 || L->spin_ns >= L->period_ns || pz_envelope_check(&L->env) != PZ_OK ||
+        !(L->safe_u >= L->env.u_min && L->safe_u <= L->env.u_max) || !isfinite(L->ctrl->u) ||
+        !isfinite(L->ctrl->fx.z[0]))
         return PZ_EINVAL;
     L->seq = L->tick = 0;
     L->state = PZ_STATE_IDLE;
@@ -130,7 +175,8 @@ int pz_loop_init(pz_loop *L)
     L->enable_status = L->params_status = PZ_OK;
     memset(&L->active, 0, sizeof L->active);
     L->u = L->ctrl->u;
-    L->x_hold = L->ctrl->fx.z[0];
+    L->x_hold = L->xd_last = L->ctrl->fx.z[0];
+    L->setpoint_cuts = L->output_cuts = 0;
     return PZ_OK;
 }
 
@@ -203,10 +249,11 @@ static void fault(pz_loop *L, int why)
     }
 }
 
-/* toward the safe voltage at ramp_rate */
+/* toward the safe voltage at ramp_rate (and never faster than the envelope's slew) */
 static double ramp_to_safe(const pz_loop *L, double T)
 {
-    double step = L->ramp_rate * T, d = L->safe_u - L->u;
+    double rate = L->ramp_rate < L->env.slew ? L->ramp_rate : L->env.slew;
+    double step = rate * T, d = L->safe_u - L->u;
     return fabs(d) <= step ? L->safe_u : L->u + (d > 0 ? step : -step);
 }
 
@@ -234,7 +281,7 @@ static void take_requests(pz_loop *L, double x)
         L->enable_status = pz_ctrl_init(L->ctrl, &L->ctrl->p, L->ctrl->T, x, L->u);
         if (L->enable_status == PZ_OK) {
             /* a fresh start: nothing from before plays on, and what is dropped is reported */
-            L->x_hold = x;
+            L->x_hold = L->xd_last = x;
             if (L->active.n > 0)
                 L->traj_done_id = L->active.id;
             L->active.n = 0;
@@ -311,6 +358,7 @@ long long pz_loop_run(pz_loop *L)
 
         double xd = L->x_hold, xd1 = 0.0, xd2 = 0.0;
         long long tid = 0;   /* the trajectory this tick's setpoint came from */
+        int ended = 0;
         if (L->active.n > 0) {
             tid = L->active.id;
             long i = (long)L->traj_index;
@@ -318,20 +366,44 @@ long long pz_loop_run(pz_loop *L)
             xd1 = L->active.x1[i];
             xd2 = L->active.x2[i];
             if (++L->traj_index >= L->active.n) {
-                L->x_hold = xd;
+                ended = 1;
                 L->traj_done_id = L->active.id;
                 L->active.n = 0;
             }
         }
+        /* the envelope: whatever the source, the setpoint neither leaves the range nor
+         * moves faster than v_max; a cut setpoint is followed at rest */
+        int cut_x = 0, cut_u = 0;
+        xd = pz_bound(xd, L->xd_last, L->env.x_min, L->env.x_max, L->env.v_max * T, &cut_x);
+        if (cut_x) {
+            xd1 = (xd - L->xd_last) / T;
+            xd2 = 0.0;
+            L->setpoint_cuts++;
+        }
+        if (ended)
+            L->x_hold = xd;
+        L->xd_last = xd;
         double u;
         if (L->state == PZ_STATE_RUNNING) {
             u = pz_ctrl_step(L->ctrl, x, xd, xd1, xd2);
+            double uc = u;
+            u = pz_bound(uc, L->u, L->env.u_min, L->env.u_max, L->env.slew * T, &cut_u);
+            if (cut_u)
+                pz_ctrl_set_applied(L->ctrl, u);    /* the law knows what was applied */
         } else {
-            u = ramp_to_safe(L, T);
+            /* outside closed loop, from the voltage the device reports it is at */
+            double ua;
+            if (L->backend.readback && L->backend.readback(L->backend.ctx, &ua) == 0 &&
+                isfinite(ua))
+                L->u = ua;
+            u = pz_bound(ramp_to_safe(L, T), L->u, L->env.u_min, L->env.u_max,
+                         L->env.slew * T, &cut_u);
             pz_ctrl_set_applied(L->ctrl, u);
             if (L->state == PZ_STATE_SHUTDOWN && u == L->safe_u)
                 L->state = PZ_STATE_DONE;
         }
+        if (cut_u)
+            L->output_cuts++;
         if (L->backend.write(L->backend.ctx, u) != 0)
             fault(L, PZ_FAULT_BACKEND);
         L->u = u;
@@ -350,7 +422,8 @@ long long pz_loop_run(pz_loop *L)
         r[PZ_REC_P_EST] = L->ctrl->p_est;
         r[PZ_REC_LATE] = late * 1e-9;
         r[PZ_REC_COMPUTE] = (done - wake) * 1e-9;
-        r[PZ_REC_FLAGS] = (double)(L->ctrl->flags | (L->state << PZ_REC_STATE_SHIFT)
+        r[PZ_REC_FLAGS] = (double)(L->ctrl->flags | ((cut_x | cut_u) ? PZ_FLAG_ENVELOPE : 0)
+                                   | (L->state << PZ_REC_STATE_SHIFT)
                                    | (L->fault << PZ_REC_FAULT_SHIFT));
         r[PZ_REC_TRAJ] = (double)tid;
         __atomic_store_n(&L->seq, L->seq + 1, __ATOMIC_RELEASE);

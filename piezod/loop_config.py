@@ -3,9 +3,36 @@ where the configuration schema takes its defaults from (no core needed to read t
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
-__all__ = ["LoopConfig"]
+__all__ = ["LoopConfig", "Envelope"]
+
+
+@dataclass(frozen=True)
+class Envelope:
+    """The actuator's hard bounds, which the C loop applies to every setpoint and every
+    output whatever their source (pz_envelope): setpoint range (m) and speed (m/s), output
+    range (V) and slew (V/s).  A value outside a range only moves back towards it, at the
+    rate limit; a client may tighten the controller's limits inside these, never widen them.
+    The defaults are the configuration's [limits] defaults."""
+
+    x_min: float = 0.5e-6           # m
+    x_max: float = 37.5e-6          # m
+    v_max: float = 1e-3             # m/s
+    u_min: float = 0.0              # V
+    u_max: float = 150.0            # V
+    slew: float = 1e4               # V/s
+
+    def widened(self, u_min: float, u_max: float, slew: float) -> str | None:
+        """What in output limits (V, V, V/s) asked of a controller would widen these (a
+        message naming it), or None."""
+        if u_min < self.u_min:
+            return f"u_min {u_min:g} V is below the configured limits.u_min {self.u_min:g} V"
+        if u_max > self.u_max:
+            return f"u_max {u_max:g} V is above the configured limit of {self.u_max:g} V"
+        if slew > self.slew:
+            return f"slew {slew:g} V/s is above the configured limits.slew {self.slew:g} V/s"
+        return None
 
 
 @dataclass(frozen=True)
@@ -25,3 +52,4 @@ class LoopConfig:
     rt_cpu: int = -1
     spin: float = 0.0               # busy-wait before each deadline, s (0 = sleep to it)
     keep_awake: bool = False        # keep rt_cpu from going idle (piezod.core.awake)
+    envelope: Envelope = field(default_factory=Envelope)   # hard bounds (m, m/s, V, V/s)

@@ -39,8 +39,10 @@ def until(pred, timeout=10.0, what="", d=None):
 
 @pytest.fixture(scope="module")
 def d(tmp_path_factory):
+    # position limits that admit the excitation signals' 0-150 V (-2.60 to 41.04 um)
     cfg = parse_config("").override(**{"daemon.runtime_dir": str(tmp_path_factory.mktemp("rt")),
-                                       "daemon.rate": RATE})
+                                       "daemon.rate": RATE, "limits.x_min": -2.6e-6,
+                                       "limits.x_max": 41.04e-6})
     daemon = Daemon(DaemonConfig.from_config(cfg))
     daemon.start_loop()
     yield daemon

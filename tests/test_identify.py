@@ -143,10 +143,13 @@ def test_identify_cli_refuses_bad_files_with_exit_2(tmp_path):
     assert not (tmp_path / "m.toml").exists()
 
 
+ID_LIMITS = ("--set", "limits.x_min=-2.6 um", "--set", "limits.x_max=41.04 um")   # admit 0-150 V
+
+
 def test_excite_through_a_real_daemon_applies_the_signal_in_open_loop(tmp_path):
     from piezod.offline.excite import excite_daemon
 
-    proc = start_sim_daemon(tmp_path)
+    proc = start_sim_daemon(tmp_path, *ID_LIMITS)
     try:
         with Client(runtime_dir=tmp_path) as c:
             before = c.call("get_controller")
@@ -169,7 +172,7 @@ def test_excite_through_a_real_daemon_applies_the_signal_in_open_loop(tmp_path):
 
 
 def test_interrupted_excitation_disables_the_output(tmp_path):
-    proc = start_sim_daemon(tmp_path)
+    proc = start_sim_daemon(tmp_path, *ID_LIMITS)
     try:
         # Ctrl-C's default action for the child, whatever this run inherited: a shell runs a
         # background job with SIGINT ignored, and Python then leaves it ignored

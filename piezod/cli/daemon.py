@@ -22,6 +22,7 @@ def _run_config(a: argparse.Namespace):
     if not a.config and not a.sim:
         raise CliError("say which plant: --sim for the simulated one, or --config FILE")
     cfg = load_config(a.config) if a.config else parse_config("", "<defaults>")
+    cfg = cfg.with_settings(a.set or [])
     return cfg.override(**{
         "daemon.backend": "sim" if a.sim else None, "daemon.rate": a.rate,
         "daemon.runtime_dir": a.runtime_dir, "sim.plant": a.plant, "sim.noise": a.noise,
@@ -129,6 +130,9 @@ def _add_run(sub) -> None:
     r = sub.add_parser("run", help="run the daemon (flags override --config)")
     r.add_argument("--config", metavar="FILE", help="configuration file (TOML)")
     r.add_argument("--sim", action="store_true", help="on the simulated plant")
+    r.add_argument("--set", action="append", metavar="TABLE.KEY=VALUE",
+                   help="a configuration value over the file's, as the file would give it "
+                        "(repeatable), e.g. --set 'limits.x_min=-3 um'")
     r.add_argument("--rate", type=positive(float, "--rate"), help="loop rate, Hz (default 1000)")
     r.add_argument("--plant", help="simulated plant: preset or model file (default pk4fyc2)")
     r.add_argument("--controller", choices=CONTROLLER_KINDS)

@@ -27,6 +27,7 @@ class Mailbox:
         self._seq = ffi.new("long long *")         # take()'s out-parameter, allocated once
         self.c_read = ffi.addressof(lib, "pz_mailbox_read")
         self.c_write = ffi.addressof(lib, "pz_mailbox_write")
+        self.c_readback = ffi.addressof(lib, "pz_mailbox_readback")
         self.c_ctx = self._mb
 
     def post(self, x: float) -> None:
@@ -37,6 +38,11 @@ class Mailbox:
         """The newest voltage the loop left (V) and its sequence number."""
         u = lib.pz_mailbox_take(self._mb, self._seq)
         return u, int(self._seq[0])
+
+    def post_actual(self, u: float) -> None:
+        """The voltage the device is at (V): read back, or last written with its output on
+        (0 with it off).  Outside closed loop the loop ramps from it."""
+        lib.pz_mailbox_post_actual(self._mb, u)
 
     def set_error(self, code: int) -> None:
         """BACKEND_ERROR makes the loop's reads fail (a backend fault); 0 clears it."""

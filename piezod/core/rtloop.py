@@ -123,10 +123,19 @@ class RtLoop:
         L.spin_ns = int(round(cfg.spin * 1e9))
         L.backend.read = backend.c_read
         L.backend.write = backend.c_write
+        L.backend.readback = backend.c_readback if backend.c_readback is not None else ffi.NULL
         L.backend.ctx = backend.c_ctx
+        env = cfg.envelope
+        L.env.x_min, L.env.x_max, L.env.v_max = env.x_min, env.x_max, env.v_max
+        L.env.u_min, L.env.u_max, L.env.slew = env.u_min, env.u_max, env.slew
         L.ctrl = ctrl.struct
         L.ring = ffi.cast("double *", ffi.from_buffer(self.ring))
         L.cap = cap
+        if lib.pz_envelope_check(ffi.addressof(L, "env")) != lib.PZ_OK:
+            raise CoreError(f"the envelope {env} is not finite, ordered and positive")
+        if not env.u_min <= cfg.safe_u <= env.u_max:
+            raise CoreError(f"the safe voltage {cfg.safe_u:g} V is outside the envelope's "
+                            f"{env.u_min:g}-{env.u_max:g} V")
         if lib.pz_loop_init(L) != lib.PZ_OK:
             raise CoreError("loop configuration refused by the C core")
         self.L = L
@@ -317,6 +326,11 @@ class RtLoop:
         if tid in arrays and L.traj_done_id != tid and at_tick >= L.active_start:
             return _sample(arrays[tid], at_tick - int(L.active_start))
         return float(L.x_hold), 0.0, 0.0
+
+    def envelope_cuts(self) -> dict[str, int]:
+        """Ticks at which the envelope (LoopConfig.envelope) cut the setpoint or the output:
+        0 unless something upstream of the loop asked for more than the limits allow."""
+        return {"setpoint_cuts": int(self.L.setpoint_cuts), "output_cuts": int(self.L.output_cuts)}
 
     @property
     def capacity(self) -> int:

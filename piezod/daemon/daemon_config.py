@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from piezod.core.rtloop import LoopConfig
+from piezod.loop_config import Envelope
 from piezod.params import ControllerParams
 from piezod.paths import default_runtime_dir
 from piezod.trajectory import Limits
@@ -54,12 +55,18 @@ class DaemonConfig:
     def from_config(cls, cfg: "Config") -> "DaemonConfig":
         """From a validated configuration file (piezod.daemon.config), SI units throughout."""
         g = cfg.get
+        u_max = g("limits.u_max")
+        if g("daemon.backend") == "apt":
+            u_max = min(u_max, g("apt.voltage_limit"))
+        env = Envelope(x_min=g("limits.x_min"), x_max=g("limits.x_max"), v_max=g("limits.v_max"),
+                       u_min=g("limits.u_min"), u_max=u_max, slew=g("limits.slew"))
         loop = LoopConfig(rate=g("daemon.rate"), overrun_limit=g("safety.overrun_limit"),
                           sensor_min=g("safety.sensor_min"), sensor_max=g("safety.sensor_max"),
                           safe_u=g("safety.safe_voltage"), ramp_rate=g("safety.ramp_rate"),
                           ring_seconds=g("telemetry.ring"), rt_priority=g("realtime.priority"),
                           rt_mlock=g("realtime.mlock"), rt_cpu=g("realtime.cpu"),
-                          spin=g("realtime.spin"), keep_awake=g("realtime.keep_awake"))
+                          spin=g("realtime.spin"), keep_awake=g("realtime.keep_awake"),
+                          envelope=env)
         rd = g("daemon.runtime_dir")
         return cls(runtime_dir=Path(rd) if rd else default_runtime_dir(), name=g("daemon.name"),
                    backend=g("daemon.backend"), plant=g("sim.plant"), noise=g("sim.noise"),

@@ -1,7 +1,8 @@
 """What the loop reads positions from and writes voltages to, seen only through this interface.
 
 A backend gives the C loop a read and a write function with their context (cffi pointers:
-`c_read`, `c_write`, `c_ctx`) and has a life cycle around the loop's:
+`c_read`, `c_write`, `c_ctx`, and optionally `c_readback`: the voltage the device is at,
+which the loop ramps from outside closed loop) and has a life cycle around the loop's:
 configure() -> (x0 m, u0 V) before the loop exists; activate() once it runs; deactivate() when
 it has stopped; close().  `status()` reports what the backend knows (rates, link, errors);
 `request_zero()` zeroes the sensor where it has one (`has_zero`).
@@ -19,6 +20,7 @@ class Backend:
     c_read: Any
     c_write: Any
     c_ctx: Any
+    c_readback: Any = None       # optional: the voltage the device reports it is at (V)
 
     def configure(self) -> tuple[float, float]:
         raise NotImplementedError

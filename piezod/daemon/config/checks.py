@@ -214,6 +214,9 @@ def check_position_reach(cfg: Config, add: Add, bad: set[str]) -> None:
         return
     lim = cfg.values["limits"]
     lo, hi = c(lim["u_min"]), c(lim["u_max"])
+    # a limit given at the reach as printed (to 0.01 um) passes: 1e-3 of the travel
+    slack = 1e-3 * (hi - lo)
+    lo, hi = lo - slack, hi + slack
     if "limits.x_max" not in bad and lim["x_max"] > hi:
         add(("limits", "x_max"), f"{lim['x_max'] * 1e6:g} um is beyond what limits.u_max "
                                  f"reaches on the model's curve ({hi * 1e6:.2f} um at "

@@ -73,6 +73,34 @@ class Config:
             given[t].add(k)
         return _finish(values, given, self.path + " + command line", {}, problems)
 
+    def with_settings(self, settings: list[str]) -> "Config":
+        """A copy with `table.key=value` settings (the command line's --set) over the file:
+        the value as the file would have it (TOML, e.g. `2000`, `true`, `"-3 um"`; a bare word
+        such as `-3 um` is taken as a string), checked as the file's values are."""
+        flags: dict[str, Any] = {}
+        problems: list[Problem] = []
+        for item in settings:
+            dotted, eq, text = item.partition("=")
+            dotted = dotted.strip()
+            t, _, k = dotted.partition(".")
+            if not eq or t not in SCHEMA or k not in SCHEMA[t]:
+                what = ("expected table.key=value" if not eq else
+                        f"unknown table{_near(t, list(SCHEMA))}" if t not in SCHEMA else
+                        _unknown_key(t, k))
+                problems.append(Problem(None, dotted or item, what))
+                continue
+            try:
+                raw: Any = tomllib.loads(f"v = {text.strip()}")["v"]
+            except tomllib.TOMLDecodeError:
+                raw = text.strip()
+            try:
+                flags[dotted] = _value(SCHEMA[t][k], dotted, raw)
+            except ValueError as exc:
+                problems.append(Problem(None, dotted, str(exc)))
+        if problems:
+            raise ConfigError(self.path + " + --set", problems)
+        return self.override(**flags)
+
     @property
     def limits(self) -> Limits:
         lim = self.values["limits"]
