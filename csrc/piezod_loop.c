@@ -187,6 +187,8 @@ void pz_loop_request(pz_loop *L, int bits)
 
 int pz_loop_set_traj(pz_loop *L, const pz_traj *t)
 {
+    if (t->n < 1 || !t->x || !t->x1 || !t->x2)
+        return PZ_EINVAL;
     if (__atomic_load_n(&L->applied_seq, __ATOMIC_ACQUIRE) != L->pending_seq)
         return PZ_EINVAL;
     L->pending = *t;
@@ -313,8 +315,11 @@ static void take_requests(pz_loop *L, double x)
         if (L->active.n > 0)
             L->traj_done_id = L->active.id;   /* replaced */
         L->active = L->pending;
-        L->active_start = L->tick;
-        L->traj_index = 0;
+        /* on its own clock: taken late (the owner handed it over after its start tick), it
+         * plays from the sample of this tick, as planned, not from its first */
+        long long late = L->tick - L->active.start_tick;
+        L->active_start = L->active.start_tick;
+        L->traj_index = late < L->active.n ? late : L->active.n - 1;
         L->traj_id = L->active.id;
         __atomic_store_n(&L->applied_seq, L->applied_seq + 1, __ATOMIC_RELEASE);
     }

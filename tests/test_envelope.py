@@ -230,3 +230,23 @@ def _excite_refused(daemon, Code, ProtocolError):
         daemon.commands["excite"].handler(daemon, {"signal": "sine", "settle": 0.0}, [])
     assert e.value.code == Code.LIMIT and "limits.x_min" in str(e.value)
     assert len(daemon.registry) == n and daemon.cp.kind == "smcpe-pid"
+
+
+def test_a_trajectory_handed_over_after_its_start_tick_plays_on_its_own_clock(running):
+    # planned to start 200 ticks ago (the owner was late): it plays from the sample of the
+    # present tick, as planned, not from its first
+    loop = running
+    n = 1000
+    x = 10e-6 + np.arange(n) * 0.5e-6 / RATE * 1000 / n     # a slow line from the hold
+    v = np.full(n, 0.5e-6)
+    start = loop.tick - 200
+    seq0 = loop.seq
+    assert loop.queue(x, v, np.zeros(n), start, 7)
+    until(lambda: loop.L.traj_id == 7, what="taken")
+    _, index, _, active_start = loop.progress()
+    assert active_start == start and index >= 200
+    until(lambda: loop.L.traj_done_id == 7, what="done")
+    r = rows_from(loop, seq0)
+    played = r[r[:, COL["traj"]] == 7]
+    assert played[0, COL["x_d"]] >= x[200] - 1e-15      # not x[0]: the missed ticks skipped
+    assert len(played) <= n - 200
