@@ -55,6 +55,7 @@ def _cmd_trajectory(a: argparse.Namespace) -> int:
 
 
 def _cmd_record(a: argparse.Namespace) -> int:
+    # a RecordError (missing directory, full disk) is a PiezodError: one line, status 2
     with client(a) as c:
         path = c.record(a.seconds, a.file)
     print(f"recorded {a.seconds:g} s to {path}")
@@ -97,9 +98,14 @@ def _add_trajectory(sub) -> None:
 
 
 def _add_record(sub) -> None:
-    rc = sub.add_parser("record", help="record telemetry to an npz file")
+    rc = sub.add_parser("record", help="record telemetry to an npz file",
+                        description="Record every tick's telemetry to FILE (.npz appended if "
+                        "it has another suffix). The file is written whole or not at all: a "
+                        "missing directory is refused before recording, and a failed write "
+                        "(a full disk) leaves no file and an older FILE as it was.")
     client_opts(rc)
-    rc.add_argument("--seconds", type=positive(float, "--seconds"), required=True)
+    rc.add_argument("--seconds", type=positive(float, "--seconds"), required=True,
+                    help="how long to record, s")
     rc.add_argument("file")
     rc.set_defaults(func=_cmd_record)
 

@@ -2,12 +2,15 @@
 
 All quantities SI (metres, seconds, volts).  Requests go over a DEALER socket with a
 timeout; after a timeout the socket is reopened (a daemon that restarted is reconnected to)
-and the request is retried with the same id, which the daemon does not execute twice.
+and the request is retried with the same id from the same ZeroMQ routing id (one random id
+per Client, kept across reopenings), so the daemon recognises the retry and does not execute
+it twice.
 """
 
 from __future__ import annotations
 
 import itertools
+import math
 import os
 import time
 from dataclasses import dataclass
@@ -18,24 +21,18 @@ import msgpack
 import numpy as np
 import zmq
 
-from piezod.protocol import array_frame, decode_reply, encode_request
+from piezod.client.recordfile import RecordError, record_target, save_npz
+from piezod.client.replies import BadReply, DaemonError, new_routing_id, read_reply
+from piezod.protocol import array_frame, encode_request
 from piezod.paths import default_runtime_dir, endpoints
 from piezod.errors import PiezodError
 
-__all__ = ["ClientError", "Client", "DaemonError", "DaemonTimeout", "TelemetryBlock",
-           "TrajectoryResult"]
+__all__ = ["BadReply", "ClientError", "Client", "DaemonError", "DaemonTimeout", "RecordError",
+           "TelemetryBlock", "TrajectoryResult"]
 
 
 class ClientError(PiezodError, ValueError):
     """The client's own arguments are wrong (before anything is sent)."""
-
-
-class DaemonError(PiezodError, RuntimeError):
-    """The daemon answered with an error {code, name, message}."""
-
-    def __init__(self, code: int, name: str, message: str) -> None:
-        super().__init__(f"{name} ({code}): {message}")
-        self.code, self.name, self.message = code, name, message
 
 
 class DaemonTimeout(PiezodError, TimeoutError):
@@ -106,6 +103,7 @@ class Client:
         self.ctx = zmq.Context.instance()
         self._ids = itertools.count(1)
         self._prefix = f"{os.getpid()}-{id(self):x}-"
+        self.routing_id = new_routing_id()     # kept by every socket this client opens
         self.sock: zmq.Socket | None = None
         self._open()
 
@@ -114,6 +112,7 @@ class Client:
             self.sock.close(0)
         self.sock = self.ctx.socket(zmq.DEALER)
         self.sock.setsockopt(zmq.LINGER, 0)
+        self.sock.setsockopt(zmq.ROUTING_ID, self.routing_id)
         self._secure(self.sock)
         self.sock.connect(self.endpoint)
 
@@ -135,7 +134,9 @@ class Client:
     # ------------------------------------------------------------------ requests
     def call(self, cmd: str, params: dict[str, Any] | None = None,
              frames: list[bytes] | None = None, timeout: float | None = None) -> Any:
-        """Send one command, return its result or raise DaemonError / DaemonTimeout."""
+        """Send one command, return its result or raise DaemonError / DaemonTimeout
+        (BadReply for an answer that is not the protocol's).  Each try waits `timeout` s
+        (default the client's); a retry sends the same request id from the same routing id."""
         rid = self._prefix + str(next(self._ids))
         msg = [encode_request(rid, cmd, params), *(frames or [])]
         wait = self.timeout if timeout is None else timeout
@@ -147,13 +148,9 @@ class Client:
                 left = deadline - time.monotonic()
                 if left <= 0 or not self.sock.poll(int(left * 1000) + 1):
                     break
-                rep = decode_reply(self.sock.recv_multipart()[0])
-                if rep.get("id") != rid:
-                    continue              # a late answer to an earlier, timed-out request
-                if rep.get("ok"):
-                    return rep.get("result")
-                err = rep.get("error", {})
-                raise DaemonError(err.get("code", 0), err.get("name", "?"), err.get("message", ""))
+                mine, result = read_reply(self.sock.recv_multipart(), rid, self.endpoint)
+                if mine:                  # else a late answer to an earlier, timed-out request
+                    return result
             self._open()                  # Lazy Pirate: a fresh socket, then retry
         raise DaemonTimeout(f"no answer to {cmd!r} from {self.endpoint} in {wait:g} s "
                             f"({self.retries + 1} tries)")
@@ -292,22 +289,35 @@ class Client:
             sub.close(0)
 
     def record(self, seconds: float, path: str | os.PathLike) -> Path:
-        """Record `seconds` of every tick's telemetry to an npz file: `data` (rows x
-        fields), `fields`, `units`, `rate` (Hz) and `gaps` (rows missed, 0 when complete)."""
+        """Record `seconds` (s) of every tick's telemetry to an npz file: `data` (rows x
+        fields), `fields`, `units`, `rate` (Hz) and `gaps` (rows missed, 0 when complete).
+        `.npz` is appended to a `path` with another suffix; the file written is returned.
+        The file is whole or not there: a directory that is missing or not writable is a
+        RecordError before anything is collected, and a write that fails (a full disk)
+        is a RecordError that leaves no file (piezod.client.recordfile)."""
         from piezod.records import RECORD_FIELDS
 
-        rate = float(self.hello()["rate_hz"])
-        want = int(round(seconds * rate))
+        if not (isinstance(seconds, (int, float)) and math.isfinite(seconds) and seconds > 0):
+            raise ClientError(f"seconds must be a positive number of seconds, got {seconds!r}")
+        target = record_target(path)
+        info = self.hello()
+        rate = info.get("rate_hz") if isinstance(info, dict) else None      # Hz
+        if not (isinstance(rate, (int, float)) and math.isfinite(rate) and rate > 0):
+            raise BadReply(f"{self.endpoint} gave rate_hz {rate!r}, not a positive rate")
+        rate = float(rate)
+        want = max(1, int(round(seconds * rate)))
         blocks, gaps, have = [], 0, 0
-        for b in self.subscribe(timeout=max(2.0, self.timeout)):
-            if blocks:
-                gaps += max(0, b.gap)
-            blocks.append(b.data)
-            have += len(b.data)
-            if have >= want:
-                break
+        sub = self.subscribe(timeout=max(2.0, self.timeout))
+        try:
+            for b in sub:
+                if blocks:
+                    gaps += max(0, b.gap)
+                blocks.append(b.data)
+                have += len(b.data)
+                if have >= want:
+                    break
+        finally:
+            sub.close()
         data = np.concatenate(blocks)[:want]
-        path = Path(path)
-        np.savez_compressed(path, data=data, fields=np.array([f for f, _ in RECORD_FIELDS]),
-                            units=np.array([u for _, u in RECORD_FIELDS]), rate=rate, gaps=gaps)
-        return path
+        return save_npz(target, data=data, fields=np.array([f for f, _ in RECORD_FIELDS]),
+                        units=np.array([u for _, u in RECORD_FIELDS]), rate=rate, gaps=gaps)
