@@ -15,8 +15,9 @@ import numpy as np
 
 from piezod.errors import PiezodError
 
-__all__ = ["PROTOCOL_VERSION", "MAX_MESSAGE", "is_loopback", "Code", "ProtocolError", "decode_request",
-           "encode_request", "encode_reply", "decode_reply", "array_frame", "frame_array"]
+__all__ = ["PROTOCOL_VERSION", "MAX_MESSAGE", "is_loopback", "Code", "ProtocolError",
+           "decode_request", "readable_id", "encode_request", "encode_reply", "decode_reply",
+           "array_frame", "frame_array"]
 
 PROTOCOL_VERSION = 1
 MAX_MESSAGE = 64 * 1024 * 1024       # bytes in any one frame (a 2e6-sample upload is 16 MB)
@@ -39,12 +40,14 @@ class Code(IntEnum):
 
 
 class ProtocolError(PiezodError):
-    """An error to send back as {code, message}."""
+    """An error to send back as {code, message}; `rid` is the request's id when
+    decode_request could read it (None otherwise)."""
 
-    def __init__(self, code: Code, message: str) -> None:
+    def __init__(self, code: Code, message: str, rid: Any = None) -> None:
         super().__init__(message)
         self.code = Code(code)
         self.message = message
+        self.rid = rid
 
 
 def _unpack(data: bytes) -> Any:
@@ -58,25 +61,36 @@ def _unpack(data: bytes) -> Any:
         raise ProtocolError(Code.BAD_MESSAGE, f"malformed msgpack: {type(exc).__name__}") from None
 
 
+def readable_id(env: Any) -> Any:
+    """The id of a decoded envelope if it is a map with a string or integer id, else None."""
+    if not isinstance(env, dict):
+        return None
+    rid = env.get("id")
+    return rid if isinstance(rid, (str, int)) and not isinstance(rid, bool) else None
+
+
 def decode_request(frames: list[bytes]) -> tuple[Any, str, dict[str, Any], list[bytes]]:
-    """(id, cmd, params, extra frames) of a request, or ProtocolError."""
+    """(id, cmd, params, extra frames) of a request, or ProtocolError carrying the id
+    (`rid`) whenever it was readable."""
     if not frames:
         raise ProtocolError(Code.BAD_MESSAGE, "empty message")
     env = _unpack(frames[0])
     if not isinstance(env, dict):
         raise ProtocolError(Code.BAD_MESSAGE, "the envelope must be a map")
-    rid = env.get("id")
-    if not isinstance(rid, (str, int)) or isinstance(rid, bool):
+    rid = readable_id(env)
+    if rid is None:
         raise ProtocolError(Code.BAD_MESSAGE, "id must be a string or an integer")
-    if env.get("v") != PROTOCOL_VERSION:
-        raise ProtocolError(Code.BAD_VERSION,
-                            f"protocol version {env.get('v')!r} not supported (this daemon speaks {PROTOCOL_VERSION})")
+    v = env.get("v")
+    if type(v) is not int or v != PROTOCOL_VERSION:
+        shown = repr(v) if not isinstance(v, (str, bytes, list, dict)) else type(v).__name__
+        raise ProtocolError(Code.BAD_VERSION, f"protocol version {shown} not supported (v must "
+                                              f"be the integer {PROTOCOL_VERSION})", rid)
     cmd = env.get("cmd")
     if not isinstance(cmd, str):
-        raise ProtocolError(Code.BAD_MESSAGE, "cmd must be a string")
+        raise ProtocolError(Code.BAD_MESSAGE, "cmd must be a string", rid)
     params = env.get("params", {})
     if not isinstance(params, dict):
-        raise ProtocolError(Code.BAD_PARAMS, "params must be a map")
+        raise ProtocolError(Code.BAD_PARAMS, "params must be a map", rid)
     return rid, cmd, params, frames[1:]
 
 
@@ -109,11 +123,12 @@ def frame_array(header: Any, frames: list[bytes], key: str) -> np.ndarray:
     if not isinstance(header, dict):
         raise ProtocolError(Code.BAD_PARAMS, f"{key} must be a map {{frame, dtype, shape}}")
     idx, dtype, shape = header.get("frame"), header.get("dtype"), header.get("shape")
-    if not isinstance(idx, int) or not 1 <= idx <= len(frames):
+    if not isinstance(idx, int) or isinstance(idx, bool) or not 1 <= idx <= len(frames):
         raise ProtocolError(Code.BAD_PARAMS, f"{key}.frame must name an extra frame (1..{len(frames)})")
     if dtype not in ("<f8",):
         raise ProtocolError(Code.BAD_PARAMS, f"{key}.dtype must be '<f8' (got {dtype!r})")
-    if not (isinstance(shape, list) and len(shape) == 1 and isinstance(shape[0], int) and shape[0] >= 0):
+    if not (isinstance(shape, list) and len(shape) == 1 and isinstance(shape[0], int)
+            and not isinstance(shape[0], bool) and shape[0] >= 0):
         raise ProtocolError(Code.BAD_PARAMS, f"{key}.shape must be [n]")
     buf = frames[idx - 1]
     if len(buf) != 8 * shape[0]:

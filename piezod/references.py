@@ -7,26 +7,113 @@ blend, v(t) = v0 + dv (1 + sin(pi s)) / 2 for s = (t - tc)/corner in [-1/2, 1/2]
 x_d'' is bounded by pi |dv| / (2 corner).  A ramp's first blend occupies [0, corner] and its
 last ends at the end (the ramp lasts one corner longer than its segments), so a ramp starts
 and ends at rest on its first and last level; interior corners are cut by slope*corner/4.
+
+A reference's parameters come from clients (`load_trajectory`), so each class declares its
+fields (`FIELDS`: unit and range) and checks them when it is made; its duration and its
+number of samples follow from them in closed form (`build` checks both against the caps)
+before any sample is generated, and no generation loops over anything unbounded.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import difflib
 import math
 from dataclasses import dataclass
+from typing import Any, ClassVar
 
 import numpy as np
 
+from piezod.errors import PiezodError
 from piezod.params import D_LINEAR
 
-__all__ = ["Reference", "Ramp", "Sine", "SteppedSine", "NAMES", "ID_SIGNALS", "make", "D_LINEAR"]
+__all__ = ["Reference", "Ramp", "Sine", "SteppedSine", "NAMES", "ID_SIGNALS", "make", "build",
+           "describe", "Field", "ReferenceError", "D_LINEAR", "MAX_DURATION", "MAX_CYCLES"]
 
+MAX_DURATION = 3600.0    # s: the longest reference
+MAX_FREQ = 1e3           # Hz
+MAX_VOLTS = 1e3          # V: |levels|, |offset|, amplitude
+MAX_LEVELS = 1000        # levels of a ramp
+MAX_CYCLES = 100_000     # cycles of a stepped sine
+
+
+class ReferenceError(PiezodError, ValueError):
+    """Parameters a reference refuses; `over_limit` when only the daemon's max_samples is
+    broken (the wire's LIMIT), else they are wrong in themselves (BAD_PARAMS)."""
+
+    def __init__(self, message: str, over_limit: bool = False) -> None:
+        super().__init__(message)
+        self.over_limit = over_limit
+
+
+@dataclass(frozen=True)
+class Field:
+    """A reference parameter: a `number`, or `levels` (a list of 2-MAX_LEVELS numbers), each
+    in [min, max] (above min when `above_min`), in `unit`."""
+
+    name: str
+    unit: str
+    min: float
+    max: float
+    above_min: bool = False
+    kind: str = "number"
+
+    def check(self, v: Any) -> Any:
+        if self.kind == "levels":
+            if not isinstance(v, (list, tuple)) or not 2 <= len(v) <= MAX_LEVELS:
+                raise ReferenceError(f"{self.name} must be a list of 2-{MAX_LEVELS} numbers "
+                                     f"({self.unit}) (got {_what(v)})")
+            return tuple(self._one(x, f"{self.name}[{i}]") for i, x in enumerate(v))
+        return self._one(v, self.name)
+
+    def _one(self, v: Any, name: str) -> float:
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ReferenceError(f"{name} must be a finite number ({self.unit}) (got {_what(v)})")
+        if v > self.max or v < self.min or (self.above_min and v == self.min):
+            lo = "(" if self.above_min else "["
+            raise ReferenceError(f"{name} must be in {lo}{self.min:g}, {self.max:g}] "
+                                 f"{self.unit} (got {v!r})")
+        return float(v)
+
+    def describe(self, default: Any) -> dict[str, Any]:
+        return {"name": self.name, "type": "list" if self.kind == "levels" else "number",
+                "unit": self.unit, "min": self.min, "max": self.max,
+                "above_min": self.above_min, "default": default}
+
+
+def _what(v: Any) -> str:
+    if isinstance(v, (bool, type(None))):
+        return repr(v)
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return f"the string {v[:40]!r}"
+    return f"a {type(v).__name__} of {len(v)}" if hasattr(v, "__len__") else type(v).__name__
+
+
+_D = Field("d", "m/V", 0.0, 1e-3, above_min=True)
 
 
 class Reference:
     """A trajectory in volts; positions via `d`.  Subclasses give volts(t) and derivatives."""
 
+    FIELDS: ClassVar[tuple[Field, ...]] = ()
     duration: float = 15.0   # s
     d: float = D_LINEAR      # m/V
+
+    def _check_fields(self) -> None:
+        """Every field finite and in its range (before anything is computed from them)."""
+        for f in self.FIELDS:
+            object.__setattr__(self, f.name, f.check(getattr(self, f.name)))
+
+    def _check_duration(self) -> None:
+        if not 0 < self.duration <= MAX_DURATION:
+            raise ReferenceError(f"it would last {self.duration:.6g} s; a reference lasts "
+                                 f"more than 0 s and at most {MAX_DURATION:g} s")
+
+    def samples(self, rate: float) -> int:
+        """Samples at `rate` Hz over the duration (closed form)."""
+        return int(round(self.duration * rate))
 
     def volts(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         raise NotImplementedError
@@ -38,22 +125,15 @@ class Reference:
 
     def sample(self, rate: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """t (s) and x_d, x_d', x_d'' at `rate` Hz over the duration."""
-        n = int(round(self.duration * rate))
-        t = np.arange(n) / rate
+        t = np.arange(self.samples(rate)) / rate
         return (t, *self.positions(t))
 
 
 def _blend(s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Raised-sine step B(s), its integral J(s) and dB/ds, for s in units of the width."""
-    inside = np.abs(s) <= 0.5
-    B = np.where(s > 0.5, 1.0, 0.0)
-    J = np.where(s > 0.5, s, 0.0)
-    dB = np.zeros_like(s)
-    si = s[inside]
-    B[inside] = 0.5 * (1 + np.sin(np.pi * si))
-    J[inside] = 0.5 * (si + 0.5) - np.cos(np.pi * si) / (2 * np.pi)
-    dB[inside] = 0.5 * np.pi * np.cos(np.pi * si)
-    return B, J, dB
+    """Raised-sine step B(s), its integral J(s) and dB/ds, for s in [-1/2, 1/2] (units of
+    the width)."""
+    return (0.5 * (1 + np.sin(np.pi * s)), 0.5 * (s + 0.5) - np.cos(np.pi * s) / (2 * np.pi),
+            0.5 * np.pi * np.cos(np.pi * s))
 
 
 @dataclass
@@ -61,6 +141,11 @@ class Ramp(Reference):
     """Piecewise-constant-velocity voltage through `levels` (V) at `slope` (V/s), optional
     `hold` (s) at the end; corners smoothed over `corner` (s)."""
 
+    FIELDS: ClassVar[tuple[Field, ...]] = (
+        Field("levels", "V", -MAX_VOLTS, MAX_VOLTS, kind="levels"),
+        Field("slope", "V/s", 0.0, 1e6, above_min=True),
+        Field("hold", "s", 0.0, MAX_DURATION),
+        Field("corner", "s", 0.0, 10.0, above_min=True), _D)
     levels: tuple[float, ...] = (10.0, 140.0, 10.0)
     slope: float = 17.33
     hold: float = 0.0
@@ -68,33 +153,49 @@ class Ramp(Reference):
     d: float = D_LINEAR
 
     def __post_init__(self) -> None:
-        if len(self.levels) < 2 or not self.slope > 0 or not self.corner > 0 or self.hold < 0:
-            raise ValueError("a ramp needs two levels or more, slope > 0 V/s, corner > 0 s, hold >= 0 s")
+        self._check_fields()
         seg = [abs(b - a) / self.slope for a, b in zip(self.levels, self.levels[1:])]
         if min(seg) < self.corner:
-            raise ValueError(f"every ramp segment must last longer than the corner ({self.corner} s)")
+            raise ReferenceError(f"every ramp segment must last longer than the corner "
+                                 f"({self.corner} s)")
         # the first blend occupies [0, corner], which starts the whole path corner/2 late
         self.duration = sum(seg) + self.corner + self.hold
-        knots, t, v = [], 0.5 * self.corner, 0.0
+        self._check_duration()
+        tc, dv, t, v = [], [], 0.5 * self.corner, 0.0
         for i, (a, b) in enumerate(zip(self.levels, self.levels[1:])):
             vn = math.copysign(self.slope, b - a)
-            knots.append((t, vn - v))
+            tc.append(t)
+            dv.append(vn - v)
             t += seg[i]
             v = vn
-        knots.append((t, -v))
-        self._knots = knots
+        tc.append(t)
+        dv.append(-v)
+        self._tc, self._dv = np.array(tc), np.array(dv)
         self._v0 = self.levels[0]
 
     def volts(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        x = np.full_like(t, self._v0)
-        v = np.zeros_like(t)
+        """O(len(t) log(corners)): the corners wholly behind t by cumulative sums; those
+        around it (at most two: corners are at least one corner width apart) blended."""
+        tc, dv, c = self._tc, self._dv, self.corner
+        past = np.searchsorted(tc + 0.5 * c, t, side="left")    # corners with s > 1/2
+        s1 = np.concatenate([[0.0], np.cumsum(dv)])
+        s2 = np.concatenate([[0.0], np.cumsum(dv * tc)])
+        x = self._v0 + s1[past] * t - s2[past]
+        v = s1[past].copy()
         a = np.zeros_like(t)
-        c = self.corner
-        for tc, dv in self._knots:
-            B, J, dB = _blend((t - tc) / c)
-            x += dv * c * J
-            v += dv * B
-            a += dv * dB / c
+        for j in range(3):
+            i = past + j
+            ok = i < len(tc)
+            ii = np.where(ok, i, 0)
+            s = (t - tc[ii]) / c
+            m = ok & (np.abs(s) <= 0.5)
+            if not m.any():
+                continue
+            B, J, dB = _blend(s[m])
+            k = dv[ii[m]]
+            x[m] += k * c * J
+            v[m] += k * B
+            a[m] += k * dB / c
         return x, v, a
 
 
@@ -103,6 +204,10 @@ class Sine(Reference):
     """offset + amplitude sin(2 pi f t + phase) in volts (defaults: the paper's 3.5 sine,
     0.2 Hz, 130 V peak to peak from 10 V, three cycles)."""
 
+    FIELDS: ClassVar[tuple[Field, ...]] = (
+        Field("offset", "V", -MAX_VOLTS, MAX_VOLTS), Field("amplitude", "V", 0.0, MAX_VOLTS),
+        Field("freq", "Hz", 0.0, MAX_FREQ, above_min=True), Field("phase", "rad", -1e3, 1e3),
+        Field("cycles", "cycles", 0.0, MAX_DURATION * MAX_FREQ, above_min=True), _D)
     offset: float = 75.0
     amplitude: float = 65.0
     freq: float = 0.2
@@ -111,9 +216,9 @@ class Sine(Reference):
     d: float = D_LINEAR
 
     def __post_init__(self) -> None:
-        if not (self.freq > 0 and self.cycles > 0 and self.amplitude >= 0):
-            raise ValueError("a sine needs freq > 0 Hz, cycles > 0, amplitude >= 0 V")
+        self._check_fields()
         self.duration = self.cycles / self.freq
+        self._check_duration()
 
     def volts(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         w = 2 * math.pi * self.freq
@@ -122,11 +227,27 @@ class Sine(Reference):
                 -self.amplitude * w * w * np.sin(ph))
 
 
+def _cycle_bound(f0: float, df: float, duration: float) -> float:
+    """An upper bound on the cycles of a stepped sine (closed form): cycle j lasts
+    1/(f0 + j df), and sum_{j<K} 1/(f0 + j df) >= ln(1 + K df/f0)/df, so K cycles reach
+    `duration` once K >= (f0/df) expm1(duration df) (duration f0 when df = 0)."""
+    if df == 0:
+        return duration * f0
+    x = duration * df
+    if x > 700:                          # exp overflows: far beyond any cap
+        return math.inf
+    return f0 / df * math.expm1(x)
+
+
 @dataclass
 class SteppedSine(Reference):
     """A sine from its minimum whose frequency starts at f0 and rises by df after each whole
     cycle (paper 2.2.3), cut at `duration` seconds."""
 
+    FIELDS: ClassVar[tuple[Field, ...]] = (
+        Field("offset", "V", -MAX_VOLTS, MAX_VOLTS), Field("amplitude", "V", 0.0, MAX_VOLTS),
+        Field("f0", "Hz", 0.0, MAX_FREQ, above_min=True), Field("df", "Hz", 0.0, MAX_FREQ),
+        Field("duration", "s", 0.0, MAX_DURATION, above_min=True), _D)
     offset: float = 75.0
     amplitude: float = 75.0
     f0: float = 0.2
@@ -135,18 +256,26 @@ class SteppedSine(Reference):
     d: float = D_LINEAR
 
     def __post_init__(self) -> None:
-        if not (self.f0 > 0 and self.df >= 0 and self.duration > 0):
-            raise ValueError("a stepped sine needs f0 > 0 Hz, df >= 0 Hz, duration > 0 s")
-        starts, f, t = [], self.f0, 0.0
-        while t < self.duration:
-            starts.append((t, f))
-            t += 1.0 / f
-            f += self.df
-        self._starts = starts
+        self._check_fields()
+        self._check_duration()
+        bound = _cycle_bound(self.f0, self.df, self.duration)
+        if not bound <= MAX_CYCLES:
+            raise ReferenceError(
+                f"a stepped sine from {self.f0:g} Hz rising {self.df:g} Hz a cycle over "
+                f"{self.duration:g} s runs to about {min(bound, 1e300):.3g} cycles: at most "
+                f"{MAX_CYCLES} (lower df or duration)")
+        k = int(math.ceil(bound)) + 2
+        # the same sums as stepping cycle by cycle: f += df, t += 1/f
+        fr = np.add.accumulate(np.concatenate([[self.f0], np.full(k - 1, self.df)]))
+        t0 = np.add.accumulate(np.concatenate([[0.0], 1.0 / fr[:-1]]))
+        keep = t0 < self.duration
+        self._t0, self._fr = t0[keep], fr[keep]
+        if self._fr[-1] > MAX_FREQ:
+            raise ReferenceError(f"a stepped sine's frequency rises to {self._fr[-1]:.6g} Hz: "
+                                 f"at most {MAX_FREQ:g} Hz")
 
     def volts(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        t0 = np.array([s for s, _ in self._starts])
-        fr = np.array([f for _, f in self._starts])
+        t0, fr = self._t0, self._fr
         idx = np.clip(np.searchsorted(t0, t, side="right") - 1, 0, len(t0) - 1)
         w = 2 * math.pi * fr[idx]
         ph = w * (t - t0[idx]) - math.pi / 2
@@ -183,3 +312,41 @@ def make(name: str) -> Reference:
     if name not in refs:
         raise ValueError(f"unknown reference {name!r} (known: {', '.join(refs)})")
     return refs[name]
+
+
+def describe(name: str) -> list[dict[str, Any]]:
+    """The fields of the named reference: unit, range, and its value in `name`."""
+    ref = make(name)
+    return [f.describe(list(v) if isinstance(v := getattr(ref, f.name), tuple) else v)
+            for f in ref.FIELDS]
+
+
+def build(name: str, args: Any, rate: float, max_samples: int) -> Reference:
+    """The named reference with the fields `args` (a map from a client) over its defaults,
+    every field checked, then its duration and its samples at `rate` Hz (closed form)
+    against MAX_DURATION and `max_samples`, before a sample is made; ReferenceError if not."""
+    if not isinstance(name, str) or name not in NAMES:
+        raise ReferenceError(f"name must be one of {', '.join(NAMES)} (got {_what(name)})")
+    if not isinstance(args, dict):
+        raise ReferenceError(f"params must be a map (got {_what(args)})")
+    ref = make(name)
+    fields = {f.name: f for f in ref.FIELDS}
+    for k in args:
+        if k not in fields:
+            near = difflib.get_close_matches(str(k), list(fields), n=1)
+            raise ReferenceError(
+                f"{name} has no parameter {str(k)[:40]!r}"
+                + (f" (did you mean {near[0]!r}?)" if near else "") + f"; it has "
+                f"{', '.join(fields)}")
+    checked = {k: fields[k].check(v) for k, v in args.items()}   # before any arithmetic
+    try:
+        ref = dataclasses.replace(ref, **checked)
+    except ReferenceError as exc:
+        raise ReferenceError(f"{name}: {exc}") from None
+    n = ref.samples(rate)
+    if n < 1:
+        raise ReferenceError(f"{name} lasts {ref.duration:.6g} s: not one sample at {rate:g} Hz")
+    if n > max_samples:
+        raise ReferenceError(f"{name} lasts {ref.duration:.6g} s, {n} samples at {rate:g} Hz: "
+                             f"over the cap of {max_samples} samples", over_limit=True)
+    return ref

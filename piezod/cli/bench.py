@@ -114,6 +114,18 @@ def _show_telemetry(r: dict) -> None:
           f"missed {r['loop_misses']} ticks")
 
 
+def _show_fuzz(r: dict) -> None:
+    print(f"fuzzed requests to a daemon on the simulated plant (seed {r['seed']}, "
+          f"{r['window']} in flight):")
+    print(f"  requests {r['requests']}  replies {r['replies']}  missing {r['missing']}  "
+          f"unexpected {r['unexpected']}  INTERNAL {r['internal']}")
+    print("  per code: " + ", ".join(f"{k} {v}" for k, v in sorted(r["codes"].items(),
+                                                                  key=lambda kv: -kv[1])))
+    print(f"  {r['requests_per_s']:.0f} requests/s ({r['seconds']:.1f} s)")
+    for m in r["internal_messages"]:
+        print(f"  INTERNAL: {m}")
+
+
 def _run_core(a: argparse.Namespace) -> dict:
     from piezod.bench import bench_core
 
@@ -157,11 +169,17 @@ def _run_telemetry(a: argparse.Namespace) -> dict:
     return bench_telemetry(rate=a.rate or 10000.0, seconds=a.seconds or 60.0)
 
 
+def _run_fuzz(a: argparse.Namespace) -> dict:
+    from piezod.bench.fuzz import bench_fuzz
+
+    return bench_fuzz(requests=a.requests, seed=a.seed, rate=a.rate or 1000.0)
+
+
 # what: (run it with the flags, print its result)
 _BENCHES = {"core": (_run_core, _show_core), "loop": (_run_loop, _show_loop),
             "loop-load": (_run_loop_load, _show_loop_load), "apt": (_run_apt, _show_apt),
             "identify": (_run_identify, _show_identify),
-            "telemetry": (_run_telemetry, _show_telemetry)}
+            "telemetry": (_run_telemetry, _show_telemetry), "fuzz": (_run_fuzz, _show_fuzz)}
 
 
 def _cmd_bench(a: argparse.Namespace) -> int:
@@ -174,14 +192,20 @@ def _cmd_bench(a: argparse.Namespace) -> int:
         print(json.dumps(r))
     else:
         show(r)
+    if what == "fuzz" and (r["internal"] or r["missing"]):
+        return 1                        # fuzz: any INTERNAL or missing reply fails it
     return 0
 
 
 def _add_bench(sub) -> None:
     b = sub.add_parser("bench", help="benchmarks that print figures")
-    b.add_argument("what", choices=["core", "loop", "apt", "identify", "telemetry"])
+    b.add_argument("what", choices=["core", "loop", "apt", "identify", "telemetry", "fuzz"])
     b.add_argument("--rate", type=positive(float, "--rate"),
-                   help="loop: Hz (default 1000); telemetry: Hz (default 10000)")
+                   help="loop: Hz (default 1000); telemetry: Hz (default 10000); "
+                        "fuzz: Hz (default 1000)")
+    b.add_argument("--requests", type=positive(int, "--requests"), default=100_000,
+                   help="fuzz: requests to send (default 100000)")
+    b.add_argument("--seed", type=int, default=0, help="fuzz: the generator's seed (default 0)")
     b.add_argument("--seconds", type=positive(float, "--seconds"),
                    help="loop: s per run (default 5); apt: s per rate (5); telemetry: s (60)")
     b.add_argument("--rt-priority", type=int, default=0,

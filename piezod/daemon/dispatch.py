@@ -1,6 +1,14 @@
-"""Requests to handlers and replies back: decoding, the retry cache, ordering.
+"""Requests to handlers and replies back: decoding, parameter checks, the retry cache,
+ordering.
 
-- A retry (the same id from the same connection) gets the stored reply, never a second run.
+- Every request's params are checked against its command's declaration
+  (piezod.daemon.commands.params) before its handler runs, and before it is parked.
+- A retry (the same id from the same connection) gets the stored reply, error or not, never
+  a second run; but a `readonly` command's reply is not stored, and its retry runs again
+  (it changes nothing).  The store keeps at most CACHE_REPLIES replies and CACHE_BYTES bytes
+  (oldest dropped first); a reply over CACHE_MAX_REPLY bytes is not stored, only its key,
+  and a retry of it is answered BUSY (send it again with a new id).
+- An error reply echoes the request's id whenever it was readable.
 - An `ordered` command that arrives while the loop has not yet taken earlier requests
   (an enable, a hold, ...; `Daemon.settling`) is parked, not waited for: the serve loop
   runs it once the loop has taken them, at the latest after PARK_S; meanwhile other
@@ -17,19 +25,66 @@ from typing import TYPE_CHECKING, Any
 
 import zmq
 
+from piezod.daemon.commands.params import check
 from piezod.protocol import Code, ProtocolError, decode_request, encode_reply
 
 if TYPE_CHECKING:
     from piezod.daemon.commands import Command
     from piezod.daemon.server import Daemon
 
-__all__ = ["Dispatcher", "CACHE_REPLIES", "PARK_S"]
+__all__ = ["Dispatcher", "ReplyCache", "CACHE_REPLIES", "CACHE_BYTES", "CACHE_MAX_REPLY",
+           "PARK_S"]
 
 log = logging.getLogger("piezod")
 
-CACHE_REPLIES = 1000     # replies kept for retries
+CACHE_REPLIES = 1000             # replies kept for retries
+CACHE_BYTES = 16 * 1024 * 1024   # bytes of replies (and their keys' ids) kept for retries
+CACHE_MAX_REPLY = 1024 * 1024    # bytes: a larger reply is not kept, only its key
 PARK_S = 1.0             # s an ordered command waits at most for the loop to take requests
 CLIENT_S = 10.0          # s since its last request a client counts as connected
+MAX_SHOWN = 60           # characters of an unknown command's name quoted back
+
+Key = tuple[bytes, Any]
+
+
+def _key_bytes(key: Key) -> int:
+    rid = key[1]
+    return len(key[0]) + (len(rid) if isinstance(rid, str) else 8)
+
+
+class ReplyCache:
+    """Replies by (identity, id), oldest dropped first beyond `count` replies or `size`
+    bytes; a reply over `max_reply` bytes is remembered as too large (None)."""
+
+    def __init__(self, count: int = CACHE_REPLIES, size: int = CACHE_BYTES,
+                 max_reply: int = CACHE_MAX_REPLY) -> None:
+        self.count, self.size, self.max_reply = count, size, max_reply
+        self._items: collections.OrderedDict[Key, tuple[list[bytes] | None, int]] = \
+            collections.OrderedDict()
+        self.bytes = 0
+
+    def __contains__(self, key: Key) -> bool:
+        return key in self._items
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def get(self, key: Key) -> list[bytes] | None:
+        """The stored reply frames, or None when it was too large to keep."""
+        return self._items[key][0]
+
+    def put(self, key: Key, reply: list[bytes]) -> None:
+        n = sum(len(f) for f in reply)
+        kept: list[bytes] | None = reply if n <= self.max_reply else None
+        cost = _key_bytes(key) + (n if kept is not None else 0)
+        old = self._items.pop(key, None)
+        if old is not None:
+            self.bytes -= old[1]
+        self._items[key] = (kept, cost)
+        self.bytes += cost
+        while self._items and (len(self._items) > self.count or self.bytes > self.size):
+            _, (_, c) = self._items.popitem(last=False)
+            self.bytes -= c
 
 
 @dataclass
@@ -43,15 +98,14 @@ class _Request:
     deadline: float              # monotonic s: run by then, whatever the loop does
 
     @property
-    def key(self) -> tuple[bytes, Any]:
+    def key(self) -> Key:
         return self.route[0], self.rid
 
 
 class Dispatcher:
     def __init__(self, d: Daemon) -> None:
         self.d = d
-        self.replies: collections.OrderedDict[tuple[bytes, Any], list[bytes]] = \
-            collections.OrderedDict()
+        self.replies = ReplyCache()
         self.parked: collections.deque[_Request] = collections.deque()
         self.clients: dict[bytes, float] = {}      # identity -> monotonic s of its last request
 
@@ -68,28 +122,57 @@ class Dispatcher:
         now = time.monotonic()
         self.clients[frames[0]] = now
         rid: Any = None
+        command: Command | None = None
         try:
-            rid, cmd, params, extra = decode_request(rest)
+            try:
+                rid, cmd, params, extra = decode_request(rest)
+            except ProtocolError as exc:
+                rid = exc.rid
+                if rid is not None and self._retry(sock, route, (frames[0], rid)):
+                    return
+                raise
             key = (frames[0], rid)
-            if key in self.replies:            # a retry: answer again, do not execute twice
-                stats["deduplicated"] += 1
-                sock.send_multipart([*route, *self.replies[key]])
+            if self._retry(sock, route, key):
                 return
             if any(p.key == key for p in self.parked):
                 stats["deduplicated"] += 1     # a retry of a parked one: its reply will come
                 return
             command = self.d.commands.get(cmd)
             if command is None:
-                raise ProtocolError(Code.UNKNOWN_COMMAND, f"unknown command {cmd!r}")
+                shown = cmd[:MAX_SHOWN] + ("..." if len(cmd) > MAX_SHOWN else "")
+                raise ProtocolError(Code.UNKNOWN_COMMAND, f"unknown command {shown!r}")
+            params = check(command.params, params, self.d)
         except ProtocolError as exc:
-            stats["errors"] += 1
-            sock.send_multipart([*route, encode_reply(rid, error=exc)])
+            self._error(sock, route, rid, exc, command)
             return
         req = _Request(sock, route, rid, command, params, extra, now + PARK_S)
         if command.ordered and (self.parked or self.d.settling()):
             self.parked.append(req)
         else:
             self._run(req)
+
+    def _retry(self, sock: zmq.Socket, route: list[bytes], key: Key) -> bool:
+        """Answer a retry from the store; False if `key` is not a retry."""
+        if key not in self.replies:
+            return False
+        self.d.stats["deduplicated"] += 1
+        reply = self.replies.get(key)
+        if reply is None:
+            err = ProtocolError(Code.BUSY, f"the reply to this request was over "
+                                           f"{self.replies.max_reply} bytes and is not kept for "
+                                           f"retries: send the request again with a new id")
+            reply = [encode_reply(key[1], error=err)]
+        sock.send_multipart([*route, *reply])
+        return True
+
+    def _error(self, sock: zmq.Socket, route: list[bytes], rid: Any, exc: ProtocolError,
+               command: Command | None = None) -> None:
+        """Answer `exc` and keep it for retries (when the id was readable)."""
+        self.d.stats["errors"] += 1
+        reply = [encode_reply(rid, error=exc)]
+        if rid is not None and not (command is not None and command.readonly):
+            self.replies.put((route[0], rid), reply)
+        sock.send_multipart([*route, *reply])
 
     def run_parked(self) -> None:
         """Run the parked commands, in order, for which the loop has taken earlier requests."""
@@ -102,25 +185,19 @@ class Dispatcher:
         """Answer every parked command BUSY with `why` (the daemon is going away)."""
         while self.parked:
             req = self.parked.popleft()
-            self.d.stats["errors"] += 1
-            req.sock.send_multipart([*req.route,
-                                     encode_reply(req.rid, error=ProtocolError(Code.BUSY, why))])
+            self._error(req.sock, req.route, req.rid, ProtocolError(Code.BUSY, why), req.command)
 
     def _run(self, req: _Request) -> None:
-        stats = self.d.stats
         try:
             reply = [encode_reply(req.rid, req.command.handler(self.d, req.params, req.frames))]
         except ProtocolError as exc:
-            stats["errors"] += 1
-            req.sock.send_multipart([*req.route, encode_reply(req.rid, error=exc)])
+            self._error(req.sock, req.route, req.rid, exc, req.command)
             return
         except Exception as exc:   # a bug in a handler: report it, keep serving
             log.exception("command %s failed", req.command.name)
-            stats["errors"] += 1
             err = ProtocolError(Code.INTERNAL, f"{type(exc).__name__}: {exc}")
-            req.sock.send_multipart([*req.route, encode_reply(req.rid, error=err)])
+            self._error(req.sock, req.route, req.rid, err, req.command)
             return
-        self.replies[req.key] = reply
-        while len(self.replies) > CACHE_REPLIES:
-            self.replies.popitem(last=False)
+        if not req.command.readonly:
+            self.replies.put(req.key, reply)
         req.sock.send_multipart([*req.route, *reply])

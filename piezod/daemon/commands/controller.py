@@ -85,8 +85,16 @@ def _gains(d: Daemon, params: Params) -> ControllerParams:
     if kind not in CONTROLLER_KINDS:
         raise ProtocolError(Code.BAD_PARAMS, f"kind must be one of {', '.join(CONTROLLER_KINDS)} "
                                              f"(got {kind!r})")
-    base = cp if kind == cp.kind else default_gains(kind)
-    return dataclasses.replace(base, **kw)
+    # a new kind starts from its defaults, but the output limits stay the present ones:
+    # the built-in ones (150 V, 10 kV/s) would widen a configuration's
+    base = cp if kind == cp.kind else dataclasses.replace(
+        default_gains(kind), u_min=cp.u_min, u_max=cp.u_max, slew=cp.slew)
+    new = dataclasses.replace(base, **kw)
+    wide = d.cfg.loop.envelope.widened(new.u_min, new.u_max, new.slew)
+    if wide:
+        raise ProtocolError(Code.LIMIT, f"{wide}: a client may tighten the configured limits, "
+                                        f"never widen them")
+    return new
 
 
 def set_controller(d: Daemon, params: Params, frames: Frames) -> dict[str, Any]:

@@ -8,6 +8,7 @@ once the run has ended (`restore_after_excite`); reading status does not.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -58,7 +59,13 @@ def _volts(d: Daemon, sig: str, settle: float, start: int) -> tuple[np.ndarray, 
     there, the signal; and the length of that prefix."""
     cp = d.cp
     ref = references.make(SIGNALS[sig])
-    n = int(round(ref.duration * d.rate))
+    n = ref.samples(d.rate)
+    # the longest prefix: a ramp over the whole voltage range, then `settle` (closed form)
+    most = n + int((cp.u_max - cp.u_min) / APPROACH_RATE * d.rate) + 1 + int(settle * d.rate)
+    if most > d.cfg.limits.max_samples:
+        raise ProtocolError(Code.LIMIT, f"{sig} with its approach and settle would be up to "
+                                        f"{most} samples: over the cap of "
+                                        f"{d.cfg.limits.max_samples}")
     u = ref.volts(np.arange(n) / d.rate)[0]
     if u.min() < cp.u_min - 1e-9 or u.max() > cp.u_max + 1e-9:
         raise ProtocolError(Code.LIMIT, f"{sig} spans {u.min():g}-{u.max():g} V, outside the "
@@ -67,14 +74,35 @@ def _volts(d: Daemon, sig: str, settle: float, start: int) -> tuple[np.ndarray, 
     # from the voltage the open law will hold (the model inverse of the held setpoint)
     s0 = d.loop.setpoint_state(start)
     u_hold = core.curve_inverse(d.ctrl.model.curve, float(s0[0]), strict=False)
-    n_ramp = max(1, int(abs(u[0] - u_hold) / APPROACH_RATE * d.rate))
+    n_ramp = max(1, int(min(abs(u[0] - u_hold), cp.u_max - cp.u_min) / APPROACH_RATE * d.rate))
     pre = np.concatenate([np.linspace(u_hold, u[0], n_ramp),
                           np.full(int(settle * d.rate), u[0])])
     return np.concatenate([pre, u]), len(pre)
 
 
+def _within_envelope(d: Daemon, sig: str, x: np.ndarray) -> None:
+    """LIMIT unless the signal's setpoints (m, on the model's curve) keep the position limits
+    and the setpoint speed limit, which the loop's envelope would otherwise cut."""
+    env = d.cfg.loop.envelope
+    lo, hi = float(x.min()), float(x.max())
+    if lo < env.x_min or hi > env.x_max:
+        need_lo, need_hi = math.floor(lo * 1e8) / 100, math.ceil(hi * 1e8) / 100    # um
+        raise ProtocolError(Code.LIMIT, f"{sig} moves the stage over {need_lo:.2f} to "
+                                        f"{need_hi:.2f} um (the model's curve of its voltages), "
+                                        f"outside the position limits {env.x_min * 1e6:.4g} to "
+                                        f"{env.x_max * 1e6:.4g} um: to identify over the whole "
+                                        f"voltage range, run the daemon with limits.x_min <= "
+                                        f"{need_lo:.2f} um and limits.x_max >= {need_hi:.2f} um "
+                                        f"(docs/identification.md)")
+    v = float(np.abs(np.diff(x)).max() * d.rate) if len(x) > 1 else 0.0
+    if v > env.v_max:
+        raise ProtocolError(Code.LIMIT, f"{sig} moves the setpoint at {v:.3g} m/s, over the "
+                                        f"limit of {env.v_max:.3g} m/s (limits.v_max)")
+
+
 def excite(d: Daemon, params: Params, frames: Frames) -> dict[str, Any]:
-    """Voltage and slew limits hold; position limits do not (0 V is below them)."""
+    """Voltage, slew and position limits hold: the signal's positions on the model's curve
+    must keep the position limits (0 V is below the default ones)."""
     need_running(d)
     d.refresh()
     restore_after_excite(d)
@@ -83,7 +111,7 @@ def excite(d: Daemon, params: Params, frames: Frames) -> dict[str, Any]:
     if d.excite is not None:
         raise ProtocolError(Code.BUSY, "the last excitation's gains are not restored yet")
     sig = params.get("signal")
-    if sig not in SIGNALS:
+    if not isinstance(sig, str) or sig not in SIGNALS:
         raise ProtocolError(Code.BAD_PARAMS, f"signal must be one of {', '.join(SIGNALS)}")
     settle = number(params, "settle", 1.0)
     if not 0.0 <= settle <= MAX_SETTLE:
@@ -91,6 +119,7 @@ def excite(d: Daemon, params: Params, frames: Frames) -> dict[str, Any]:
     start = start_tick(d)
     volts, prefix = _volts(d, sig, settle, start)
     x = d.ctrl.model.curve(volts)           # the cubic, evaluated on the whole array
+    _within_envelope(d, sig, x)
     zeros = np.zeros_like(x)
     old = d.cp
     apply_gains(d, dataclasses.replace(old, kind="open", hysteresis_compensation=False))

@@ -10,6 +10,7 @@ import numpy as np
 
 from piezod import __version__, references
 from piezod.daemon.commands.common import Frames, Params, number, progress
+from piezod.daemon.commands.params import describe
 from piezod.daemon.registry import TrajState
 from piezod.params import CONTROLLER_KINDS
 from piezod.protocol import PROTOCOL_VERSION, array_frame
@@ -20,6 +21,7 @@ if TYPE_CHECKING:
 
 __all__ = ["hello", "status", "get_controller", "snapshot", "build_status"]
 
+MAX_SNAPSHOT = 3600.0    # s asked for at most (clamped to what the ring holds)
 UNITS = {"position": "m", "velocity": "m/s", "acceleration": "m/s^2", "voltage": "V",
          "time": "s"}
 
@@ -34,7 +36,9 @@ def hello(d: Daemon, params: Params, frames: Frames) -> dict[str, Any]:
                        "a_max": lim.a_max, "j_max": lim.j_max, "max_samples": lim.max_samples,
                        "u_min": cp.u_min, "u_max": cp.u_max, "slew": cp.slew},
             "telemetry": {"fields": [f for f, _ in RECORD_FIELDS],
-                          "units": [u for _, u in RECORD_FIELDS]}}
+                          "units": [u for _, u in RECORD_FIELDS]},
+            "params": {n: describe(c.params, d) for n, c in sorted(d.commands.items())},
+            "reference_params": {n: references.describe(n) for n in references.NAMES}}
 
 
 def build_status(d: Daemon) -> dict[str, Any]:
@@ -55,7 +59,7 @@ def build_status(d: Daemon) -> dict[str, Any]:
             "time": float(loop.tick / d.rate), "seq": int(seq), "rate_hz": d.rate,
             "controller": d.cp.kind, "controller_refused": d.controller_refused,
             "position": float(last[1]), "setpoint": float(last[2]), "error": float(last[3]),
-            "voltage": float(last[5]), "trajectory": traj,
+            "voltage": float(last[5]), "trajectory": traj, "envelope": loop.envelope_cuts(),
             "queued": [t.id for t in active if t.state is TrajState.QUEUED],
             "timing": loop.timing(), "clients": d.dispatch.recent_clients(time.monotonic()),
             "server": dict(d.stats)}
@@ -70,7 +74,7 @@ def get_controller(d: Daemon, params: Params, frames: Frames) -> dict[str, Any]:
 
 
 def snapshot(d: Daemon, params: Params, frames: Frames) -> dict[str, Any]:
-    secs = number(params, "seconds", 1.0)
+    secs = min(number(params, "seconds", 1.0), MAX_SNAPSHOT)
     loop = d.loop
     seq = loop.seq
     n = int(min(max(secs, 0.0) * d.rate, loop.capacity - 1, seq))

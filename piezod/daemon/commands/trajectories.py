@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
-import difflib
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -23,28 +21,17 @@ __all__ = ["load_trajectory", "start_trajectory", "cancel_trajectory", "trajecto
 
 MATCH_X = 5e-9           # m: how close the first sample must be to the setpoint it starts from
 MATCH_V = 1e-6           # m/s
+MAX_AHEAD = 86400.0      # s: how far after the daemon's time now `at` may ask a start for
 
 
 def _named(d: Daemon, params: Params) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The samples (m, m/s, m/s^2) of a named reference with its parameters."""
-    name, args = params["name"], params.get("params", {})
-    if not isinstance(name, str) or name not in references.NAMES:
-        raise ProtocolError(Code.BAD_PARAMS, f"name must be one of {', '.join(references.NAMES)}")
-    if not isinstance(args, dict):
-        raise ProtocolError(Code.BAD_PARAMS, "params must be a map")
-    ref = references.make(name)
-    allowed = [f.name for f in dataclasses.fields(ref)]
-    for k in args:
-        if k not in allowed:
-            near = difflib.get_close_matches(str(k), allowed, n=1)
-            raise ProtocolError(Code.BAD_PARAMS, (
-                f"{name} has no parameter {k!r}" + (f" (did you mean {near[0]!r}?)" if near else "")
-                + f"; it has {', '.join(allowed)}"))
+    """The samples (m, m/s, m/s^2) of a named reference with its parameters, checked and
+    its length capped in closed form before any sample is made."""
     try:
-        ref = dataclasses.replace(ref, **{k: (tuple(v) if isinstance(v, list) else v)
-                                          for k, v in args.items()})
-    except (TypeError, ValueError) as exc:
-        raise ProtocolError(Code.BAD_PARAMS, f"{name}: {exc}") from None
+        ref = references.build(params["name"], params.get("params", {}), d.rate,
+                               d.cfg.limits.max_samples)
+    except references.ReferenceError as exc:
+        raise ProtocolError(Code.LIMIT if exc.over_limit else Code.BAD_PARAMS, str(exc)) from None
     _, x, v, a = ref.sample(d.rate)
     return x, v, a
 
@@ -52,6 +39,9 @@ def _named(d: Daemon, params: Params) -> tuple[np.ndarray, np.ndarray, np.ndarra
 def _uploaded(d: Daemon, params: Params, frames: Frames) -> tuple[np.ndarray, ...]:
     """The samples of an upload: x (m), and v (m/s), a (m/s^2) given or derived."""
     x = frame_array(params["x"], frames, "x")
+    cap = d.cfg.limits.max_samples
+    if len(x) > cap:
+        raise ProtocolError(Code.LIMIT, f"{len(x)} samples is over the cap of {cap}")
     if "v" in params and "a" in params:
         return x, frame_array(params["v"], frames, "v"), frame_array(params["a"], frames, "a")
     return (x, *derivatives(x, d.rate))
@@ -77,7 +67,14 @@ def _prepend_approach(d: Daemon, t: Trajectory, s0: tuple[float, float, float]) 
     """A move from the setpoint state s0 (m, m/s, m/s^2) to t's first sample, put before it."""
     if abs(t.v[0]) > MATCH_V:
         raise ProtocolError(Code.LIMIT, "an approach move needs a trajectory that starts at rest")
-    ax, av, aa = move_profile(s0, float(t.x[0]), d.cfg.limits, d.rate)
+    try:
+        ax, av, aa = move_profile(s0, float(t.x[0]), d.cfg.limits, d.rate)
+    except TrajectoryError as exc:
+        raise ProtocolError(Code.LIMIT, f"no approach move: {exc}") from None
+    if len(ax) + t.n > d.cfg.limits.max_samples:
+        raise ProtocolError(Code.LIMIT, f"the approach move ({len(ax)} samples) and the "
+                                        f"trajectory ({t.n}) are over the cap of "
+                                        f"{d.cfg.limits.max_samples} samples")
     t.approach = len(ax)
     t.x, t.v, t.a = np.concatenate([ax, t.x]), np.concatenate([av, t.v]), np.concatenate([aa, t.a])
 
@@ -89,11 +86,15 @@ def start_trajectory(d: Daemon, params: Params, frames: Frames) -> dict[str, Any
     t = d.registry.get(params.get("id"))
     if t.state is not TrajState.LOADED:
         raise ProtocolError(Code.BUSY, f"trajectory {t.id} is {t.state.value}")
-    at = number(params, "at") if params.get("at") is not None else None
-    start = start_tick(d, at)
+    at = number(params, "at") if "at" in params else None
+    now = d.loop.tick / d.rate
+    if at is not None and at > now + MAX_AHEAD:
+        raise ProtocolError(Code.LIMIT, f"at = {at:.6g} s is more than {MAX_AHEAD:g} s after "
+                                        f"the daemon's time now ({now:.3f} s)")
+    start = start_tick(d, None if at is None else max(at, 0.0))    # a past time: at once
     s0 = d.loop.setpoint_state(start)
     if abs(t.x[0] - s0[0]) > MATCH_X or abs(t.v[0] - s0[1]) > MATCH_V:
-        if not params.get("approach", False):
+        if params.get("approach", False) is not True:
             raise ProtocolError(Code.LIMIT, (
                 f"the trajectory starts at {t.x[0]:.6g} m, {t.v[0]:.3g} m/s; the setpoint "
                 f"at its start will be {s0[0]:.6g} m, {s0[1]:.3g} m/s: pass approach=true "
