@@ -73,39 +73,71 @@ def quintic(s0: tuple[float, float, float], s1: tuple[float, float, float], dura
 
 def move_profile(s0: tuple[float, float, float], target: float, lim: Limits,
                  rate: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """From state s0 to rest at `target` (m) within the limits."""
-    lim = lim.for_moves()
+    """From state s0 to rest at `target` (m) within the limits: the gentle move limits
+    where the start allows, else (a start moving faster than they allow, taken from a
+    trajectory) the trajectory limits; never beyond the position limits (a start outside
+    them only comes back).  TrajectoryError if no duration tried meets them."""
+    gentle = lim.for_moves()
     d = abs(target - s0[0])
     # rest-to-rest quintic peaks: v 1.875 d/T, a 5.774 d/T^2, jerk 60 d/T^3; add margin for
     # a moving start
-    T = max(1.875 * d / lim.v_max, math.sqrt(5.774 * d / lim.a_max),
-            (60 * d / lim.j_max) ** (1 / 3), 4.0 / rate, 2 * abs(s0[1]) / lim.a_max)
-    for _ in range(20):
-        prof = quintic(s0, (target, 0.0, 0.0), T, rate)
-        if _within(prof, lim, rate):
-            return prof
-        T *= 1.25
-    return prof
+    T = max(1.875 * d / gentle.v_max, math.sqrt(5.774 * d / gentle.a_max),
+            (60 * d / gentle.j_max) ** (1 / 3), 4.0 / rate, 2 * abs(s0[1]) / gentle.a_max)
+    return _search(lambda T: quintic(s0, (target, 0.0, 0.0), T, rate), T, s0, lim, rate,
+                   f"a move from {s0[0]:.6g} m at {s0[1]:.3g} m/s to {target:.6g} m")
 
 
 def stop_profile(s0: tuple[float, float, float], lim: Limits,
                  rate: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Decelerate from state s0 to rest (m) as a constant deceleration would, smoothly."""
-    lim_all, lim = lim, lim.for_moves()
+    """Decelerate from state s0 to rest (m) as a constant deceleration would, smoothly;
+    the limits as for move_profile."""
+    gentle = lim.for_moves()
     v = s0[1]
-    T = max(2 * abs(v) / lim.a_max, 4.0 / rate, math.sqrt(abs(s0[2]) / lim.j_max) * 4)
-    for _ in range(20):
-        target = min(max(s0[0] + v * T / 2, lim_all.x_min), lim_all.x_max)
-        prof = quintic(s0, (target, 0.0, 0.0), T, rate)
-        if _within(prof, lim, rate):
+    T = max(2 * abs(v) / gentle.a_max, 4.0 / rate, math.sqrt(abs(s0[2]) / gentle.j_max) * 4)
+
+    def prof(T: float):
+        target = min(max(s0[0] + v * T / 2, lim.x_min), lim.x_max)
+        return quintic(s0, (target, 0.0, 0.0), T, rate)
+
+    return _search(prof, T, s0, lim, rate, f"a stop from {s0[0]:.6g} m at {v:.3g} m/s")
+
+
+TRIES = 20          # durations a move or stop tries, each 1.25 times the last
+
+
+def _search(make, T: float, s0: tuple[float, float, float], lim: Limits, rate: float,
+            what: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The first of make(T), make(1.25 T), ... within the move limits and the position
+    range; else the first of them within the trajectory limits; else, shorter, the first of
+    make(T / 1.25), make(T / 1.25^2), ... within those (a start heading for a position limit
+    must stop sooner than the move limits allow); else TrajectoryError."""
+    gentle, fallback = lim.for_moves(), None
+    for k in range(TRIES):
+        prof = make(T * 1.25 ** k)
+        if _in_range(prof[0], s0[0], lim):
+            if _within(prof, gentle, rate):
+                return prof
+            if fallback is None and _within(prof, lim, rate):
+                fallback = prof
+    if fallback is not None:
+        return fallback
+    for k in range(1, 2 * TRIES):
+        if T / 1.25 ** k < 2.0 / rate:
+            break
+        prof = make(T / 1.25 ** k)
+        if _in_range(prof[0], s0[0], lim) and _within(prof, lim, rate):
             return prof
-        T *= 1.25
-    return prof
+    raise TrajectoryError(f"no duration keeps {what} within the limits")
+
+
+def _in_range(x: np.ndarray, x0: float, lim: Limits) -> bool:
+    """Inside the position limits, or (a start outside them) no farther out than the start."""
+    return bool(x.min() >= min(lim.x_min, x0) - 1e-15 and x.max() <= max(lim.x_max, x0) + 1e-15)
 
 
 def _within(prof, lim: Limits, rate: float) -> bool:
-    # dynamic limits only: a move may start outside the position limits (e.g. from rest at
-    # 0 V before the first move); its target is checked by the caller
+    # dynamic limits only (the positions are _in_range's): a move may start outside the
+    # position limits (e.g. from rest at 0 V before the first move)
     try:
         validate(*prof, lim, rate, positions=False)
         return True

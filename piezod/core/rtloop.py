@@ -225,9 +225,12 @@ class RtLoop:
         if lib.pz_loop_set_traj(self.L, t) != lib.PZ_OK:
             return False
         self._keep.append((traj_id, arrs))
-        # arrays of trajectories that finished, or were replaced, are no longer read
-        done = self.L.traj_done_id
-        self._keep = [k for k in self._keep if k[0] > done or k[0] == self.L.traj_id]
+        # the mailbox was free, so the loop reads only the trajectory it plays and this one:
+        # the arrays of any other go.  By id, never by id order: an older upload may be
+        # queued after a newer one, and dropping its arrays while the loop reads them
+        # would feed it freed memory.
+        playing = int(self.L.traj_id)
+        self._keep = [k for k in self._keep if k[0] in (traj_id, playing)]
         return True
 
     def set_params(self, params) -> bool:

@@ -3,6 +3,11 @@
 The C loop plays one trajectory and keeps one more in its mailbox until that one's start
 tick.  A trajectory asked for while the mailbox is full waits here (`waiting`) and the
 serve loop hands it over once the mailbox frees (`handoff`), so no handler has to wait.
+
+The arrays it keeps are bounded in count (`keep`) and in bytes (`max_bytes`, MAX_BYTES): a
+new trajectory first evicts the oldest finished ones, then the oldest loaded ones, until it
+fits; one queued or running is never evicted, and if it still does not fit it is refused
+(LIMIT).
 """
 
 from __future__ import annotations
@@ -15,7 +20,10 @@ import numpy as np
 
 from piezod.protocol import Code, ProtocolError
 
-__all__ = ["TrajState", "Trajectory", "Registry", "Kind"]
+__all__ = ["TrajState", "Trajectory", "Registry", "Kind", "MAX_BYTES"]
+
+MAX_BYTES = 256 * 1024 * 1024    # bytes of x, v, a kept for every trajectory together
+ORDERS_KEPT = 1000               # queue orders remembered (of the trajectories queued last)
 
 Kind = Literal["upload", "move", "stop", "excite"]
 
@@ -45,6 +53,8 @@ class Trajectory:
     start_tick: int | None = None    # the loop tick its first sample plays at
     approach: int = 0                # samples of an approach move prepended to it
     handed: bool = False             # given to the C loop (False while it waits here)
+    order: int = 0                   # when it was queued: 1, 2, ... (0 = never); ids are
+                                     # not that order (an older upload may start later)
 
     @property
     def n(self) -> int:
@@ -55,19 +65,25 @@ class Trajectory:
     def active(self) -> bool:
         return self.state in ACTIVE
 
+    @property
+    def nbytes(self) -> int:
+        return self.x.nbytes + self.v.nbytes + self.a.nbytes
+
 
 class Registry:
-    """Trajectories by id (ids only grow); finished and loaded ones beyond the newest `keep`
-    are forgotten."""
+    """Trajectories by id (ids only grow); finished and loaded ones beyond the newest `keep`,
+    or beyond `max_bytes` of arrays, are forgotten, oldest (and finished) first."""
 
-    def __init__(self, keep: int = 100) -> None:
-        self.keep = keep
+    def __init__(self, keep: int = 100, max_bytes: int = MAX_BYTES) -> None:
+        self.keep, self.max_bytes = keep, max_bytes
         self._items: dict[int, Trajectory] = {}
         self._active: dict[int, Trajectory] = {}   # queued and running (at most one: each
                                                    # queued one supersedes the others)
         self._next_id = 1
         self.waiting: Trajectory | None = None   # queued, for the loop's mailbox to free
-        self.held_upto = 0                       # ids up to this one must not play (abort)
+        self.held_upto = 0                       # queued up to this order must not play (abort)
+        self._queued = 0                         # the last order given
+        self._orders: dict[int, int] = {}        # id -> order of the last ORDERS_KEPT queued
 
     def __iter__(self) -> Iterator[Trajectory]:
         return iter(self._items.values())
@@ -75,7 +91,42 @@ class Registry:
     def __len__(self) -> int:
         return len(self._items)
 
+    @property
+    def last_id(self) -> int:
+        """The id of the newest trajectory made (0 before the first)."""
+        return self._next_id - 1
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the arrays kept."""
+        return sum(t.nbytes for t in self._items.values())
+
+    def _make_room(self, need: int) -> None:
+        """Evict finished, then loaded, trajectories (oldest first) until `need` more bytes
+        fit in max_bytes; LIMIT if they cannot, with nothing evicted."""
+        total = self.nbytes
+        if total + need <= self.max_bytes:
+            return
+        order = ([t for t in self._items.values() if t.state in FINISHED]
+                 + [t for t in self._items.values() if t.state is TrajState.LOADED])
+        drop, freed = [], 0
+        for t in order:
+            if total - freed + need <= self.max_bytes:
+                break
+            drop.append(t.id)
+            freed += t.nbytes
+        if total - freed + need > self.max_bytes:
+            mib = 1024 * 1024
+            raise ProtocolError(Code.LIMIT, (
+                f"a trajectory of {need / mib:.1f} MiB does not fit in the "
+                f"{self.max_bytes / mib:.0f} MiB the daemon keeps for trajectories: "
+                f"{(total - freed) / mib:.1f} MiB are queued or running"))
+        for k in drop:
+            del self._items[k]
+
     def new(self, kind: Kind, x: np.ndarray, v: np.ndarray, a: np.ndarray) -> Trajectory:
+        """A loaded trajectory, room made for it first (or LIMIT, nothing changed)."""
+        self._make_room(x.nbytes + v.nbytes + a.nbytes)
         t = Trajectory(self._next_id, kind, x, v, a)
         self._next_id += 1
         self._items[t.id] = t
@@ -98,10 +149,24 @@ class Registry:
     def running(self) -> Trajectory | None:
         return next((t for t in self._active.values() if t.state is TrajState.RUNNING), None)
 
+    def order(self, tid: int) -> int:
+        """When trajectory `tid` was queued (1, 2, ...; 0 if never, or long forgotten): the
+        loop plays them in that order, whatever their ids."""
+        return self._orders.get(tid, 0)
+
+    def is_held(self, tid: int) -> bool:
+        """Whether an abort has stopped trajectory `tid` (it must not play)."""
+        return 0 < self.order(tid) <= self.held_upto
+
     def queue(self, t: Trajectory, start_tick: int, handed: bool) -> None:
         """`t` queued from `start_tick`, superseding every active one; given to the loop
         (`handed`) or waiting here for its mailbox."""
         self.cancel_active()
+        self._queued += 1
+        t.order = self._queued
+        self._orders[t.id] = t.order
+        if len(self._orders) > ORDERS_KEPT:
+            del self._orders[next(iter(self._orders))]
         t.state, t.start_tick, t.handed = TrajState.QUEUED, start_tick, handed
         self._active[t.id] = t
         if not handed:
@@ -120,15 +185,17 @@ class Registry:
         """States from the loop's progress: `playing` is the id it last switched to, `done`
         the id of the last one it finished or replaced, `withdrawn` the last it took back
         from its mailbox unplayed.  Queued -> running once it plays, or cancelled once
-        withdrawn; running -> done once finished or replaced by a newer one."""
+        withdrawn; running -> done once finished or replaced by one queued after it (by
+        queue order, not id)."""
+        p, dn = self.order(playing), self.order(done)
         for t in list(self._active.values()):
             if t.state is TrajState.QUEUED and t.handed and t.id == withdrawn:
                 t.state = TrajState.CANCELLED
                 del self._active[t.id]
                 continue
-            if t.state is TrajState.QUEUED and t.handed and playing >= t.id:
+            if t.state is TrajState.QUEUED and t.handed and p >= t.order:
                 t.state = TrajState.RUNNING
-            if t.state is TrajState.RUNNING and (done >= t.id or playing > t.id):
+            if t.state is TrajState.RUNNING and (dn >= t.order or p > t.order):
                 t.state = TrajState.DONE
                 del self._active[t.id]
 
@@ -143,8 +210,9 @@ class Registry:
         """As cancel_active, and none of the trajectories known so far may play any more:
         one the loop takes from its mailbox after an abort is held (`must_hold`)."""
         self.cancel_active()
-        self.held_upto = self._next_id - 1
+        self.held_upto = self._queued
 
     def must_hold(self, playing: int, done: int) -> bool:
         """True when the loop plays a trajectory an abort has stopped."""
-        return done < playing <= self.held_upto
+        p = self.order(playing)
+        return self.order(done) < p <= self.held_upto and p > 0

@@ -146,7 +146,7 @@ class Daemon:
         if loop.requests_pending:
             return True
         box = loop.mailbox()
-        if box is not None and box[0] <= self.registry.held_upto:
+        if box is not None and self.registry.is_held(box[0]):
             return True
         playing, _, done, _ = loop.progress()
         return self.registry.must_hold(playing, done)

@@ -52,7 +52,7 @@ def start_tick(d: Daemon, at: float | None = None) -> int:
     start = d.loop.tick + lead
     box = d.loop.mailbox()
     if box is not None:
-        if box[0] <= d.registry.held_upto:
+        if d.registry.is_held(box[0]):
             raise ProtocolError(Code.BUSY, f"aborted trajectory {box[0]} waits in the loop's "
                                            f"mailbox until {box[1] / d.rate:.3f} s")
         start = max(start, box[1] + lead)

@@ -6,7 +6,7 @@ from typing import TYPE_CHECKING, Any
 
 from piezod.daemon.commands.common import Frames, Params, need_running, number, queue, start_tick
 from piezod.protocol import Code, ProtocolError
-from piezod.trajectory import move_profile, stop_profile
+from piezod.trajectory import TrajectoryError, move_profile, stop_profile
 
 if TYPE_CHECKING:
     from piezod.daemon.server import Daemon
@@ -23,16 +23,22 @@ def move_to(d: Daemon, params: Params, frames: Frames) -> dict[str, Any]:
         raise ProtocolError(Code.LIMIT, f"x = {x:.6g} m is outside the position limits "
                                         f"[{lim.x_min:g}, {lim.x_max:g}] m")
     start = start_tick(d)
-    t = d.registry.new("move", *move_profile(d.loop.setpoint_state(start), x, lim, d.rate))
-    return queue(d, t, start)
+    try:
+        prof = move_profile(d.loop.setpoint_state(start), x, lim, d.rate)
+    except TrajectoryError as exc:
+        raise ProtocolError(Code.LIMIT, str(exc)) from None
+    return queue(d, d.registry.new("move", *prof), start)
 
 
 def stop(d: Daemon, params: Params, frames: Frames) -> dict[str, Any]:
     """Decelerate smoothly to rest from the setpoint state at the start tick."""
     need_running(d)
     start = start_tick(d)
-    t = d.registry.new("stop", *stop_profile(d.loop.setpoint_state(start), d.cfg.limits, d.rate))
-    return queue(d, t, start)
+    try:
+        prof = stop_profile(d.loop.setpoint_state(start), d.cfg.limits, d.rate)
+    except TrajectoryError as exc:
+        raise ProtocolError(Code.LIMIT, str(exc)) from None
+    return queue(d, d.registry.new("stop", *prof), start)
 
 
 def abort(d: Daemon, params: Params, frames: Frames) -> dict[str, Any]:

@@ -1,0 +1,75 @@
+"""Trajectories play in the order they are queued, not by id: an upload loaded first and
+started last is running while it plays (not done at once), so nothing plans around it as if
+it had ended.  A real RtLoop on the simulated plant, handlers called in-process."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from piezod.daemon.config import parse_config
+from piezod.daemon.registry import TrajState
+from piezod.daemon.server import Daemon, DaemonConfig
+from piezod.protocol import Code, ProtocolError, array_frame
+from piezod.trajectory import quintic
+
+RATE = 1000.0
+
+
+def until(pred, d, timeout=10.0, what=""):
+    deadline = time.monotonic() + timeout
+    while not (v := pred()):
+        d.periodic()
+        assert time.monotonic() < deadline, f"not within {timeout} s: {what}"
+        time.sleep(0.002)
+    return v
+
+
+@pytest.fixture
+def d(tmp_path):
+    cfg = parse_config("").override(**{"daemon.runtime_dir": str(tmp_path), "daemon.rate": RATE})
+    daemon = Daemon(DaemonConfig.from_config(cfg))
+    daemon.start_loop()
+    yield daemon
+    daemon.stop_loop()
+
+
+def call(d, name, frames=(), **params):
+    until(lambda: not d.settling(), d, what="settled")
+    return d.commands[name].handler(d, params, list(frames))
+
+
+def upload(d, x):
+    head, buf = array_frame(np.asarray(x, dtype="<f8"))
+    return call(d, "load_trajectory", [buf], x={"frame": 1, **head})["id"]
+
+
+def test_an_older_upload_started_after_a_newer_one_runs_until_it_ends(d):
+    call(d, "enable_output")
+    until(lambda: d.loop.state == "running", d)
+    old = upload(d, quintic((15e-6, 0, 0), (16e-6, 0, 0), 1.5, RATE)[0])
+    new = upload(d, quintic((15e-6, 0, 0), (14e-6, 0, 0), 0.3, RATE)[0])
+    assert old < new
+    call(d, "start_trajectory", id=new, approach=True)
+    until(lambda: d.registry.get(new).state is TrajState.DONE, d, what="the newer one done")
+    call(d, "start_trajectory", id=old, approach=True)
+    until(lambda: d.registry.get(old).state is TrajState.RUNNING, d, what="the older one runs")
+    # while it plays: running, and the controller may not change under it
+    for _ in range(5):
+        d.periodic()
+        assert d.loop.progress()[0] == old
+        if d.loop.progress()[1] < d.registry.get(old).n - 100:
+            assert d.registry.get(old).state is TrajState.RUNNING
+        with pytest.raises(ProtocolError) as e:
+            call(d, "set_controller", lambda1=d.cp.lambda1)
+        assert e.value.code == Code.BUSY
+        time.sleep(0.05)
+    # the loop still has its arrays (not dropped as if an older id meant finished), so a
+    # stop continues from where it is
+    assert old in [k[0] for k in d.loop._keep]
+    stop = call(d, "stop")["id"]
+    until(lambda: d.registry.get(stop).state is TrajState.DONE, d, what="the stop done")
+    assert d.registry.get(old).state is TrajState.CANCELLED      # the stop superseded it
+    assert d.loop.envelope_cuts() == {"setpoint_cuts": 0, "output_cuts": 0}
