@@ -126,6 +126,21 @@ def _show_fuzz(r: dict) -> None:
         print(f"  INTERNAL: {m}")
 
 
+def _show_soak(r: dict) -> None:
+    mib = r["rss_mib"]
+    print(f"soak: {r['seconds']:g} s at {r['rate_hz']:g} Hz on the simulated plant, random valid "
+          f"commands and uploads (seed {r['seed']})")
+    print(f"  requests {r['requests']}  no reply {r['no_reply']}  outcomes: "
+          + ", ".join(f"{k} {v}" for k, v in sorted(r["outcomes"].items(), key=lambda kv: -kv[1])))
+    print(f"  RSS {mib['start']:.1f} MiB at start, {mib['reference']:.1f} MiB once warm, "
+          f"{mib['end']:.1f} MiB at the end (max {mib['max']:.1f}): growth "
+          f"{r['rss_growth'] * 100:+.1f} % ({'flat' if r['rss_flat'] else 'NOT flat'} within "
+          f"{r['flat_bound'] * 100:g} %)")
+    print(f"  loop: {r['misses']} misses in {r['ticks']} ticks, p99 lateness {r['p99_us']:.0f} us; "
+          f"envelope cuts {r['envelope']}")
+    print(f"  real-time settings: {r['rt']}")
+
+
 def _run_core(a: argparse.Namespace) -> dict:
     from piezod.bench import bench_core
 
@@ -175,11 +190,18 @@ def _run_fuzz(a: argparse.Namespace) -> dict:
     return bench_fuzz(requests=a.requests, seed=a.seed, rate=a.rate or 1000.0)
 
 
+def _run_soak(a: argparse.Namespace) -> dict:
+    from piezod.bench.soak import bench_soak
+
+    return bench_soak(seconds=a.seconds or 3600.0, rate=a.rate or 1000.0, seed=a.seed)
+
+
 # what: (run it with the flags, print its result)
 _BENCHES = {"core": (_run_core, _show_core), "loop": (_run_loop, _show_loop),
             "loop-load": (_run_loop_load, _show_loop_load), "apt": (_run_apt, _show_apt),
             "identify": (_run_identify, _show_identify),
-            "telemetry": (_run_telemetry, _show_telemetry), "fuzz": (_run_fuzz, _show_fuzz)}
+            "telemetry": (_run_telemetry, _show_telemetry), "fuzz": (_run_fuzz, _show_fuzz),
+            "soak": (_run_soak, _show_soak)}
 
 
 def _cmd_bench(a: argparse.Namespace) -> int:
@@ -194,20 +216,24 @@ def _cmd_bench(a: argparse.Namespace) -> int:
         show(r)
     if what == "fuzz" and (r["internal"] or r["missing"]):
         return 1                        # fuzz: any INTERNAL or missing reply fails it
+    if what == "soak" and not r["ok"]:
+        return 1                        # soak: RSS not flat, or a request not answered
     return 0
 
 
 def _add_bench(sub) -> None:
     b = sub.add_parser("bench", help="benchmarks that print figures")
-    b.add_argument("what", choices=["core", "loop", "apt", "identify", "telemetry", "fuzz"])
+    b.add_argument("what", choices=["core", "loop", "apt", "identify", "telemetry", "fuzz",
+                                          "soak"])
     b.add_argument("--rate", type=positive(float, "--rate"),
                    help="loop: Hz (default 1000); telemetry: Hz (default 10000); "
-                        "fuzz: Hz (default 1000)")
+                        "fuzz, soak: Hz (default 1000)")
     b.add_argument("--requests", type=positive(int, "--requests"), default=100_000,
                    help="fuzz: requests to send (default 100000)")
-    b.add_argument("--seed", type=int, default=0, help="fuzz: the generator's seed (default 0)")
+    b.add_argument("--seed", type=int, default=0, help="fuzz, soak: the generator's seed (default 0)")
     b.add_argument("--seconds", type=positive(float, "--seconds"),
-                   help="loop: s per run (default 5); apt: s per rate (5); telemetry: s (60)")
+                   help="loop: s per run (default 5); apt: s per rate (5); telemetry: s (60); "
+                        "soak: s (3600)")
     b.add_argument("--rt-priority", type=int, default=0,
                    help="loop: SCHED_FIFO priority to ask for (default none); apt: (default 50)")
     b.add_argument("--mlock", action="store_true", help="loop --load: the daemon does mlockall")
