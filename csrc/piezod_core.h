@@ -223,6 +223,7 @@ int pz_run_open(pz_plant *pl, const double *u, long n, double *x_meas, double *x
 #define PZ_REQ_SHUTDOWN 8
 #define PZ_REQ_HOLD 16        /* abort: hold the present setpoint */
 #define PZ_REQ_STALL 32       /* test hook: the next tick sleeps stall_ns (0: 20 periods) */
+#define PZ_REQ_WITHDRAW 64    /* take back the mailbox's trajectory (a newer one supersedes it) */
 
 /* one record a tick in the ring: PZ_REC_FIELDS doubles, columns PZ_REC_* (units in
  * piezod/records.py, which piezod.core.rtloop checks against these) */

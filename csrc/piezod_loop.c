@@ -305,6 +305,8 @@ static void take_requests(pz_loop *L, double x)
         L->params_status = pz_ctrl_retune(L->ctrl, &L->pending_params, xr, L->x_hold);
         __atomic_store_n(&L->params_applied, L->params_applied + 1, __ATOMIC_RELEASE);
     }
+    if (req & PZ_REQ_WITHDRAW)
+        withdraw_pending(L);
     if (req & PZ_REQ_STALL)
         sleep_until(pz_now_ns() + (L->stall_ns > 0 ? L->stall_ns : 20 * L->period_ns));
     if (req)

@@ -162,6 +162,8 @@ def test_the_gains_come_back_after_an_excitation_in_the_serve_loop_not_in_status
 
 
 def test_a_trajectory_asked_for_while_the_mailbox_is_full_waits_in_python(d):
+    # ... and supersedes the one in the mailbox, which the loop takes back unplayed: a move
+    # asked for now is not put off until a trajectory queued for later has played
     enabled(d)
     taken(d)
     x0 = d.loop.setpoint_state(d.loop.tick)[0]
@@ -169,14 +171,18 @@ def test_a_trajectory_asked_for_while_the_mailbox_is_full_waits_in_python(d):
                 x={"frame": 1, "dtype": "<f8", "shape": [200]})
     a = call(d, "start_trajectory", id=hold["id"], at=d.loop.tick / RATE + 1.0)
     assert d.loop.mailbox() == (a["id"], round(a["start_time"] * RATE))   # in the mailbox
+    seq0 = d.loop.seq
     t0 = time.monotonic()
     b = call(d, "move_to", x=x0 + 1e-6)
     assert time.monotonic() - t0 < 0.5                      # answered without waiting
     waiting = d.registry.waiting
     assert waiting is not None and waiting.id == b["id"] and not waiting.handed
-    assert b["start_time"] >= a["start_time"] + 0.02 - 1e-9
+    assert b["start_time"] < a["start_time"]                 # now, not after it
     assert d.registry.get(a["id"]).state is TrajState.CANCELLED      # superseded
     assert finished(d, b["id"]) and call(d, "trajectory_status", id=b["id"])["state"] == "done"
+    assert d.loop.withdrawn_id == a["id"]
+    until(lambda: d.loop.tick > round(a["start_time"] * RATE) + 10, d=d, what="a's start passed")
+    assert a["id"] not in d.loop.records(seq0, d.loop.seq)[:, -1]      # it never played
     assert d.registry.waiting is None
     assert d.loop.setpoint_state(d.loop.tick)[0] == pytest.approx(x0 + 1e-6, abs=1e-12)
 

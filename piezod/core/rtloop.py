@@ -203,6 +203,11 @@ class RtLoop:
         """Abort what plays: hold the present setpoint."""
         self.request(lib.PZ_REQ_HOLD)
 
+    def withdraw(self) -> None:
+        """Take back the trajectory waiting in the mailbox (at the next tick, if it has not
+        started by then); withdrawn_id then names it."""
+        self.request(lib.PZ_REQ_WITHDRAW)
+
     def clear_fault(self) -> None:
         self.request(lib.PZ_REQ_CLEAR_FAULT)
 
@@ -316,13 +321,14 @@ class RtLoop:
         idx = np.arange(start, stop) % cap
         return self.ring[idx].copy()
 
-    def setpoint_state(self, at_tick: int) -> tuple[float, float, float]:
+    def setpoint_state(self, at_tick: int, skip_mailbox: bool = False
+                       ) -> tuple[float, float, float]:
         """The setpoint (m, m/s, m/s^2) the loop will have at `at_tick` if nothing changes:
-        from the mailbox's trajectory once it has taken over, else the playing one's, else
-        the held position."""
+        from the mailbox's trajectory once it has taken over (unless `skip_mailbox`: it is
+        to be withdrawn), else the playing one's, else the held position."""
         L = self.L
         arrays = {tid: arrs for tid, arrs in self._keep if len(arrs[0])}
-        box = self.mailbox()
+        box = None if skip_mailbox else self.mailbox()
         if box is not None and at_tick >= box[1] and box[0] in arrays:
             return _sample(arrays[box[0]], at_tick - box[1])
         tid = int(L.traj_id)

@@ -61,13 +61,17 @@ def _call(c: Client, cmd: str, params: dict[str, Any] | None = None) -> Any:
 
 
 def _start(c: Client, rng: np.random.Generator, rate: float, ids: list[int]) -> None:
-    info = _call(c, "load_trajectory", {"x": None}) if rng.random() < 0.1 else \
-        c.load_trajectory(x=_smooth_upload(rng, rate))      # (a refused one now and then)
-    if info:
-        ids.append(info["id"])
-        _call(c, "start_trajectory", {"id": info["id"], "approach": True,
-                                      **({"at": float(rng.uniform(0.05, 0.5)) +
-                                          c.status()["time"]} if rng.random() < 0.3 else {})})
+    """An upload (now and then a refused one), then one of the uploads started: often an
+    older one than the last (trajectories play in the order they are started, not by id),
+    now or at a daemon time a little ahead."""
+    if rng.random() < 0.1:
+        _call(c, "load_trajectory", {"x": None})
+    else:
+        ids.append(c.load_trajectory(x=_smooth_upload(rng, rate))["id"])
+    if ids:
+        at = {"at": float(rng.uniform(0.05, 0.5)) + c.status()["time"]} \
+            if rng.random() < 0.3 else {}
+        _call(c, "start_trajectory", {"id": int(rng.choice(ids)), "approach": True, **at})
 
 
 ACTIONS: dict[str, Callable[..., None]] = {

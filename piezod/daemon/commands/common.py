@@ -12,7 +12,8 @@ if TYPE_CHECKING:
     from piezod.daemon.registry import Trajectory
     from piezod.daemon.server import Daemon
 
-__all__ = ["START_LEAD", "number", "need_running", "start_tick", "queue", "progress", "Params",
+__all__ = ["START_LEAD", "number", "need_running", "start_tick", "setpoint_at", "queue",
+           "progress", "Params",
            "Frames"]
 
 Params = dict[str, Any]
@@ -44,24 +45,46 @@ def need_running(d: Daemon) -> None:
 
 
 def start_tick(d: Daemon, at: float | None = None) -> int:
-    """The tick a trajectory asked for now starts at: START_LEAD ahead, and START_LEAD after
-    the one in the loop's mailbox (so the serve loop has time to hand it over); not before
-    daemon time `at` (s).  BUSY while the mailbox holds one an abort stopped (the loop will
-    hold it when it takes it, so no plan can start from it)."""
+    """The tick a trajectory asked for now starts at: START_LEAD ahead; not before daemon
+    time `at` (s).  A trajectory waiting in the loop's mailbox that starts more than
+    START_LEAD from now is superseded (the new one is planned without it, and `queue`
+    withdraws it); one about to start is not (the new one starts START_LEAD after it).
+    BUSY while the mailbox holds one an abort stopped (the loop takes it back at its next
+    tick)."""
     lead = max(2, int(START_LEAD * d.rate))
     start = d.loop.tick + lead
     box = d.loop.mailbox()
+    d.superseding = None
     if box is not None:
         if d.registry.is_held(box[0]):
             raise ProtocolError(Code.BUSY, f"aborted trajectory {box[0]} waits in the loop's "
                                            f"mailbox until {box[1] / d.rate:.3f} s")
-        start = max(start, box[1] + lead)
+        if box[1] > start:
+            d.superseding = box[0]
+        else:
+            start = box[1] + lead
     return start if at is None else max(start, int(round(at * d.rate)))
+
+
+def setpoint_at(d: Daemon, start: int) -> tuple[float, float, float]:
+    """The setpoint state (m, m/s, m/s^2) a trajectory starting at `start` (from start_tick)
+    continues: without the mailbox's trajectory when it is being superseded."""
+    return d.loop.setpoint_state(start, skip_mailbox=d.superseding is not None)
 
 
 def queue(d: Daemon, t: Trajectory, start: int) -> dict[str, Any]:
     """Queue `t` from tick `start` (it supersedes what is active): to the loop now when its
-    mailbox is free, else it waits in the registry for the serve loop to hand it over."""
+    mailbox is free, else it waits in the registry for the serve loop to hand it over.  A
+    superseded trajectory in the mailbox is withdrawn first: BUSY (nothing changed) if it
+    is about to start meanwhile."""
+    sup, d.superseding = d.superseding, None
+    if sup is not None:
+        box = d.loop.mailbox()
+        if box is not None and box[0] == sup:
+            if box[1] <= d.loop.tick + 2:
+                raise ProtocolError(Code.BUSY, f"trajectory {sup} in the loop's mailbox is "
+                                               f"about to start: ask again")
+            d.loop.withdraw()
     handed = d.loop.queue(t.x, t.v, t.a, start, t.id)
     d.registry.queue(t, start, handed)
     return {"id": t.id, "start_time": start / d.rate, "duration": t.n / d.rate,

@@ -16,7 +16,7 @@ import numpy as np
 
 from piezod import core, references
 from piezod.daemon.commands.common import (Frames, Params, need_running, number, queue,
-                                           start_tick)
+                                           setpoint_at, start_tick)
 from piezod.daemon.commands.controller import apply_gains
 from piezod.daemon.registry import FINISHED, Trajectory
 from piezod.params import ControllerParams
@@ -72,7 +72,7 @@ def _volts(d: Daemon, sig: str, settle: float, start: int) -> tuple[np.ndarray, 
                                         f"voltage limits {cp.u_min:g}-{cp.u_max:g} V")
     u = np.clip(u, cp.u_min, cp.u_max)      # the signals' ends round to 1e-17 V
     # from the voltage the open law will hold (the model inverse of the held setpoint)
-    s0 = d.loop.setpoint_state(start)
+    s0 = setpoint_at(d, start)
     u_hold = core.curve_inverse(d.ctrl.model.curve, float(s0[0]), strict=False)
     n_ramp = max(1, int(min(abs(u[0] - u_hold), cp.u_max - cp.u_min) / APPROACH_RATE * d.rate))
     pre = np.concatenate([np.linspace(u_hold, u[0], n_ramp),

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-from piezod.daemon.commands.common import Frames, Params, need_running, number, queue, start_tick
+from piezod.daemon.commands.common import (Frames, Params, need_running, number, queue,
+                                           setpoint_at, start_tick)
 from piezod.protocol import Code, ProtocolError
 from piezod.trajectory import TrajectoryError, move_profile, stop_profile
 
@@ -24,7 +25,7 @@ def move_to(d: Daemon, params: Params, frames: Frames) -> dict[str, Any]:
                                         f"[{lim.x_min:g}, {lim.x_max:g}] m")
     start = start_tick(d)
     try:
-        prof = move_profile(d.loop.setpoint_state(start), x, lim, d.rate)
+        prof = move_profile(setpoint_at(d, start), x, lim, d.rate)
     except TrajectoryError as exc:
         raise ProtocolError(Code.LIMIT, str(exc)) from None
     return queue(d, d.registry.new("move", *prof), start)
@@ -35,7 +36,7 @@ def stop(d: Daemon, params: Params, frames: Frames) -> dict[str, Any]:
     need_running(d)
     start = start_tick(d)
     try:
-        prof = stop_profile(d.loop.setpoint_state(start), d.cfg.limits, d.rate)
+        prof = stop_profile(setpoint_at(d, start), d.cfg.limits, d.rate)
     except TrajectoryError as exc:
         raise ProtocolError(Code.LIMIT, str(exc)) from None
     return queue(d, d.registry.new("stop", *prof), start)

@@ -8,7 +8,7 @@ import numpy as np
 
 from piezod import references
 from piezod.daemon.commands.common import (Frames, Params, need_running, number, progress, queue,
-                                           start_tick)
+                                           setpoint_at, start_tick)
 from piezod.daemon.commands.motion import stop
 from piezod.daemon.registry import TrajState, Trajectory
 from piezod.protocol import Code, ProtocolError, frame_array
@@ -92,7 +92,7 @@ def start_trajectory(d: Daemon, params: Params, frames: Frames) -> dict[str, Any
         raise ProtocolError(Code.LIMIT, f"at = {at:.6g} s is more than {MAX_AHEAD:g} s after "
                                         f"the daemon's time now ({now:.3f} s)")
     start = start_tick(d, None if at is None else max(at, 0.0))    # a past time: at once
-    s0 = d.loop.setpoint_state(start)
+    s0 = setpoint_at(d, start)
     if abs(t.x[0] - s0[0]) > MATCH_X or abs(t.v[0] - s0[1]) > MATCH_V:
         if params.get("approach", False) is not True:
             raise ProtocolError(Code.LIMIT, (
