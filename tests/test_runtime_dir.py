@@ -60,6 +60,20 @@ def test_a_world_writable_directory_is_refused_with_what_was_found(tmp_path):
     _nothing_bound(rd)
 
 
+def test_the_directory_is_refused_before_the_hardware_is_opened(tmp_path):
+    # an apt configuration whose devices do not exist: the refusal names the directory, not
+    # the devices, so the daemon did not reach for the hardware first
+    rd = _private(tmp_path / "rt")
+    os.chmod(rd, 0o777)
+    cfg = tmp_path / "apt.toml"
+    cfg.write_text(f'[daemon]\nbackend = "apt"\nruntime_dir = "{rd}"\n[apt]\n'
+                   f'kpz101 = "{tmp_path}/no-kpz"\nksg101 = "{tmp_path}/no-ksg"\n')
+    r = piezod_cli("run", "--config", cfg, timeout=30)
+    assert r.returncode == 2, r.stderr
+    assert f"refusing runtime directory {rd}" in r.stderr
+    assert "no-kpz" not in r.stderr and "Traceback" not in r.stderr
+
+
 @pytest.mark.skipif(not ROOT, reason="making a directory owned by another user needs root")
 def test_a_directory_of_another_user_is_refused(tmp_path):
     rd = _private(tmp_path / "rt")

@@ -39,13 +39,26 @@ def _cmd_run(a: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="piezod: %(message)s")
     from piezod.hw.apt.devices import AptDeviceError
 
-    cfg = _run_config(a)
+    from piezod.daemon.runtime_dir import RuntimeLock
+
+    dcfg = DaemonConfig.from_config(_run_config(a))
     try:
-        d = Daemon(DaemonConfig.from_config(cfg))
-    except AptDeviceError as exc:
+        lock = RuntimeLock(dcfg.runtime_dir)   # before the hardware is touched
+    except RuntimeError as exc:
         raise CliError(str(exc)) from None
+    except OSError as exc:
+        raise CliError(f"{exc.filename or dcfg.runtime_dir}: {exc.strerror} "
+                       f"(choose another place with --runtime-dir)") from None
     try:
-        return d.serve(on_ready=lambda: _ready(d))
+        d = Daemon(dcfg)
+    except AptDeviceError as exc:
+        lock.release()
+        raise CliError(str(exc)) from None
+    except BaseException:
+        lock.release()
+        raise
+    try:
+        return d.serve(on_ready=lambda: _ready(d), lock=lock)
     except RuntimeError as exc:
         raise CliError(str(exc)) from None
     except OSError as exc:

@@ -182,16 +182,17 @@ class Daemon:
                 f"fault: {self.loop.fault or 'none'}")
 
     # ------------------------------------------------------------------ serving
-    def serve(self, on_ready: Callable[[], None] | None = None) -> int:
+    def serve(self, on_ready: Callable[[], None] | None = None,
+              lock: RuntimeLock | None = None) -> int:
         """Run until SIGTERM/SIGINT or `shutdown`; ramps the output down, returns 0.
 
         Under systemd: READY=1 once the sockets are bound and the loop has ticked, STATUS=
         with every status publication, WATCHDOG=1 only while the loop advances, STOPPING=1
-        at shutdown."""
+        at shutdown.  `lock`: the runtime directory's, if already taken."""
         notify = Notifier()
-        lock: RuntimeLock | None = None
         try:
-            lock = RuntimeLock(self.cfg.runtime_dir)
+            if lock is None:          # `piezod run` takes it before the backend opens
+                lock = RuntimeLock(self.cfg.runtime_dir)
             self.net = Sockets(self.cfg)
             self.telemetry = TelemetryPublisher(self.loop, self.net, self.stats, self.rate)
             self.start_loop()

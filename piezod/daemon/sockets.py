@@ -45,7 +45,15 @@ class Sockets:
         self.routers.append(self._router(cmd_ep))
         self.pubs.append(self._pub(tel_ep))
         for ep in (cmd_ep, tel_ep):
-            os.chmod(ep[len("ipc://"):], stat.S_IRUSR | stat.S_IWUSR | stat.S_IRGRP | stat.S_IWGRP)
+            # never through a symlink swapped in after the bind: the socket itself, or refuse
+            path = ep[len("ipc://"):]
+            if not stat.S_ISSOCK(os.lstat(path).st_mode):
+                raise RuntimeError(f"{path} is not the socket just bound: refusing to serve")
+            mode = stat.S_IRUSR | stat.S_IWUSR | stat.S_IRGRP | stat.S_IWGRP
+            try:
+                os.chmod(path, mode, follow_symlinks=False)
+            except NotImplementedError:          # no fchmodat(AT_SYMLINK_NOFOLLOW) here
+                os.chmod(path, mode)
         if not (cfg.tcp_command or cfg.tcp_telemetry):
             return
         curve = self._start_curve() if cfg.curve_secret_key else None
