@@ -452,3 +452,27 @@ def test_the_loop_takes_no_page_faults_on_its_first_pass_over_the_ring():
     finally:
         loop.request(lib.PZ_REQ_SHUTDOWN)
         assert loop.join(10.0)
+
+
+def test_requests_during_the_shutdown_ramp_get_coded_replies(tmp_path):
+    # a slow ramp (20 V/s from ~60 V: 3 s): state changes are BUSY "shutting down", status
+    # is answered (state shutdown), nothing goes unanswered until the sockets close
+    from piezod.client import DaemonError, DaemonTimeout
+
+    proc = start_daemon(tmp_path, "--set", "safety.ramp_rate=20 V/s")
+    try:
+        with Client(runtime_dir=tmp_path, timeout=2.0, retries=0) as c:
+            c.enable()
+            c.move_to(25e-6, wait=True)
+            proc.send_signal(signal.SIGTERM)
+            deadline = time.monotonic() + 10.0
+            while c.status()["state"] != "shutdown":
+                assert time.monotonic() < deadline, "the daemon did not start shutting down"
+            with pytest.raises(DaemonError) as e:
+                c.call("move_to", {"x": 10e-6})
+            assert e.value.name == "BUSY" and "shutting down" in e.value.message
+            st = c.status()
+            assert st["state"] == "shutdown" and st["voltage"] > 1.0      # still ramping
+        assert proc.wait(timeout=15) == 0
+    finally:
+        stop_daemon(proc)

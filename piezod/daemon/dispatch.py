@@ -107,6 +107,7 @@ class Dispatcher:
         self.d = d
         self.replies = ReplyCache()
         self.parked: collections.deque[_Request] = collections.deque()
+        self.closing: str | None = None            # why ordered commands are refused now
         self.clients: dict[bytes, float] = {}      # identity -> monotonic s of its last request
 
     def recent_clients(self, now: float) -> int:
@@ -142,6 +143,8 @@ class Dispatcher:
                 shown = cmd[:MAX_SHOWN] + ("..." if len(cmd) > MAX_SHOWN else "")
                 raise ProtocolError(Code.UNKNOWN_COMMAND, f"unknown command {shown!r}")
             params = check(command.params, params, self.d)
+            if self.closing is not None and command.ordered:
+                raise ProtocolError(Code.BUSY, self.closing)
         except ProtocolError as exc:
             self._error(sock, route, rid, exc, command)
             return

@@ -253,8 +253,17 @@ class Daemon:
         """Ramp down with telemetry flowing, then the last status, then close the sockets."""
         assert self.net is not None and self.telemetry is not None
         notify.stopping(f"stopping: ramping the output to {self.cfg.loop.safe_u:g} V")
-        self.dispatch.refuse_parked("the daemon is shutting down")
-        self.stop_loop(meanwhile=self.telemetry.publish)
+        why = "the daemon is shutting down"
+        self.dispatch.refuse_parked(why)
+        self.dispatch.closing = why       # during the ramp: state changes BUSY, the rest served
+
+        def meanwhile() -> None:
+            assert self.telemetry is not None and self.net is not None
+            self.telemetry.publish()
+            for r in self.net.routers:
+                self._read(r)
+
+        self.stop_loop(meanwhile=meanwhile)
         self.telemetry.publish()
         try:
             self.net.publish_status(self.status())
