@@ -73,7 +73,7 @@ def test_a_retried_load_trajectory_runs_once(daemon):
         # both tries reached the daemon (the first one from the closed socket)
         after = _server_counters(c, before["requests"] + 2)
         assert after["requests"] - before["requests"] >= 2
-        assert info["id"] == first + 1
+        assert info["id"] == first + 1, (first, info, before, after)
         # one execution: the other try was a retry, answered from the cache
         assert after["deduplicated"] - before["deduplicated"] == 1
         with pytest.raises(DaemonError) as ei:
