@@ -161,3 +161,29 @@ def test_random_noise_never_raises_and_the_buffer_stays_bounded():
         for f in p.feed(bytes(rnd.randrange(256) for _ in range(rnd.randrange(1, 300)))):
             codec.decode(f)                   # whatever noise forms, decoding does not crash
         assert len(p.buf) <= Parser.MAX_BUFFER
+
+
+def test_a_garbled_frame_is_one_run_of_garbage_even_when_it_spills_into_the_next_chunk():
+    frames = _stream(40, 5)
+    p = Parser()
+    for f in frames:                                 # one frame a read, as the link gives them
+        list(p.feed(f))
+    assert p.runs == 0 and p.dropped == 0
+    reading = codec.pack(MsgId.PZ_GET_TSG_READING, 8192, 0, to_host=True)
+    good = codec.pack(MsgId.PZ_GET_TSG_READING, 8193, 0, to_host=True)
+    for i in range(6):                               # every header byte, each bit
+        for bit in range(8):
+            bad = bytearray(reading)
+            bad[i] ^= 1 << bit
+            p = Parser()
+            got = list(p.feed(bytes(bad))) + list(p.feed(good)) + list(p.feed(good))
+            if len(got) == 3:      # still a frame: dest 0x81 -> the rack 0x91 or bay 0 0xA1
+                assert got[0].dest in (codec.RACK, 0x21) and p.runs == 0, (i, bit)
+                assert codec.decode(got[0]).reading == 8192
+                continue
+            assert [f.encode() for f in got] == [good, good], (i, bit)
+            assert p.runs == 1, (i, bit)
+    p = Parser()
+    burst = bytes([0xFF, 0xEE, 0x00, 0x13, 0x37]) * 100
+    got = list(p.feed(burst[:200])) + list(p.feed(burst[200:] + good))
+    assert [f.encode() for f in got] == [good] and p.runs == 1 and p.dropped == len(burst)

@@ -181,3 +181,58 @@ def test_the_backend_posts_what_the_filter_accepts_and_faults_on_a_stuck_reading
     assert b.status()["error"].startswith("the KSG101 reading is stuck")
     reading(8193)                                                 # it moves: cleared
     assert b.status()["error"] is None and b.status()["samples"] == 6
+
+
+def test_plausibility_judges_a_full_window_and_slides():
+    from piezod.hw.apt.sample_filter import Plausibility
+
+    p = Plausibility(window=100, limit=0.05)
+    for _ in range(6):
+        p.note(True)
+    assert not p.implausible                      # 6 bad, but the window is not full yet
+    for _ in range(94):
+        p.note(False)
+    assert p.seen == 100 and p.bad == 6 and p.implausible          # 6 of 100 > 5 %
+    p.note(False)                                 # the first bad one slides out: 5 of 100
+    assert p.bad == 5 and not p.implausible
+    for _ in range(100):
+        p.note(False)
+    assert p.bad == 0 and p.total_bad == 6
+    with pytest.raises(ValueError):
+        Plausibility(window=0)
+
+
+def _corrupted_replies(p, n, seed):
+    """Plausibility's window over n KSG101 replies at a still stage, corrupted as the
+    emulator corrupts them (faults.as_sent, its seeded generator), through the parser and
+    the filter as the backend takes them: the reply index of the first fault, or None."""
+    import random
+
+    from piezod.hw.apt.emulator.faults import LinkOptions, as_sent
+    from piezod.hw.apt.sample_filter import Plausibility
+
+    rng, opts = random.Random(f"{seed}/KSG101"), LinkOptions(corrupt=p)
+    parser, f, window = codec.Parser(), SampleFilter(500, MAX_JUMP), Plausibility(250)
+    for _ in range(250):                          # a second of clean replies before
+        window.note(False)
+    noisy = codes(np.full(n, 20e-6), seed=seed)
+    f.restart(metres(noisy[0]))
+    for i, r in enumerate(noisy):
+        raw = codec.pack(codec.MsgId.PZ_GET_TSG_READING, r, 0, to_host=True)
+        runs = parser.runs
+        frames = list(parser.feed(as_sent(opts, rng, raw)))
+        for _ in range(parser.runs - runs):
+            window.note(True)
+        for fr in frames:
+            window.note(f.check(metres(codec.decode(fr).reading)) is Verdict.HOLD)
+        if window.implausible:
+            return i
+    return None
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_corruption_at_5_percent_never_faults_and_at_20_percent_faults_within_2_s(seed):
+    # 3000 replies: 12 s at 250 Hz; the HIL test's 5 % runs 3 s.  At 20 %: 500 replies, 2 s.
+    assert _corrupted_replies(0.05, 3000, seed) is None
+    first = _corrupted_replies(0.20, 500, seed)
+    assert first is not None and first < 500

@@ -4,12 +4,26 @@ tests."""
 
 from __future__ import annotations
 
+import csv
+import json
 import subprocess
 import sys
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["EmulatorProcess", "apt_config"]
+__all__ = ["EmulatorProcess", "OutputEvent", "apt_config"]
+
+
+@dataclass(frozen=True)
+class OutputEvent:
+    """One thing the host did to the emulated KPZ101's output (KpzDevice.output_log)."""
+
+    t: float            # s, CLOCK_MONOTONIC (the same clock as the daemon's and the test's)
+    event: str          # "volts" (a PZ_SET_OUTPUTVOLTS), "enable", "disable", "limit", "inject"
+    set_v: float        # V: the voltage set (held while disabled)
+    enabled: bool
+    out_v: float        # V: what the output is at afterwards (0 V while disabled)
 
 
 class EmulatorProcess:
@@ -35,6 +49,18 @@ class EmulatorProcess:
         if not reply.startswith("ok"):
             raise RuntimeError(f"emulator: {reply}")
         return reply
+
+    def state(self) -> dict:
+        """The emulator's view of both devices (Emulator.state)."""
+        return json.loads(self.inject("state")[3:])
+
+    def output_log(self, path: str | Path) -> list[OutputEvent]:
+        """Every output event the emulated KPZ101 has seen, via the file `path`."""
+        self.inject("log", path)
+        with open(path) as f:
+            return [OutputEvent(float(r["t_s"]), r["event"], float(r["set_v"]),
+                                r["enabled"] == "1", float(r["out_v"]))
+                    for r in csv.DictReader(f)]
 
     def close(self) -> None:
         if self.proc.poll() is None:

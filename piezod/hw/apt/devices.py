@@ -19,7 +19,7 @@ import serial
 from piezod.hw.apt import codec
 from piezod.hw.apt.codec import AptError, Frame, MsgId, Parser
 
-__all__ = ["find_port", "AptLink", "Kpz101", "Ksg101", "AptDeviceError"]
+__all__ = ["find_port", "AptLink", "Kpz101", "Ksg101", "AptDeviceError", "OutputState"]
 
 log = logging.getLogger("piezod.hw.apt")
 
@@ -184,6 +184,18 @@ class AptLink:
             self.on_frame(f)
 
 
+@dataclass(frozen=True)
+class OutputState:
+    """A KPZ101's high-voltage output as read back: enabled or not, and the voltage it is at
+    (V; a disabled output is at 0 V, whatever voltage is set)."""
+
+    enabled: bool
+    volts: float
+
+
+INPUT_SOURCES = {0: "software only", 1: "EXT IN + software", 2: "potentiometer + software"}
+
+
 class Kpz101:
     """The piezo driver: voltage limit, open loop, software-only input, enable, set volts."""
 
@@ -191,21 +203,72 @@ class Kpz101:
         codec.check_voltage_limit(voltage_limit)
         self.link, self.voltage_limit = link, voltage_limit
 
-    def configure(self) -> None:
+    def configure(self) -> OutputState:
+        """Read the output's state first, then set what does not move it; the state found.
+
+        An enabled output stays enabled at its voltage (the loop ramps it from there).  Each
+        setting is read first and sent only when it differs.  With the output disabled any
+        of them may change.  With it enabled, each that would move the output is refused
+        (AptDeviceError: the daemon does not start, and nothing has moved):
+        - the voltage limit: the output is its code as a fraction of the limit, so a new
+          limit rescales it;
+        - the position control mode, from closed loop (2, 4), where the device's own loop set
+          the voltage, to open loop; open loop smooth (3) to open loop (1) keeps the voltage;
+        - the input source, from EXT IN or the potentiometer (added to the software voltage)
+          to software only: that input's share would go.  PZ_GET_OUTPUTVOLTS reports the
+          software voltage only, so the share cannot be read and ramped out first."""
         L = self.link
-        L.send(codec.set_enable(False))
-        L.send(codec.set_tpz_io_settings(self.voltage_limit))
+        st = self.status()
+        on = st.has("enabled")
+        volts = codec.code_to_volts(st.voltage_code, self.voltage_limit)
+
+        def refuse(what: str) -> AptDeviceError:
+            return AptDeviceError(
+                f"KPZ101 at {L.path}: its output is enabled (set to {volts:.1f} V) with {what}; "
+                f"changing that would move the output, so it is not taken over. Ramp it down "
+                f"and disable it first (the program that set it, or `piezod safe-off`)",
+                model="KPZ101")
+
         got = codec.decode(L.request(codec.req_tpz_io_settings(), MsgId.PZ_GET_TPZ_IOSETTINGS))
         if got["voltage_limit"] != self.voltage_limit:
-            raise AptDeviceError(f"KPZ101 kept its voltage limit at {got['voltage_limit']} V, "
-                                 f"not {self.voltage_limit:g} V")
-        L.send(codec.set_pos_control_mode(1))                  # open loop
-        L.send(codec.set_input_volts_src(0))                   # software only
-        mode = codec.decode(L.request(codec.short(MsgId.PZ_REQ_POSCONTROLMODE),
-                                      MsgId.PZ_GET_POSCONTROLMODE))
+            if on:
+                raise refuse(f"a voltage limit of {got['voltage_limit']} V, not the configured "
+                             f"{self.voltage_limit:g} V")
+            L.send(codec.set_tpz_io_settings(self.voltage_limit))
+            got = codec.decode(L.request(codec.req_tpz_io_settings(),
+                                         MsgId.PZ_GET_TPZ_IOSETTINGS))
+            if got["voltage_limit"] != self.voltage_limit:
+                raise AptDeviceError(f"KPZ101 kept its voltage limit at {got['voltage_limit']} "
+                                     f"V, not {self.voltage_limit:g} V")
+        mode = self.mode()
         if mode != 1:
-            raise AptDeviceError(f"KPZ101 is in position control mode {mode}, not open loop")
-        L.send(codec.set_output_volts(0))
+            if on and mode != 3:
+                raise refuse(f"position control mode {mode} (closed loop)")
+            L.send(codec.set_pos_control_mode(1))                  # open loop
+            mode = self.mode()
+            if mode != 1:
+                raise AptDeviceError(f"KPZ101 is in position control mode {mode}, not open loop")
+        src = codec.decode(L.request(codec.short(MsgId.PZ_REQ_INPUTVOLTSSRC),
+                                     MsgId.PZ_GET_INPUTVOLTSSRC))
+        if src != 0:
+            if on:
+                raise refuse(f"input source {INPUT_SOURCES.get(src, src)}")
+            L.send(codec.set_input_volts_src(0))                   # software only
+        if on:
+            # the voltage set, read after the settings (none of them moved it)
+            return OutputState(True, self.read_volts())
+        L.send(codec.set_output_volts(0))     # disabled: 0 V out either way; enabling starts low
+        return OutputState(False, 0.0)
+
+    def mode(self) -> int:
+        """The position control mode (1 open loop, 2 closed, 3 open smooth, 4 closed smooth)."""
+        return codec.decode(self.link.request(codec.short(MsgId.PZ_REQ_POSCONTROLMODE),
+                                              MsgId.PZ_GET_POSCONTROLMODE))
+
+    def state(self) -> OutputState:
+        """The output as it is now (enabled, V)."""
+        on = self.status().has("enabled")
+        return OutputState(on, self.read_volts() if on else 0.0)
 
     def set_volts_bytes(self, u: float) -> bytes:
         return codec.set_output_volts(codec.volts_to_code(u, self.voltage_limit))

@@ -129,7 +129,9 @@ class Parser:
     is the one that id has and its channel word (where it has one) is channel 1.  Anything
     else is one byte of garbage: the parser drops it and tries again at the next byte, so
     it resynchronises after noise or a truncated frame.  `dropped` counts bytes thrown
-    away, `frames` frames accepted; the buffer is capped."""
+    away, `runs` the runs of them (a garbled frame is one run, however many bytes of it go,
+    and even when its tail spills into the next chunk), `frames` frames accepted; the
+    buffer is capped."""
 
     MAX_BUFFER = 4096
     _ADDR = {HOST, RACK, USB_UNIT, *range(0x21, 0x2B)}
@@ -137,7 +139,9 @@ class Parser:
     def __init__(self) -> None:
         self.buf = bytearray()
         self.dropped = 0
+        self.runs = 0
         self.frames = 0
+        self._in_run = False
 
     def _header_ok(self, b: bytearray) -> int:
         """0: garbage at b[0]; -1: need more bytes; else the frame's total length."""
@@ -170,6 +174,9 @@ class Parser:
             if n == 0:
                 del b[0]
                 self.dropped += 1
+                if not self._in_run:
+                    self._in_run = True
+                    self.runs += 1
                 continue
             if n < 0 or len(b) < n:
                 break
@@ -180,7 +187,10 @@ class Parser:
                 f = Frame(mid, b[4] & 0x7F, b[5], data=bytes(b[6:n]))
             del b[:n]
             self.frames += 1
+            self._in_run = False
             yield f
         if len(b) > self.MAX_BUFFER:          # cannot happen with the caps above; stay bounded
             self.dropped += len(b)
+            self.runs += not self._in_run
+            self._in_run = True
             b.clear()

@@ -1,35 +1,77 @@
-"""The KPZ101's high-voltage output policy: on only while the loop runs without a backend
-fault, or while it ramps down to the safe voltage; off once it is there."""
+"""When the KPZ101's high-voltage output is enabled, and what it is at.
+
+The output is enabled when the loop starts running (never while faulted), and disabled when
+the loop, not running, has brought it to the safe voltage.  After every write and every
+enable or disable, `post(u)` gets the voltage the output is now at (V): the voltage written
+with the output enabled; 0 V with it disabled (a disabled KPZ101 outputs 0 V whatever voltage
+is set, as the emulator models it; docs/apt.md).  The backend posts it to the loop
+(Mailbox.post_actual), which outside closed loop takes each posting once and ramps from it.
+
+Outside closed loop, with the output enabled, a write is also kept within one ramp step
+(`ramp_step`, V: the loop's ramp rate times its period) of the voltage the output is at.  The
+loop goes on ramping from its own voltage between postings, so after writes skipped (the I/O
+thread late by a tick or more, or started after the loop) its voltage can be several steps
+past the device's; the write then moves one step, and the posting brings the loop back to
+it.  The output so never moves more than a ramp step a write, whatever the I/O thread's
+timing.  In closed loop the voltage is written as the loop computed it (its envelope bounds
+each tick; the controller must know what was applied).
+"""
 
 from __future__ import annotations
 
-from piezod.hw.apt.devices import Kpz101
+import time
+from typing import Callable
+
+from piezod.hw.apt.devices import Kpz101, OutputState
 
 __all__ = ["HvOutput"]
 
 
 class HvOutput:
-    def __init__(self, voltage_limit: float, safe_u: float) -> None:
+    def __init__(self, voltage_limit: float, safe_u: float,
+                 post: Callable[[float], None] = lambda u: None) -> None:
         self.voltage_limit, self.safe_u = voltage_limit, safe_u
+        self.post = post
         self.on = False                    # as last commanded (or found at start)
+        self.volts = 0.0                   # V the output is at, as last written or read back
+        self.ramp_step = float("inf")      # V a write outside closed loop (set by the backend)
 
     def clip(self, u: float) -> float:
         return min(max(u, 0.0), self.voltage_limit)
 
+    def _at(self, u: float) -> None:
+        self.volts = u
+        self.post(u)
+
+    def found(self, state: OutputState) -> None:
+        """The output as read back from a device just (re)opened."""
+        self.on = state.enabled
+        self._at(state.volts if state.enabled else 0.0)
+
+    def lost(self) -> None:
+        """The link went: the device holds what it had, unknown until it is read back.
+        Nothing is posted, so the loop goes on ramping from the last voltage it was told."""
+        self.on = False
+
     def drive(self, kpz: Kpz101, u: float, new: bool, running: bool, faulted: bool) -> bool:
         """One tick's voltage out (sent when `new`); enabled when the loop starts running
-        (never while faulted), disabled when it is stopped at the safe voltage.  Whether a
-        voltage was written."""
+        (never while faulted), disabled when it is stopped with the output at the safe
+        voltage (as written: `u` itself may be further on).  Whether a voltage was written."""
         u = self.clip(u)
         if running and not self.on and not faulted:
             kpz.link.send(kpz.set_volts_bytes(u))
             kpz.enable(True)
             self.on = True
+            self._at(u)
         if new:
+            if self.on and not running:
+                u = min(max(u, self.volts - self.ramp_step), self.volts + self.ramp_step)
             kpz.link.send(kpz.set_volts_bytes(u))
-        if self.on and not running and u <= self.safe_u + 1e-6:
+            self._at(u if self.on else 0.0)
+        if self.on and not running and self.volts <= self.safe_u + 1e-6:
             kpz.enable(False)
             self.on = False
+            self._at(0.0)
         return new
 
     def shut(self, kpz: Kpz101, u: float) -> None:
@@ -37,3 +79,21 @@ class HvOutput:
         kpz.link.send(kpz.set_volts_bytes(self.clip(u)))
         kpz.enable(False)
         self.on = False
+        self._at(0.0)
+
+    def ramp_down(self, kpz: Kpz101, rate: float, period: float,
+                  sleep: Callable[[float], None] = time.sleep) -> None:
+        """Without the loop (its I/O thread has died): from the voltage last written down to
+        the safe voltage at `rate` (V/s), a step every `period` (s), then disabled.  Blocks
+        for as long as the ramp takes."""
+        if self.on:
+            u = self.volts
+            step = rate * period                                          # V
+            while u > self.safe_u:
+                u = max(self.safe_u, u - step)
+                kpz.link.send(kpz.set_volts_bytes(self.clip(u)))
+                self._at(u)
+                sleep(period)
+        kpz.enable(False)
+        self.on = False
+        self._at(0.0)

@@ -8,6 +8,7 @@ know, are ignored, as the devices do.
 
 from __future__ import annotations
 
+import collections
 import random
 import time
 from typing import Callable
@@ -29,6 +30,7 @@ DEFAULT_SERIALS = {m: p * 1_000_000 + 1 for m, p in codec.SERIAL_PREFIX.items()}
 HW_TYPE = 16                           # HW_GET_INFO's hardware type
 OPEN_LOOP_MODES = (1, 3)               # position control modes that take a voltage
 UNREQUESTED_AFTER = 0.05               # s from an enable to its GET_INPUTVOLTSSRC
+OUTPUT_LOG = 200_000                   # KPZ101 output events kept (about 13 min at 250 Hz)
 # the frames a device takes without an answer or a change the emulator models
 IGNORED = (MsgId.HW_NO_FLASH_PROGRAMMING, MsgId.HW_YES_FLASH_PROGRAMMING,
            MsgId.PZ_ACK_PZSTATUSUPDATE, MsgId.MOD_IDENTIFY, MsgId.HW_DISCONNECT)
@@ -75,6 +77,7 @@ class Device:
         self.port = Port()
         self.rng = random.Random()         # for faults.py; the Emulator seeds it from --seed
         self.requests = self.replies = 0
+        self.unplugs = 0
         self.updates = False
         self.last_update = 0.0
         ignore: Handler = lambda f, now: None
@@ -135,12 +138,31 @@ class KpzDevice(Device):
         self.enabled = False
         self.mode = 1                      # open loop
         self.input_src = 1
+        # what the host did to the output, in order: (t s monotonic, event, volts set V,
+        # enabled, volts out V); event is "volts" (a PZ_SET_OUTPUTVOLTS received, taken or
+        # not), "enable", "disable", "limit" or "inject"
+        self.output_log: collections.deque[tuple[float, str, float, bool, float]] = \
+            collections.deque(maxlen=OUTPUT_LOG)
         super().__init__(*args, **kw)
         self.stage.output = self
 
     @property
     def volts(self) -> float:
+        """The output, V: the voltage set while enabled; a disabled output is at 0 V."""
         return codec.code_to_volts(self.code, self.voltage_limit) if self.enabled else 0.0
+
+    def _log(self, now: float, event: str) -> None:
+        self.output_log.append((now, event, codec.code_to_volts(self.code, self.voltage_limit),
+                                self.enabled, self.volts))
+
+    def set_output(self, volts: float) -> None:
+        """As if another program had left it: open loop, software input, enabled at `volts`
+        (V) (the emulator's `output kpz V`)."""
+        self.stage.advance(time.monotonic())
+        self.mode, self.input_src = 1, 0
+        self.code = codec.volts_to_code(volts, self.voltage_limit)
+        self.enabled = True
+        self._log(time.monotonic(), "inject")
 
     def _handlers(self) -> dict[int, Handler]:
         M = MsgId
@@ -171,6 +193,7 @@ class KpzDevice(Device):
     def _set_enable(self, f: Frame, now: float) -> None:
         self.stage.advance(now)
         self.enabled = f.param2 == 1
+        self._log(now, "enable" if self.enabled else "disable")
         if self.enabled and self.opts.unrequested:
             # the real device sends this unasked some time after an enable
             self.schedule.push(now + UNREQUESTED_AFTER, self.port, self._input_src_frame())
@@ -185,6 +208,7 @@ class KpzDevice(Device):
         if 0 <= code <= codec.CODE_FULL and self.mode in OPEN_LOOP_MODES:
             self.stage.advance(now)
             self.code = code
+        self._log(now, "volts")
 
     def _set_input_src(self, f: Frame, now: float) -> None:
         if f.data is not None:
@@ -197,6 +221,7 @@ class KpzDevice(Device):
         if lim is not None:
             self.stage.advance(now)
             self.voltage_limit = lim
+            self._log(now, "limit")
 
 
 class KsgDevice(Device):

@@ -31,6 +31,7 @@ class LinkOptions:
     unrequested: bool = True          # GET_INPUTVOLTSSRC some time after an enable
     stuck: bool = False               # the gauge reading stops changing
     silent: bool = False              # the device stops answering
+    flap: bool = False                # pulled while the host opens it (see FAULTS)
 
     @property
     def byte_time(self) -> float:
@@ -61,6 +62,12 @@ def _number(value: float | None) -> float:
     return float(value or 0.0)
 
 
+def _output(emu: Emulator, d: Device, value: float | None) -> None:
+    if not hasattr(d, "set_output"):
+        raise ValueError("output: only the kpz has an output")
+    d.set_output(float(value or 0.0))
+
+
 def _garbage(emu: Emulator, d: Device, value: float | None) -> None:
     rnd = bytes(d.rng.randrange(256) for _ in range(int(value or 16)))
     emu.schedule.push(time.monotonic(), d.port, rnd)
@@ -76,6 +83,12 @@ FAULTS: dict[str, Callable[[Emulator, Device, float | None], None]] = {
     "garbage": _garbage,                            # N bytes (default 16)
     "unplug": lambda emu, d, value: emu.unplug(d),
     "replug": lambda emu, d, value: emu.replug(d),
+    # 1: the cable is pulled the next time the host opens the device, just after its
+    # HW_STOP_UPDATEMSGS (the host is then between its two purges: its second tcflush fails
+    # on the hung-up pty, as after a quick unplug/replug); once, then it disarms
+    "flap": _option("flap", bool),
+    # V: enabled at that voltage, open loop, software input, as another program left it
+    "output": _output,
 }
 
 

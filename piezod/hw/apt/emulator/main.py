@@ -2,11 +2,14 @@
 
 It prints `<model> <serial> <path>` for each device, then serves them.  Faults are typed on
 stdin as `<fault> [kpz|ksg|both] [value]`; each is answered `ok ...` or `error ...`.
+Two queries: `state` (`ok` and one line of JSON: Emulator.state) and `log FILE` (the
+KPZ101's output events, every PZ_SET_OUTPUTVOLTS and enable with its time, as CSV).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from typing import TextIO
@@ -43,12 +46,27 @@ def command(emu: Emulator, line: str) -> str | None:
         return ""
     if words[0] in ("quit", "exit"):
         return None
+    if words[0] == "state":                      # one line of JSON (Emulator.state)
+        return f"ok {json.dumps(emu.state())}"
+    if words[0] == "log" and len(words) == 2:    # the KPZ101's output events to a CSV file
+        return f"ok {write_output_log(emu, words[1])}"
     try:
         dev = words[1] if len(words) > 1 else "both"
         val = float(words[2]) if len(words) > 2 else None
         return f"ok {emu.inject(words[0], dev, val)}"
     except ValueError as exc:
         return f"error {exc}"
+
+
+def write_output_log(emu: Emulator, path: str) -> int:
+    """Emulator.output_log() as CSV (t_s monotonic, event, set_v, enabled, out_v); how many
+    events."""
+    events = emu.output_log()
+    with open(path, "w") as f:
+        f.write("t_s,event,set_v,enabled,out_v\n")
+        for t, ev, set_v, on, out_v in events:
+            f.write(f"{t:.6f},{ev},{set_v:.6f},{int(on)},{out_v:.6f}\n")
+    return len(events)
 
 
 def serve_stdin(emu: Emulator, stdin: TextIO) -> None:
@@ -75,7 +93,8 @@ def main(argv: list[str]) -> int:
     for line in emu.lines():
         print(line, flush=True)
     emu.start()
-    print(f"commands: <fault> [kpz|ksg|both] [value]  ({', '.join(FAULTS)}), quit",
+    print(f"commands: <fault> [kpz|ksg|both] [value]  ({', '.join(FAULTS)}), state, "
+          "log FILE, quit",
           file=sys.stderr, flush=True)
     try:
         serve_stdin(emu, sys.stdin)

@@ -74,6 +74,9 @@ class Emulator:
         if reply is not None:
             d.replies += 1
             self._reply(d, now, reply)
+        if d.opts.flap and f.msg_id == codec.MsgId.HW_STOP_UPDATEMSGS:
+            d.opts.flap = False
+            self.unplug(d)
 
     # ------------------------------------------------------------------ faults
     def inject(self, what: str, device: str = "both", value: float | None = None) -> str:
@@ -90,6 +93,28 @@ class Emulator:
 
     def unplug(self, d: Device) -> None:
         d.port.close()
+        d.unplugs += 1
+
+    # ------------------------------------------------------------------ queries
+    def output_log(self) -> list[tuple[float, str, float, bool, float]]:
+        """The KPZ101's output events so far (KpzDevice.output_log)."""
+        with self._lock:
+            return list(self.kpz.output_log)
+
+    def state(self) -> dict:
+        """What each device is doing: plugged in, unplugs so far, requests; the KPZ101's
+        output (enabled, volts out V, volts set V, mode, input source, limit V)."""
+        with self._lock:
+            k = self.kpz
+            return {
+                "kpz": {"plugged": k.port.is_open, "unplugs": k.unplugs,
+                        "requests": k.requests, "enabled": k.enabled, "volts": k.volts,
+                        "volts_set": codec.code_to_volts(k.code, k.voltage_limit),
+                        "mode": k.mode, "input_src": k.input_src,
+                        "voltage_limit": k.voltage_limit},
+                "ksg": {"plugged": self.ksg.port.is_open, "unplugs": self.ksg.unplugs,
+                        "requests": self.ksg.requests},
+            }
 
     def replug(self, d: Device) -> None:
         if not d.port.is_open:
@@ -134,6 +159,8 @@ class Emulator:
         done = d.port.received(now, len(data), d.opts.byte_time)
         for f in d.port.parser.feed(data):
             self._handle(d, f, done)
+            if not d.port.is_open:             # pulled (flap): the rest is lost
+                return
 
     def _send_updates(self, now: float) -> None:
         for d in self.devices:

@@ -1,0 +1,394 @@
+"""The apt backend never steps the output and its I/O never dies (issue 16, items 4, 5, 6, 8).
+
+Hardware in the loop without the hardware, as tests/test_apt_hil.py: the daemon (a real
+subprocess) on the APT emulator's pseudo-terminals (another), commanded over ZeroMQ.  What
+reached the KPZ101 is read from the emulator's own log of every PZ_SET_OUTPUTVOLTS and
+enable it received, with its time (`log FILE`), so each step is measured where the
+actuator would feel it.  The I/O thread's own failure paths are driven in-process (the
+backend on the in-process emulator, a stand-in for the loop), where an exception can be put
+exactly where it is wanted.
+
+Every wait polls with a deadline; the bounds are loose for this noisy 2-core VM, but each
+fails on the code before the change (the figures are in the tests' comments).
+"""
+
+import threading
+import time
+from types import SimpleNamespace
+
+import pytest
+
+from piezod.client import Client, DaemonError
+from piezod.core.mailbox import now_ns
+from piezod.core.rtloop import State
+from piezod.hw.apt.backend import AptBackend
+from piezod.hw.apt.devices import AptDeviceError
+from piezod.hw.apt.emulator import Emulator as InProcessEmulator
+from piezod.protocol import Code
+from piezod.testing.apt import EmulatorProcess, apt_config
+from piezod.testing.daemon import start_daemon, stop_daemon
+
+pytestmark = pytest.mark.hil
+
+RATE = 250.0                 # Hz, as test_apt_hil.py
+RAMP = 300.0                 # V/s: safety.ramp_rate, set in the configuration below
+SLEW = 1e4                   # V/s: limits.slew (the default), set below
+STEP = RAMP / RATE           # V: the most the output may move a write outside closed loop
+TOL = 0.02                   # V: a code is 4.6 mV at 150 V; the ramp's own rounding
+EXTRA = f'[safety]\nramp_rate = "{RAMP:g} V/s"\n[limits]\nslew = "{SLEW:g} V/s"\n'
+
+
+# ---------------------------------------------------------------- fixtures (as test_apt_hil.py)
+
+def wait_for(pred, timeout, what):
+    deadline = time.monotonic() + timeout
+    while True:
+        v = pred()
+        if v:
+            return v
+        if time.monotonic() > deadline:
+            raise AssertionError(f"not within {timeout} s: {what}")
+        time.sleep(0.02)
+
+
+def start(tmp, emu):
+    cfg = apt_config(tmp, emu, RATE, extra=EXTRA)
+    return start_daemon(["--config", str(cfg)], tmp / "rt")
+
+
+@pytest.fixture
+def emu(tmp_path):
+    e = EmulatorProcess(tmp_path / "dev")
+    try:
+        yield e
+    finally:
+        e.close()
+
+
+@pytest.fixture
+def rig(tmp_path, emu):
+    proc = start(tmp_path, emu)
+    try:
+        with Client(runtime_dir=tmp_path / "rt", timeout=5.0) as c:
+            yield emu, c, proc
+    finally:
+        stop_daemon(proc)
+
+
+def set_controller(c, params):
+    """set_controller, again while the daemon is still applying the previous change (BUSY)."""
+    def once():
+        try:
+            c.call("set_controller", params)
+            return True
+        except DaemonError as exc:
+            if exc.code != Code.BUSY:
+                raise
+            return False
+    wait_for(once, 3.0, f"set_controller {params}")
+
+
+def hold_steady(c, x):
+    """Output enabled, at x (m), then held in open loop: the voltage stays where it is, so
+    every change after this is the backend's or the fault ramp's.  The setting up is tried
+    again once after a stale-sensor fault: this VM can stall the I/O thread for longer than
+    apt.timeout (50 ms), which is not what these tests are about."""
+    for attempt in range(2):
+        set_controller(c, {"kind": "smcpe-pid", "lambda1": 300.0})  # holds (test_apt_hil)
+        c.enable()
+        c.move_to(x, wait=True)
+        set_controller(c, {"kind": "open"})
+        st = c.status()
+        if st["state"] == "running" or attempt or "stale sensor" not in (st["fault"] or ""):
+            break
+        c.call("clear_fault")
+    assert st["state"] == "running", st["fault"]
+    return st["voltage"]
+
+
+def fault_within(c, timeout, what):
+    return wait_for(lambda: (s := c.status())["state"] == "fault" and s, timeout, what)
+
+
+def disabled_within(emu, timeout, what):
+    wait_for(lambda: not emu.state()["kpz"]["enabled"], timeout, what)
+
+
+def output_since(emu, tmp, t0):
+    """The output events from the one in force at t0 (s, monotonic) on."""
+    ev = emu.output_log(tmp / "output.csv")
+    before = [e for e in ev if e.t < t0]
+    return before[-1:] + [e for e in ev if e.t >= t0]
+
+
+def largest_step(events):
+    """(V, the two events) of the largest change of the output between two events."""
+    pairs = list(zip(events, events[1:]))
+    if not pairs:
+        return 0.0, None
+    a, b = max(pairs, key=lambda p: abs(p[1].out_v - p[0].out_v))
+    return abs(b.out_v - a.out_v), (a, b)
+
+
+def largest_write_gap(events, t0, t1):
+    """s: the longest time between two PZ_SET_OUTPUTVOLTS the KPZ101 received in [t0, t1]."""
+    t = [e.t for e in events if e.event == "volts" and t0 <= e.t <= t1]
+    assert len(t) > 2, "no writes in the window"
+    return max(b - a for a, b in zip(t, t[1:]))
+
+
+# ---------------------------------------------------------------- (a) takeover
+
+def test_an_output_left_enabled_is_taken_over_and_ramped_down_at_the_ramp_rate(tmp_path, emu):
+    # Before: Kpz101.configure() disabled it first, 60 V -> 0 V in one step.
+    emu.inject("output", "kpz", 60)                 # as another program left it
+    t0 = time.monotonic()
+    proc = start(tmp_path, emu)
+    try:
+        disabled_within(emu, 10.0, "ramped down and disabled")
+        ev = output_since(emu, tmp_path, t0)
+        assert ev[0].event == "inject" and ev[0].out_v > 59.9
+        step, where = largest_step(ev)
+        assert step <= STEP + TOL, where
+        writes = [e for e in ev if e.event == "volts" and e.enabled]
+        assert writes[0].out_v >= 60.0 - STEP - TOL           # from where it was
+        assert len(writes) >= 60.0 / STEP - 1                 # a write a step all the way down
+        off = next(e for e in ev if e.event == "disable")
+        assert off.set_v <= TOL                               # disabled at the safe voltage (0 V)
+        assert off.t - writes[0].t >= 0.9 * (60.0 - STEP) / RAMP   # no faster than the ramp rate
+        with Client(runtime_dir=tmp_path / "rt", timeout=5.0) as c:
+            st = c.status()
+            # idle; or a stale-sensor fault, when this VM stalled the daemon's start (the
+            # loop ticks before the I/O thread runs) for longer than apt.timeout
+            assert st["state"] == "idle" or "stale sensor" in st["fault"], st["fault"]
+            assert not st["backend"]["output_enabled"]
+    finally:
+        stop_daemon(proc)
+
+
+def test_an_enabled_output_with_an_external_input_is_refused_untouched(tmp_path):
+    """Switching the input source to software only would drop the external input's share of
+    the output, which the device does not report: refused, and nothing is written."""
+    emu = InProcessEmulator(link_dir=tmp_path / "dev")
+    emu.start()
+    try:
+        emu.inject("output", "kpz", 40)
+        emu.kpz.input_src = 1                                 # EXT IN + software
+        b = AptBackend(emu.kpz.port.path, emu.ksg.port.path, RATE)
+        with pytest.raises(AptDeviceError, match="input source EXT IN.*not taken over"):
+            b.configure()
+        st = emu.state()["kpz"]
+        assert st["enabled"] and abs(st["volts"] - 40.0) < 0.01 and st["input_src"] == 1
+        assert [e[1] for e in emu.output_log()] == ["inject"]
+    finally:
+        emu.stop()
+
+
+# ---------------------------------------------------------------- (b), (c) reconnects
+
+def test_a_kpz101_replugged_mid_run_is_read_back_and_ramped_down_without_a_step(rig, tmp_path):
+    # Before: the reopened KPZ101 was sent 0 V at once, 60-90 V -> 0 V in one step.
+    emu, c, _ = rig
+    u = hold_steady(c, 20e-6)
+    assert u > 20.0
+    t0 = time.monotonic()
+    emu.inject("unplug", "kpz")
+    st = fault_within(c, 3.0, "fault on unplug")
+    assert "KPZ101" in st["fault"]
+    wait_for(lambda: c.status()["voltage"] < 1.0, 3.0, "the loop's own ramp, nothing written")
+    assert emu.state()["kpz"]["enabled"]                     # the device holds its voltage
+    t_replug = time.monotonic()
+    emu.inject("replug", "kpz")
+    wait_for(lambda: c.status()["backend"]["connected"], 5.0, "reconnected")
+    disabled_within(emu, 5.0, "ramped down from the voltage read back, then disabled")
+    ev = output_since(emu, tmp_path, t0)
+    step, where = largest_step(ev)
+    assert step <= STEP + TOL, where
+    back = [e for e in ev if e.event == "volts" and e.t > t_replug]
+    assert back[0].out_v >= u - 1.0 - STEP - TOL             # the ramp began where it was
+    st = c.status()
+    assert st["state"] == "fault" and st["backend"]["reconnects"] == 1
+    assert st["backend"]["io_thread"] == "running"
+
+
+def test_a_ksg101_reconnect_never_holds_up_the_kpz101_writes(rig, tmp_path):
+    # Before: the I/O thread opened the KSG101 itself, 73 ms without a KPZ101 write (three
+    # runs: 73.1-73.5 ms), and then wrote the loop's voltage of then: 2.4-5.0 V in a write.
+    emu, c, _ = rig
+    hold_steady(c, 22e-6)
+    t0 = time.monotonic()
+    emu.inject("unplug", "ksg")
+    fault_within(c, 3.0, "fault on unplug")
+    emu.inject("replug", "ksg")
+    wait_for(lambda: c.status()["backend"]["connected"], 5.0, "reconnected")
+    t1 = time.monotonic() + 0.2
+    wait_for(lambda: time.monotonic() > t1, 1.0, "writes after the reconnect")
+    ev = output_since(emu, tmp_path, t0)
+    gap = largest_write_gap(ev, t0, t1)
+    assert gap < 0.05, f"{gap * 1e3:.1f} ms without a KPZ101 write"
+    step, where = largest_step(ev)
+    assert step <= STEP + TOL, where
+    st = c.status()
+    assert st["backend"]["reconnects"] == 1 and not st["backend"]["output_enabled"]
+    c.call("clear_fault")
+    set_controller(c, {"kind": "smcpe-pid", "lambda1": 300.0})
+    c.enable()
+    c.move_to(12e-6, wait=True)
+    st = c.status()
+    assert st["state"] == "running" and abs(st["position"] - 12e-6) < 1e-6, st["fault"]
+
+
+# ---------------------------------------------------------------- (d) exceptions
+
+def test_a_termios_error_while_reopening_does_not_stop_the_reconnects(rig):
+    # The cable goes again between the reopen's two purges: its second tcflush raises
+    # termios.error (not an OSError).  Before, that killed the I/O thread, which did the
+    # reopening: never reconnected, the daemon deaf for good.
+    emu, c, _ = rig
+    hold_steady(c, 18e-6)
+    emu.inject("unplug", "ksg")
+    fault_within(c, 3.0, "fault on unplug")
+    emu.inject("flap", "ksg", 1)                 # pulled again as the host opens it
+    emu.inject("replug", "ksg")
+    wait_for(lambda: (s := emu.state()["ksg"])["unplugs"] == 2 and not s["plugged"], 5.0,
+             "pulled during the reopen")
+    emu.inject("replug", "ksg")
+    wait_for(lambda: c.status()["backend"]["connected"], 5.0, "reconnected")
+    b = c.status()["backend"]
+    # the reopen's termios.error, counted (the emulator pulls the cable within the host's
+    # 50 ms wait between the purges)
+    assert b.get("io_errors", 0) >= 1 and "error" in b["last_io_error"], b
+    assert b["io_thread"] == "running" and b["reconnects"] == 1
+    c.call("clear_fault")
+    set_controller(c, {"kind": "smcpe-pid", "lambda1": 300.0})
+    c.enable()
+    c.move_to(15e-6, wait=True)
+    st = c.status()
+    assert st["state"] == "running" and abs(st["position"] - 15e-6) < 1e-6, st["fault"]
+
+
+class _Loop:
+    """What the I/O thread reads of the loop (piezod.core.rtloop.RtLoop): its clock, state
+    and configuration.  The voltages are the test's: mailbox writes."""
+
+    def __init__(self, rate):
+        self.period_ns = int(1e9 / rate)
+        self.t0_ns = now_ns()
+        self.state_code = State.IDLE
+        self.cfg = SimpleNamespace(ramp_rate=RAMP, envelope=SimpleNamespace(slew=SLEW))
+
+
+@pytest.fixture
+def backend(tmp_path):
+    """The backend on the in-process emulator, its I/O thread running beside a stand-in
+    loop; the KPZ101 found enabled at 30 V."""
+    emu = InProcessEmulator(link_dir=tmp_path / "dev")
+    emu.start()
+    emu.inject("output", "kpz", 30)
+    b = AptBackend(emu.kpz.port.path, emu.ksg.port.path, RATE)
+    b.configure()
+    b.activate(_Loop(RATE))
+    try:
+        yield b, emu
+    finally:
+        b.deactivate()
+        b.close()
+        emu.stop()
+
+
+def _read_error(b):
+    from piezod._core import ffi, lib
+    return lib.pz_mailbox_read(b.mailbox.c_ctx, ffi.new("double *"))
+
+
+def test_any_exception_in_the_io_thread_is_counted_and_the_link_reopened(backend):
+    b, emu = backend
+    wait_for(lambda: b.counts["samples"] > 20, 3.0, "samples")
+    ksg = b.ksg
+    real = ksg.link.read_frames
+    calls = []
+
+    def read_frames():
+        if not calls:
+            calls.append(1)
+            import termios
+            raise termios.error(5, "Input/output error")
+        return real()
+    ksg.link.read_frames = read_frames
+    wait_for(lambda: b.counts["io_errors"] == 1, 3.0, "the error counted")
+    assert "KSG101: error" in b.last_io_error
+    assert b.status()["error"] is not None and _read_error(b) != 0     # the loop faults
+    wait_for(lambda: b.counts["reconnects"] == 1 and b.ksg is not None, 5.0, "reopened")
+    assert b.ksg is not ksg and b.status()["error"] is None and _read_error(b) in (0, 2)
+    assert b.io_thread == "running" and b._thread.is_alive()
+    n = b.counts["samples"]
+    wait_for(lambda: b.counts["samples"] > n + 20, 3.0, "samples again")
+    # a ValueError in the KPZ101's work: the same
+    kpz = b.kpz
+    kpz.set_volts_bytes = lambda u: (_ for _ in ()).throw(ValueError("garbled"))
+    from piezod._core import lib
+    lib.pz_mailbox_write(b.mailbox.c_ctx, 29.0)                       # a new voltage to write
+    wait_for(lambda: b.counts["io_errors"] == 2 and b.kpz is not kpz and b.kpz is not None,
+             5.0, "the KPZ101 reopened")
+    assert "KPZ101: ValueError: garbled" in b.last_io_error and b._thread.is_alive()
+    assert b.output.on and abs(b.output.volts - emu.kpz.volts) < 0.01   # as read back
+
+
+class _Bug(BaseException):
+    """Gets past every `except Exception`: the I/O thread dies of it."""
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
+def test_a_dead_io_thread_faults_for_good_and_ramps_the_output_down(backend):
+    b, emu = backend
+    wait_for(lambda: b.counts["writes"] >= 1, 3.0, "a write")
+    u0 = emu.kpz.volts
+    assert u0 > 25.0 and emu.kpz.enabled
+    t0 = time.monotonic()
+    died = threading.Event()
+    real = b._housekeeping
+
+    def housekeeping(now):
+        died.set()
+        raise _Bug("a bug")
+    b._housekeeping = housekeeping
+    wait_for(lambda: not b._thread.is_alive(), 5.0, "the thread ends")
+    assert b.io_thread == "dead: _Bug: a bug"
+    assert b.fault_reason().startswith("the apt I/O thread died (_Bug: a bug)")
+    assert _read_error(b) != 0                                         # the loop faults
+    assert not emu.kpz.enabled and emu.kpz.volts == 0.0
+    ev = [e for e in emu.output_log() if e[0] >= t0 - 1.0]
+    outs = [e[4] for e in ev]
+    assert max(abs(y - x) for x, y in zip(outs, outs[1:])) <= STEP + TOL
+    ramp = [e for e in ev if e[1] == "volts" and e[0] >= t0]
+    assert ramp[-1][2] <= TOL and ramp[-1][0] - ramp[0][0] >= 0.9 * (u0 - 2 * STEP) / RAMP
+    b._housekeeping = real
+    b._clear()                                                          # nothing clears it
+    assert _read_error(b) != 0 and b.status()["io_thread"].startswith("dead")
+
+
+# ---------------------------------------------------------------- (e) corruption
+
+def test_sustained_corruption_faults_and_the_output_ramps_down(rig, tmp_path):
+    # Before: one bit flipped in 20 % of the replies swung the output with no fault at all.
+    emu, c, _ = rig
+    set_controller(c, {"lambda1": 300.0})
+    c.enable()
+    c.move_to(20e-6, wait=True)
+    t0 = time.monotonic()
+    emu.inject("corrupt", "ksg", 0.2)
+    st = fault_within(c, 5.0, "an implausible-readings fault")
+    t_fault = time.monotonic() - t0
+    assert "the KSG101 readings are implausible" in st["fault"], st["fault"]
+    assert " rejected in the last 1 s" in st["fault"]
+    t_seen = time.monotonic()
+    disabled_within(emu, 5.0, "ramped down and disabled")
+    emu.inject("corrupt", "ksg", 0)
+    ev = output_since(emu, tmp_path, t0)
+    # closed loop until the fault: within the slew limit over each write's interval
+    for a, b in zip(ev, ev[1:]):
+        assert abs(b.out_v - a.out_v) <= SLEW * max(b.t - a.t, 1 / RATE) + TOL, (a, b)
+    # from the fault on: the ramp, a step a write
+    step, where = largest_step([e for e in ev if e.t >= t_seen])
+    assert step <= STEP + TOL, where
+    print(f"20 % corruption: fault after {t_fault:.2f} s: {st['fault']}")
