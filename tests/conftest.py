@@ -23,7 +23,7 @@ import pytest
 
 from piezod.params import load_preset
 
-HIL_MODULES = {"test_apt_hil.py", "test_apt_safety.py"}
+HIL_MODULES = {"test_apt_hil.py", "test_apt_safety.py", "test_envelope_apt.py"}
 E2E_FIXTURES = {"daemon", "client", "rig"}      # test_daemon.py's daemon, test_apt_hil.py's rig
 E2E_NAMES = {"subprocess", "Popen", "multiprocessing"}
 E2E_PACKAGES = ("piezod.testing",)

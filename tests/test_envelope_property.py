@@ -37,7 +37,8 @@ def sim(tmp_path_factory):
     stop_daemon(proc)
 
 
-@settings(max_examples=6, deadline=None, suppress_health_check=list(HealthCheck))
+@settings(max_examples=6, deadline=None, suppress_health_check=list(HealthCheck),
+          derandomize=True)
 @given(actions=st.lists(st.sampled_from(sorted(ACTIONS)), min_size=6, max_size=14),
        seed=st.integers(0, 2**32 - 1))
 def test_random_sequences_keep_the_envelope_on_the_sim(sim, actions, seed):

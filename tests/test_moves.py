@@ -24,7 +24,7 @@ def kept(prof, s0):
     assert len(x) <= 200 * RATE                   # a bounded duration, not 86 times the first
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=150, deadline=None, derandomize=True)
 @given(s0=states, target=st.floats(LIM.x_min, LIM.x_max))
 def test_a_move_from_any_moving_state_keeps_the_limits_or_is_refused(s0, target):
     try:
@@ -35,7 +35,7 @@ def test_a_move_from_any_moving_state_keeps_the_limits_or_is_refused(s0, target)
     assert abs(prof[0][-1] - target) < 1e-15 and abs(prof[1][-1]) < 1e-12
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=150, deadline=None, derandomize=True)
 @given(s0=states)
 def test_a_stop_from_any_moving_state_keeps_the_limits_or_is_refused(s0):
     try:

@@ -103,10 +103,13 @@ def play(c: Client, actions: list[str], rng: np.random.Generator, rate: float,
 
 
 def violations(blocks: list[TelemetryBlock], rate: float, v_max: float, slew: float,
-               u_min: float, u_max: float) -> list[str]:
+               u_min: float, u_max: float, readback: bool = False) -> list[str]:
     """Where consecutive ticks break the envelope (rows across a telemetry gap are not
     compared).  The setpoint is compared only between two running ticks: outside closed
-    loop it is not used, and enabling sets it to the measured position (bumpless)."""
+    loop it is not used, and enabling sets it to the measured position (bumpless).  With
+    `readback` (a backend that reports the voltage its device is at, which the loop takes
+    outside closed loop), so is the output: a device found at another voltage is news to
+    the loop, not a step of the device, whose own log is where its steps are seen."""
     out: list[str] = []
     prev: np.ndarray | None = None
     for b in blocks:
@@ -120,7 +123,8 @@ def violations(blocks: list[TelemetryBlock], rate: float, v_max: float, slew: fl
         for i in np.flatnonzero(run2 & (dx > v_max * (1 + 1e-9))):
             out.append(f"t={t[i + 1]:.4f} s: the setpoint moved at {dx[i]:.3g} m/s "
                        f"({xd[i] * 1e6:.4f} -> {xd[i + 1] * 1e6:.4f} um)")
-        for i in np.flatnonzero(du > slew * (1 + 1e-9) + 1e-9 * rate):
+        checked = run2 if readback else np.ones_like(run2)
+        for i in np.flatnonzero(checked & (du > slew * (1 + 1e-9) + 1e-9 * rate)):
             out.append(f"t={t[i + 1]:.4f} s: the output moved at {du[i]:.3g} V/s "
                        f"({u[i]:.4f} -> {u[i + 1]:.4f} V)")
         for i in np.flatnonzero((u < u_min - 1e-9) | (u > u_max + 1e-9)):

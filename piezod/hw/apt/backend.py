@@ -135,6 +135,9 @@ class AptBackend(Backend):
     def activate(self, loop: Any) -> None:
         self.loop = loop
         self.output.ramp_step = self._ramp_rate() * self.period                # V
+        env = getattr(getattr(loop, "cfg", None), "envelope", None)
+        self.output.slew = env.slew if env is not None else float("inf")       # V/s
+        self.output.period = self.period                                       # s
         self.io_thread = "running"
         self._thread = threading.Thread(target=self._run, name="piezod-apt", daemon=True)
         self._thread.start()
