@@ -313,6 +313,8 @@ typedef struct {
     long long traj_id, traj_index, traj_done_id, active_start;
     long long traj_withdrawn_id;     /* last trajectory taken back from the mailbox unplayed
                                       * (hold, enable, fault, shutdown) */
+    long long traj_cut_id;           /* last trajectory stopped before its end (hold, enable,
+                                      * fault, shutdown): done, but cut short */
     double x_hold, u;
     double xd_last;              /* the last setpoint, as the envelope let it through, m */
     long long setpoint_cuts, output_cuts;   /* ticks the envelope changed either */

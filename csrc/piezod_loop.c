@@ -166,7 +166,7 @@ int pz_loop_init(pz_loop *L)
     L->fault = PZ_FAULT_NONE;
     L->misses = L->late_max_ns = L->compute_max_ns = L->streak = 0;
     memset(L->hist, 0, sizeof L->hist);
-    L->traj_id = L->traj_done_id = L->traj_withdrawn_id = 0;
+    L->traj_id = L->traj_done_id = L->traj_withdrawn_id = L->traj_cut_id = 0;
     L->traj_index = 0;
     L->active_start = 0;
     L->requests = 0;
@@ -242,12 +242,25 @@ static void withdraw_pending(pz_loop *L)
     }
 }
 
+/* the playing trajectory stops where it is: its next sample is held, and it is reported
+ * done and cut (ended before its last sample) */
+static void cut_active(pz_loop *L)
+{
+    if (L->active.n > 0) {
+        if (L->traj_index < L->active.n)
+            L->x_hold = L->active.x[L->traj_index];
+        L->traj_done_id = L->traj_cut_id = L->active.id;
+        L->active.n = 0;
+    }
+}
+
 static void fault(pz_loop *L, int why)
 {
     if (L->state == PZ_STATE_RUNNING || L->state == PZ_STATE_IDLE) {
         L->state = PZ_STATE_FAULT;
         L->fault = why;
         withdraw_pending(L);
+        cut_active(L);              /* nothing plays on in fault */
     }
 }
 
@@ -266,6 +279,8 @@ static void take_requests(pz_loop *L, double x)
     int req = __atomic_load_n(&L->requests, __ATOMIC_ACQUIRE);
     if (req & PZ_REQ_SHUTDOWN) {
         withdraw_pending(L);
+        if (req & PZ_REQ_HOLD)
+            cut_active(L);
         L->state = PZ_STATE_SHUTDOWN;
         __atomic_fetch_and(&L->requests, ~req, __ATOMIC_RELEASE);
         return;
@@ -284,19 +299,14 @@ static void take_requests(pz_loop *L, double x)
         if (L->enable_status == PZ_OK) {
             /* a fresh start: nothing from before plays on, and what is dropped is reported */
             L->x_hold = L->xd_last = x;
-            if (L->active.n > 0)
-                L->traj_done_id = L->active.id;
-            L->active.n = 0;
+            cut_active(L);
+            L->x_hold = x;
             withdraw_pending(L);
             L->state = PZ_STATE_RUNNING;
         }
     }
     if (req & PZ_REQ_HOLD) {
-        if (L->active.n > 0 && L->traj_index < L->active.n)
-            L->x_hold = L->active.x[L->traj_index];
-        if (L->active.n > 0)
-            L->traj_done_id = L->active.id;
-        L->active.n = 0;
+        cut_active(L);
         withdraw_pending(L);
     }
     if (__atomic_load_n(&L->params_seq, __ATOMIC_ACQUIRE) != L->params_applied) {

@@ -392,3 +392,23 @@ def test_sustained_corruption_faults_and_the_output_ramps_down(rig, tmp_path):
     step, where = largest_step([e for e in ev if e.t >= t_seen])
     assert step <= STEP + TOL, where
     print(f"20 % corruption: fault after {t_fault:.2f} s: {st['fault']}")
+
+
+# ---------------------------------------------------------------- one daemon per cube
+
+def test_a_second_daemon_on_the_same_cubes_is_refused(rig, tmp_path):
+    # Before: another runtime directory, the same devices: it started, and both wrote the
+    # KPZ101 (interleaved writes 3.2 V apart).  The ports are now opened exclusively.
+    import subprocess
+    import sys
+    import tempfile
+
+    emu, c, _ = rig
+    other = tmp_path / "other"
+    other.mkdir()
+    cfg = apt_config(other, emu, RATE, extra=EXTRA)
+    r = subprocess.run([sys.executable, "-m", "piezod.cli", "run", "--config", str(cfg)],
+                       capture_output=True, text=True, timeout=30, cwd=tempfile.gettempdir())
+    assert r.returncode == 2, r.stderr
+    assert "in use by another program" in r.stderr and "Traceback" not in r.stderr
+    assert c.status()["backend"]["connected"]            # the first one is untouched

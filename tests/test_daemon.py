@@ -476,3 +476,25 @@ def test_requests_during_the_shutdown_ramp_get_coded_replies(tmp_path):
         assert proc.wait(timeout=15) == 0
     finally:
         stop_daemon(proc)
+
+
+def test_an_endpoint_that_cannot_be_bound_is_a_clean_error_not_a_hang(tmp_path):
+    # a port another program holds: before, the failed socket kept the context open and
+    # the daemon hung at start for ever (on apt after taking the hardware over)
+    import socket
+
+    holder = socket.socket()
+    holder.bind(("127.0.0.1", 0))
+    holder.listen()
+    port = holder.getsockname()[1]
+    try:
+        t0 = time.monotonic()
+        r = subprocess.run([sys.executable, "-m", "piezod.cli", "run", "--sim", "--runtime-dir",
+                            str(tmp_path / "rt"), "--set",
+                            f'endpoints.tcp_command="tcp://127.0.0.1:{port}"'],
+                           capture_output=True, text=True, timeout=30, cwd=tempfile.gettempdir())
+        assert r.returncode == 2, r.stderr
+        assert f"cannot bind tcp://127.0.0.1:{port}" in r.stderr and "Traceback" not in r.stderr
+        assert time.monotonic() - t0 < 20.0
+    finally:
+        holder.close()

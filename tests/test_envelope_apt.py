@@ -1,19 +1,18 @@
 """The envelope over the real link, from the actuator's side: random command sequences with
 unplugs and replugs of either device, against a daemon (a real subprocess) on the APT
 emulator (another) that took over a KPZ101 left enabled at 60 V.  Every voltage the emulated
-KPZ101 received is in its own log (with its time); between two of them the output never
-moved more than the slew limit allows for the ticks between, outside closed loop no more
-than the ramp rate allows; the daemon's telemetry keeps the envelope too (as on the sim)."""
+KPZ101 received is in its own log; no command moved its output more than one tick of the
+slew limit (outside closed loop one tick of the ramp rate, which is less), however the
+writes were timed; the daemon's telemetry keeps the envelope too (as on the sim)."""
 
 from __future__ import annotations
 
-import math
 import os
 import time
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
 from piezod.client import Client
@@ -47,17 +46,12 @@ def rig(tmp_path_factory):
         emu.close()
 
 
-JITTER = 1e-3               # s: the link's latency timer; writes arrive up to that unevenly
-
-
 def device_steps(events, rate: float) -> list[str]:
-    """Where the KPZ101's output moved more between two commands it received than the slew
-    limit allows over the time between them (at least a period), give or take the link's
-    jitter in their arrival."""
+    """Where the KPZ101's output moved more between two commands it received than one tick
+    of the slew limit (each write may move it that much, whenever it arrives)."""
     out = []
     for a, b in zip(events, events[1:]):
-        dt = max(b.t - a.t, 1.0 / rate) + JITTER
-        if abs(b.out_v - a.out_v) > SLEW * dt + TOL:
+        if abs(b.out_v - a.out_v) > SLEW / rate + TOL:
             out.append(f"{b.event} at {b.t:.4f} s: {a.out_v:.3f} -> {b.out_v:.3f} V "
                        f"({(b.t - a.t) * 1e3:.2f} ms after the last)")
     return out
@@ -86,7 +80,8 @@ def test_the_takeover_ramp_is_in_the_log(rig):
 
 
 @settings(max_examples=4, deadline=None, suppress_health_check=list(HealthCheck),
-          derandomize=True)
+          derandomize=True, database=None, phases=(Phase.generate,))  # no shrinking:
+# each example is seconds of a real daemon; a failure reports its actions as they were
 @given(actions=st.lists(st.sampled_from(sorted([*ACTIONS, "unplug_kpz", "replug_kpz",
                                                 "unplug_ksg", "replug_ksg"])),
                         min_size=6, max_size=12),
@@ -106,7 +101,7 @@ def test_random_sequences_with_replugs_never_step_the_kpz101(rig, actions, seed)
     finally:
         blocks = rec.stop()
     ev = emu.output_log(tmp / "output.csv")
-    bad = device_steps([e for e in ev if e.t >= t0 - 1.0 or e is ev[0]], RATE)
+    bad = device_steps([e for e in ev if e.t < t0][-1:] + [e for e in ev if e.t >= t0], RATE)
     assert not bad, f"{actions}: " + "; ".join(bad[:5])
     bad = violations(blocks, RATE, V_MAX, SLEW, 0.0, 150.0, readback=True)
     assert not bad, f"{actions}: " + "; ".join(bad[:5])

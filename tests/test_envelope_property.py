@@ -11,7 +11,7 @@ import os
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
 from piezod.testing.daemon import start_daemon, stop_daemon
@@ -38,7 +38,8 @@ def sim(tmp_path_factory):
 
 
 @settings(max_examples=6, deadline=None, suppress_health_check=list(HealthCheck),
-          derandomize=True)
+          derandomize=True, database=None, phases=(Phase.generate,))  # no shrinking:
+# each example is seconds of a real daemon; a failure reports its actions as they were
 @given(actions=st.lists(st.sampled_from(sorted(ACTIONS)), min_size=6, max_size=14),
        seed=st.integers(0, 2**32 - 1))
 def test_random_sequences_keep_the_envelope_on_the_sim(sim, actions, seed):

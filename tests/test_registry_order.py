@@ -36,9 +36,9 @@ def d(tmp_path):
     daemon.stop_loop()
 
 
-def call(d, name, frames=(), **params):
+def call(d, command, frames=(), **params):
     until(lambda: not d.settling(), d, what="settled")
-    return d.commands[name].handler(d, params, list(frames))
+    return d.commands[command].handler(d, params, list(frames))
 
 
 def upload(d, x):
@@ -73,3 +73,49 @@ def test_an_older_upload_started_after_a_newer_one_runs_until_it_ends(d):
     until(lambda: d.registry.get(stop).state is TrajState.DONE, d, what="the stop done")
     assert d.registry.get(old).state is TrajState.CANCELLED      # the stop superseded it
     assert d.loop.envelope_cuts() == {"setpoint_cuts": 0, "output_cuts": 0}
+
+
+def test_a_fault_or_a_shutdown_cuts_the_playing_trajectory_where_it_is(d):
+    from piezod.records import RECORD_FIELDS
+
+    col = {f: i for i, (f, _unit) in enumerate(RECORD_FIELDS)}
+    call(d, "enable_output")
+    until(lambda: d.loop.state == "running", d)
+    long = upload(d, quintic((15e-6, 0, 0), (25e-6, 0, 0), 5.0, RATE)[0])
+    call(d, "start_trajectory", id=long, approach=True)
+    until(lambda: d.registry.get(long).state is TrajState.RUNNING, d, what="running")
+    d.loop.stall(0.3)                                  # an overrun fault mid-trajectory
+    until(lambda: d.loop.state == "fault", d, what="the fault")
+    until(lambda: d.registry.get(long).state is TrajState.CANCELLED, d, what="cut: cancelled")
+    seq = d.loop.seq
+    until(lambda: d.loop.seq > seq + 50, d)
+    rows = d.loop.records(seq, d.loop.seq)
+    assert (rows[:, col["traj"]] == 0).all()             # nothing plays on in fault
+    assert np.ptp(rows[:, col["x_d"]]) == 0.0            # the setpoint held where it was cut
+    # and a shutdown with a trajectory playing holds it first
+    call(d, "clear_fault")
+    call(d, "enable_output")
+    until(lambda: d.loop.state == "running", d)
+    again = upload(d, quintic((15e-6, 0, 0), (25e-6, 0, 0), 5.0, RATE)[0])
+    call(d, "start_trajectory", id=again, approach=True)
+    until(lambda: d.registry.get(again).state is TrajState.RUNNING, d, what="running")
+    until(lambda: d.loop.records(d.loop.seq - 1, d.loop.seq)[0, col["u"]] > 20.0, d,
+          what="well on its way (the approach from 0 V)")
+    seq = d.loop.seq
+    d.loop.shutdown()
+    assert d.loop.join(10.0)
+    rows = d.loop.records(seq, d.loop.seq)
+    state = (rows[:, col["flags"]].astype(int) >> 8) & 15
+    down = rows[state == 3]                                             # the shutdown state
+    assert len(down) > 10                               # a ramp down from over 20 V
+    assert (down[:, col["traj"]] == 0).all()
+    assert np.ptp(down[:, col["x_d"]]) == 0.0
+
+
+def test_a_load_with_both_a_name_and_samples_is_refused(d):
+    head, buf = array_frame(np.full(10, 15e-6))
+    n = len(d.registry)
+    with pytest.raises(ProtocolError) as e:
+        call(d, "load_trajectory", [buf], name="sine", x={"frame": 1, **head})
+    assert e.value.code == Code.BAD_PARAMS and "not both" in str(e.value)
+    assert len(d.registry) == n

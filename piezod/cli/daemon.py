@@ -49,16 +49,25 @@ def _cmd_run(a: argparse.Namespace) -> int:
     except OSError as exc:
         raise CliError(f"{exc.filename or dcfg.runtime_dir}: {exc.strerror} "
                        f"(choose another place with --runtime-dir)") from None
+    from piezod.daemon.sockets import Sockets
+
     try:
-        d = Daemon(dcfg)
-    except AptDeviceError as exc:
+        net = Sockets(dcfg)                   # bound before the hardware is touched too
+    except BaseException as exc:
         lock.release()
-        raise CliError(str(exc)) from None
-    except BaseException:
-        lock.release()
+        if isinstance(exc, RuntimeError):
+            raise CliError(str(exc)) from None
         raise
     try:
-        return d.serve(on_ready=lambda: _ready(d), lock=lock)
+        d = Daemon(dcfg)
+    except BaseException as exc:
+        net.close()
+        lock.release()
+        if isinstance(exc, AptDeviceError):
+            raise CliError(str(exc)) from None
+        raise
+    try:
+        return d.serve(on_ready=lambda: _ready(d), lock=lock, net=net)
     except RuntimeError as exc:
         raise CliError(str(exc)) from None
     except OSError as exc:

@@ -261,6 +261,12 @@ class RtLoop:
         an enable, a fault or a shutdown before its start tick)."""
         return int(self.L.traj_withdrawn_id)
 
+    @property
+    def cut_id(self) -> int:
+        """Id of the last trajectory the loop stopped before its end (a hold, an enable, a
+        fault or a shutdown): reported done, but cut short."""
+        return int(self.L.traj_cut_id)
+
     def mailbox(self) -> tuple[int, int] | None:
         """(id, start tick) of the trajectory waiting in the mailbox for its start tick, None
         when the mailbox is free."""

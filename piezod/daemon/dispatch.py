@@ -143,8 +143,10 @@ class Dispatcher:
                 shown = cmd[:MAX_SHOWN] + ("..." if len(cmd) > MAX_SHOWN else "")
                 raise ProtocolError(Code.UNKNOWN_COMMAND, f"unknown command {shown!r}")
             params = check(command.params, params, self.d)
-            if self.closing is not None and command.ordered:
-                raise ProtocolError(Code.BUSY, self.closing)
+            closing = self.closing or ("the daemon is shutting down" if self.d.stopping
+                                       else None)        # a signal came in this pass
+            if closing is not None and command.ordered:
+                raise ProtocolError(Code.BUSY, closing)
         except ProtocolError as exc:
             self._error(sock, route, rid, exc, command)
             return

@@ -181,12 +181,13 @@ class Registry:
         t.handed, self.waiting = True, None
         return t
 
-    def refresh(self, playing: int, done: int, withdrawn: int = 0) -> None:
+    def refresh(self, playing: int, done: int, withdrawn: int = 0, cut: int = 0) -> None:
         """States from the loop's progress: `playing` is the id it last switched to, `done`
         the id of the last one it finished or replaced, `withdrawn` the last it took back
         from its mailbox unplayed.  Queued -> running once it plays, or cancelled once
         withdrawn; running -> done once finished or replaced by one queued after it (by
-        queue order, not id)."""
+        queue order, not id), or cancelled when `cut`, the last the loop stopped before its
+        end (a fault, a hold, an enable, a shutdown)."""
         p, dn = self.order(playing), self.order(done)
         for t in list(self._active.values()):
             if t.state is TrajState.QUEUED and t.handed and t.id == withdrawn:
@@ -196,7 +197,7 @@ class Registry:
             if t.state is TrajState.QUEUED and t.handed and p >= t.order:
                 t.state = TrajState.RUNNING
             if t.state is TrajState.RUNNING and (dn >= t.order or p > t.order):
-                t.state = TrajState.DONE
+                t.state = TrajState.CANCELLED if t.id == cut else TrajState.DONE
                 del self._active[t.id]
 
     def cancel_active(self) -> None:

@@ -55,7 +55,8 @@ def make_backend(cfg: DaemonConfig, preset: Preset) -> Backend:
         return AptBackend(a["kpz101"], a["ksg101"], cfg.rate, voltage_limit=a["voltage_limit"],
                           timeout=a["timeout"], latency_timer=a["latency_timer"],
                           safe_u=cfg.loop.safe_u, stuck_samples=a["stuck_samples"],
-                          max_jump=a["max_jump"])
+                          max_jump=a["max_jump"],
+                          ramp_rate=min(cfg.loop.ramp_rate, cfg.loop.envelope.slew))
     x0 = core.curve_eval(preset.plant.curve, cfg.loop.safe_u)
     plant = core.Plant(preset.plant, PlantOptions(noise_rms=cfg.noise), cfg.rate, x0=x0,
                        seed=cfg.seed)
@@ -139,7 +140,7 @@ class Daemon:
     def refresh(self) -> None:
         """The trajectories' states from the loop's progress (bookkeeping only)."""
         playing, _, done, _ = self.loop.progress()
-        self.registry.refresh(playing, done, self.loop.withdrawn_id)
+        self.registry.refresh(playing, done, self.loop.withdrawn_id, self.loop.cut_id)
 
     def settling(self) -> bool:
         """Whether the loop has yet to take requests made, or to stop a trajectory an abort
@@ -183,17 +184,18 @@ class Daemon:
 
     # ------------------------------------------------------------------ serving
     def serve(self, on_ready: Callable[[], None] | None = None,
-              lock: RuntimeLock | None = None) -> int:
+              lock: RuntimeLock | None = None, net: Sockets | None = None) -> int:
         """Run until SIGTERM/SIGINT or `shutdown`; ramps the output down, returns 0.
 
         Under systemd: READY=1 once the sockets are bound and the loop has ticked, STATUS=
         with every status publication, WATCHDOG=1 only while the loop advances, STOPPING=1
-        at shutdown.  `lock`: the runtime directory's, if already taken."""
+        at shutdown.  `lock`: the runtime directory's, if already taken; `net`: the sockets,
+        if already bound (`piezod run` does both before the backend opens)."""
         notify = Notifier()
         try:
             if lock is None:          # `piezod run` takes it before the backend opens
                 lock = RuntimeLock(self.cfg.runtime_dir)
-            self.net = Sockets(self.cfg)
+            self.net = net if net is not None else Sockets(self.cfg)
             self.telemetry = TelemetryPublisher(self.loop, self.net, self.stats, self.rate)
             self.start_loop()
         except BaseException:

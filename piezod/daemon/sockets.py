@@ -96,7 +96,7 @@ class Sockets:
         r.setsockopt(zmq.LINGER, 0)
         r.setsockopt(zmq.ROUTER_HANDOVER, 1)
         self._secure(r, curve)
-        r.bind(ep)
+        self._bind_or_close(r, ep)
         return r
 
     def _pub(self, ep: str, curve: Curve | None = None) -> zmq.Socket:
@@ -104,8 +104,18 @@ class Sockets:
         p.setsockopt(zmq.SNDHWM, 1000)
         p.setsockopt(zmq.LINGER, 0)
         self._secure(p, curve)
-        p.bind(ep)
+        self._bind_or_close(p, ep)
         return p
+
+    @staticmethod
+    def _bind_or_close(sock: zmq.Socket, ep: str) -> None:
+        """Bind, or close the socket and say which endpoint could not be bound: a socket
+        left open would keep the context's term() (close) waiting for ever."""
+        try:
+            sock.bind(ep)
+        except zmq.ZMQError as exc:
+            sock.close(0)
+            raise RuntimeError(f"cannot bind {ep}: {exc.strerror}") from None
 
     def publish(self, parts: list[Any], copy: bool = True) -> None:
         """One multipart message to every PUB (never blocks: PUB drops at its high-water mark)."""

@@ -49,6 +49,9 @@ def _uploaded(d: Daemon, params: Params, frames: Frames) -> tuple[np.ndarray, ..
 
 def load_trajectory(d: Daemon, params: Params, frames: Frames) -> dict[str, Any]:
     """Validate and keep a trajectory; a rejected one changes nothing."""
+    if "name" in params and ({"x", "v", "a"} & set(params)):
+        raise ProtocolError(Code.BAD_PARAMS, "give either name (a named reference) or x "
+                                             "(samples), not both")
     if "name" in params:
         x, v, a = _named(d, params)
     elif "x" in params:

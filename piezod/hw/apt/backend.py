@@ -74,11 +74,12 @@ class AptBackend(Backend):
     def __init__(self, kpz: str, ksg: str, rate: float, voltage_limit: float = 150.0,
                  timeout: float = 0.05, latency_timer: float = 1e-3, safe_u: float = 0.0,
                  stuck_samples: int = 500, baud: float = 115200.0,
-                 max_jump: float = 0.5e-6) -> None:
+                 max_jump: float = 0.5e-6, ramp_rate: float = RAMP_RATE) -> None:
         self.budget = LinkBudget(baud=baud, latency_timer=latency_timer)
         self.budget.check(rate)
         self.rate, self.period = rate, 1.0 / rate
         self.voltage_limit, self.timeout, self.safe_u = voltage_limit, timeout, safe_u
+        self.ramp_rate = ramp_rate         # V/s, before a loop exists to say (close)
         self.filter = SampleFilter(stuck_samples, max_jump)
         self.plausibility = Plausibility(max(1, round(PLAUSIBILITY_WINDOW * rate)))
         self.connector = Connector(kpz, ksg, voltage_limit, timeout, self._other_frame)
@@ -156,6 +157,17 @@ class AptBackend(Backend):
                 log.warning("apt: could not make the output safe at shutdown: %s", exc)
 
     def close(self) -> None:
+        """Close the links; an output still enabled (taken over, and the loop never ran or
+        never got to ramp it) is first ramped down and disabled here (blocking)."""
+        kpz = self.kpz
+        if kpz is not None and kpz.link.port is not None and self.output.on:
+            try:
+                log.warning("apt: the KPZ101 output is still enabled at %.3f V: ramping it "
+                            "down before closing", self.output.volts)
+                self.output.ramp_down(kpz, self._ramp_rate(), self.period)
+            except Exception as exc:
+                log.critical("apt: could not ramp the KPZ101 down (%s): run `piezod safe-off`",
+                             exc)
         for dev in (self.kpz, self.ksg):
             if dev is not None:
                 dev.link.close()
@@ -342,7 +354,7 @@ class AptBackend(Backend):
     def _ramp_rate(self) -> float:
         """V/s: the loop's ramp to the safe voltage (its ramp rate, within its slew)."""
         cfg = getattr(self.loop, "cfg", None)
-        rate = float(getattr(cfg, "ramp_rate", RAMP_RATE))
+        rate = float(getattr(cfg, "ramp_rate", self.ramp_rate))
         env = getattr(cfg, "envelope", None)
         return min(rate, env.slew) if env is not None else rate
 

@@ -74,9 +74,15 @@ class AptLink:
         programming, update messages off, purge, then HW_GET_INFO checked against the
         configured model and serial."""
         try:
+            # exclusive: flock()ed, so a second daemon (another runtime directory, the same
+            # cubes) is refused instead of writing the same output interleaved with ours
             self.port = serial.Serial(self.path, 115200, bytesize=8, parity="N", stopbits=1,
-                                      rtscts=True, timeout=0, write_timeout=self.timeout)
+                                      rtscts=True, timeout=0, write_timeout=self.timeout,
+                                      exclusive=True)
         except (serial.SerialException, OSError) as exc:
+            if "exclusively lock" in str(exc):
+                raise self._error(": in use by another program (another piezod?); it is "
+                                  "opened exclusively") from None
             raise self._error(f": {exc}") from None
         try:
             self.port.rts = True

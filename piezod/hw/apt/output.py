@@ -14,10 +14,11 @@ thread late by a tick or more, or started after the loop) its voltage can be sev
 past the device's; the write then moves one step, and the posting brings the loop back to
 it.  The output so never moves more than a ramp step a write, whatever the I/O thread's
 timing.  In closed loop the voltage is written as the loop computed it (its envelope bounds
-each tick), but never more than the slew limit (`slew`, V/s, the envelope's) times the time
-since the last write, or one period, whichever is longer: a write that went out late is not
-followed at once by one a whole tick further on, so the KPZ101 never moves faster than the
-slew limit between two writes whatever the I/O thread's timing.
+each tick), but never more than one tick of the slew limit (`slew`, V/s, the envelope's,
+times the period) from the last voltage written: after a write skipped (the I/O thread late)
+the output follows the loop a tick behind until it catches up, instead of moving two ticks'
+worth at once.  So every write, in every state, moves the KPZ101 at most one tick of the
+slew limit, whatever the I/O thread's timing.
 """
 
 from __future__ import annotations
@@ -40,7 +41,6 @@ class HvOutput:
         self.ramp_step = float("inf")      # V a write outside closed loop (set by the backend)
         self.slew = float("inf")           # V/s in closed loop (the envelope's; the backend)
         self.period = 0.0                  # s, the loop's
-        self._t_write: float | None = None  # time.monotonic() of the last write, s
 
     def clip(self, u: float) -> float:
         return min(max(u, 0.0), self.voltage_limit)
@@ -70,16 +70,14 @@ class HvOutput:
             self.on = True
             self._at(u)
         if new:
-            now = time.monotonic()
             if self.on and not running:
                 step = self.ramp_step
-            elif self.on and self._t_write is not None:
-                step = self.slew * max(self.period, now - self._t_write)
+            elif self.on:
+                step = self.slew * self.period
             else:
                 step = float("inf")
             u = min(max(u, self.volts - step), self.volts + step)
             kpz.link.send(kpz.set_volts_bytes(u))
-            self._t_write = now
             self._at(u if self.on else 0.0)
         if self.on and not running and self.volts <= self.safe_u + 1e-6:
             kpz.enable(False)
