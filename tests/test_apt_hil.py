@@ -228,11 +228,13 @@ def test_zero_sensor_only_while_holding_the_output_off(rig):
     # at rest at 0 V (on the descending branch of the loop: below zero)
     hist = []
 
-    def settled():
+    def settled():          # 25 readings 20 ms apart (0.5 s) within 30 nm
         hist.append(c.status()["position"])
-        return len(hist) > 15 and max(hist[-15:]) - min(hist[-15:]) < 30e-9
+        return len(hist) > 25 and max(hist[-25:]) - min(hist[-25:]) < 30e-9
     wait_for(settled, 10.0, "at rest at 0 V")
-    assert hist[-1] < -0.3e-6
+    # -0.52 um when it ran alone, -0.17 um in a loaded CI run (the rest creeps on): below
+    # zero, and far enough from it that the zeroing below shows
+    assert hist[-1] < -0.1e-6
     assert c.call("zero_sensor") == {"zeroing": True}
     wait_for(lambda: abs(c.status()["position"]) < 0.05e-6, 3.0, "gauge reads zero here")
 
