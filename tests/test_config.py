@@ -94,8 +94,6 @@ CORPUS = [
     ('[daemon]\nbackend = "apt"\n[apt]\nkpz101 = "29000001"\nksg101 = "59000001"\n'
      'voltage_limit = "100 V"\n', [(None, "limits.u_max", "above apt.voltage_limit")]),
     ('[apt]\nvoltage_limit = "120 V"\n', [(2, "apt.voltage_limit", "one of 75, 100, 150")]),
-    ('[daemon]\nbackend = "apt"\n[apt]\nkpz101 = "29000001"\nksg101 = "59000001"\n'
-     '[safety]\nsafe_voltage = "10 V"\n', [(7, "safety.safe_voltage", "must be 0 V (no step")]),
     ('[sim]\nplant = "no-such-preset"\n', [(2, "sim.plant", "no-such-preset")]),
     ('[endpoints]\ntcp_command = "tcp://0.0.0.0:5555"\n', [(2, "endpoints.tcp_command", "needs CURVE")]),
     ('[endpoints]\ntcp_command = "127.0.0.1:5555"\n', [(2, "endpoints.tcp_command", "tcp://HOST:PORT")]),

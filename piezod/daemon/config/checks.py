@@ -197,12 +197,6 @@ def check_safe_voltage(cfg: Config, add: Add, bad: set[str]) -> None:
     if _volts_ok(cfg) and not lim["u_min"] <= safe["safe_voltage"] <= lim["u_max"]:
         add(("safety", "safe_voltage"), f"{safe['safe_voltage']:g} V is outside limits.u_min .. "
                                         f"limits.u_max ({lim['u_min']:g} .. {lim['u_max']:g} V)")
-    if cfg.values["daemon"]["backend"] == "apt" and safe["safe_voltage"] > 0.0:
-        # the daemon disables the KPZ101 at the safe voltage, and a disabled KPZ101 outputs
-        # 0 V: anything above 0 V would step to 0 V there
-        add(("safety", "safe_voltage"), f"{safe['safe_voltage']:g} V: on apt the output is "
-                                        f"disabled at the safe voltage, and a disabled KPZ101 "
-                                        f"outputs 0 V, so it must be 0 V (no step at disable)")
 
 
 def check_drive_range(cfg: Config, add: Add, bad: set[str]) -> None:
