@@ -102,8 +102,9 @@ class Client:
         self.timeout, self.retries = timeout, retries
         self.ctx = zmq.Context.instance()
         self._ids = itertools.count(1)
-        self._prefix = f"{os.getpid()}-{id(self):x}-"
         self.routing_id = new_routing_id()     # kept by every socket this client opens
+        # request ids unique to this client (the daemon knows a retry by such an id alone)
+        self._prefix = f"{self.routing_id.hex()}-"
         self.sock: zmq.Socket | None = None
         self._open()
 

@@ -99,7 +99,20 @@ class _Request:
 
     @property
     def key(self) -> Key:
-        return self.route[0], self.rid
+        return retry_key(self.route[0], self.rid)
+
+
+UNIQUE_ID = 32     # characters: a string id this long is the client's own, unique
+
+
+def retry_key(identity: bytes, rid: Any) -> Key:
+    """What a retry is known by: a string id of UNIQUE_ID or more characters alone (a client
+    that makes such ids unique, as piezod.client does, is recognised across reconnections,
+    even when ZeroMQ hands its old connection a new routing id); any other id with the
+    connection's routing id."""
+    if isinstance(rid, str) and len(rid) >= UNIQUE_ID:
+        return b"", rid
+    return identity, rid
 
 
 class Dispatcher:
@@ -129,10 +142,10 @@ class Dispatcher:
                 rid, cmd, params, extra = decode_request(rest)
             except ProtocolError as exc:
                 rid = exc.rid
-                if rid is not None and self._retry(sock, route, (frames[0], rid)):
+                if rid is not None and self._retry(sock, route, retry_key(frames[0], rid)):
                     return
                 raise
-            key = (frames[0], rid)
+            key = retry_key(frames[0], rid)
             if self._retry(sock, route, key):
                 return
             if any(p.key == key for p in self.parked):
