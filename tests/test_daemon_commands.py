@@ -389,3 +389,20 @@ def test_after_a_fault_mid_trajectory_the_next_move_starts_where_the_stage_is(d)
     assert finished(d, m["id"])
     xd = d.loop.records(seq0, d.loop.seq)[:, 2]          # from the hold through the move
     assert np.max(np.abs(np.diff(xd))) < 0.05e-6         # no step in the setpoint
+
+
+def test_an_excitation_the_registry_refuses_leaves_the_gains_alone(d):
+    # before: the open loop was put in force first, and a LIMIT from the registry left it
+    # on with no excitation to restore the gains after
+    enabled(d)
+    taken(d)
+    until(lambda: d.retune is None and d.excite is None, d=d, what="no change pending")
+    before, room = d.cp, d.registry.max_bytes
+    d.registry.max_bytes = 1                       # no room for anything new
+    try:
+        with pytest.raises(ProtocolError) as e:
+            call(d, "excite", signal="sine", settle=0.0)
+    finally:
+        d.registry.max_bytes = room
+    assert e.value.code == Code.LIMIT
+    assert d.cp == before and d.excite is None and d.retune is None

@@ -412,11 +412,12 @@ def test_error_replies_echo_a_readable_id(link, env, want):
     assert code(rep) == want and rep["id"] == env["id"]
 
 
-def test_a_retried_failed_request_gets_the_same_error_and_does_not_run(d, link):
+@pytest.mark.parametrize("rid", ["retry-1", "c" * 32 + "-1"])      # short; a Client's kind
+def test_a_retried_failed_request_gets_the_same_error_and_does_not_run(d, link, rid):
     """Issue 16 item 12: error replies were not stored, so a retry ran again."""
     gains = d.cp.to_dict()
     reach(link, "idle", gains)
-    msg = encode_request("retry-1", "move_to", {"x": 12e-6})
+    msg = encode_request(rid, "move_to", {"x": 12e-6})
     (first,) = link.exchange([msg])
     assert code(first) == "NOT_ENABLED"
     reach(link, "enabled", gains)

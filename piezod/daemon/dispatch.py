@@ -189,7 +189,7 @@ class Dispatcher:
         self.d.stats["errors"] += 1
         reply = [encode_reply(rid, error=exc)]
         if rid is not None and not (command is not None and command.readonly):
-            self.replies.put((route[0], rid), reply)
+            self.replies.put(retry_key(route[0], rid), reply)
         sock.send_multipart([*route, *reply])
 
     def run_parked(self) -> None:

@@ -106,8 +106,6 @@ class Daemon:
         self.commands = command_table(test_hooks=os.environ.get("PIEZOD_TEST_HOOKS") == "1")
         self.dispatch = Dispatcher(self)
         self.retune: Retune | None = None          # gains whose verdict the loop owes
-        self.superseding: int | None = None        # the mailbox's trajectory a handler's
-                                                   # plan leaves out (commands.common)
         self.controller_refused: str | None = None  # why the last retune was refused
         self.excite: ExciteRun | None = None       # an excitation whose gains to restore
         self.stopping = False

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
@@ -12,7 +12,7 @@ if TYPE_CHECKING:
     from piezod.daemon.registry import Trajectory
     from piezod.daemon.server import Daemon
 
-__all__ = ["START_LEAD", "number", "need_running", "start_tick", "setpoint_at", "queue",
+__all__ = ["START_LEAD", "Start", "number", "need_running", "start_tick", "setpoint_at", "queue",
            "progress", "Params",
            "Frames"]
 
@@ -44,50 +44,59 @@ def need_running(d: Daemon) -> None:
         raise ProtocolError(Code.NOT_ENABLED, f"the output is {st}{why}")
 
 
-def start_tick(d: Daemon, at: float | None = None) -> int:
-    """The tick a trajectory asked for now starts at: START_LEAD ahead; not before daemon
-    time `at` (s).  A trajectory waiting in the loop's mailbox that starts more than
-    START_LEAD from now is superseded (the new one is planned without it, and `queue`
-    withdraws it); one about to start is not (the new one starts START_LEAD after it).
-    BUSY while the mailbox holds one an abort stopped (the loop takes it back at its next
-    tick)."""
+class Start(NamedTuple):
+    """Where a trajectory asked for now starts: its tick, and the trajectory waiting in the
+    loop's mailbox that it supersedes (None: none, or one about to start, which plays
+    first)."""
+
+    tick: int
+    supersedes: int | None = None
+
+
+def start_tick(d: Daemon, at: float | None = None) -> Start:
+    """Where a trajectory asked for now starts: START_LEAD ahead; not before daemon time
+    `at` (s).  A trajectory waiting in the loop's mailbox that starts more than START_LEAD
+    from now is superseded (the new one is planned without it, and `queue` withdraws it);
+    one about to start is not (the new one starts START_LEAD after it).  BUSY while the
+    mailbox holds one an abort stopped (the loop takes it back at its next tick)."""
     lead = max(2, int(START_LEAD * d.rate))
-    start = d.loop.tick + lead
+    tick = d.loop.tick + lead
     box = d.loop.mailbox()
-    d.superseding = None
+    supersedes = None
     if box is not None:
         if d.registry.is_held(box[0]):
             raise ProtocolError(Code.BUSY, f"aborted trajectory {box[0]} waits in the loop's "
                                            f"mailbox until {box[1] / d.rate:.3f} s")
-        if box[1] > start:
-            d.superseding = box[0]
+        if box[1] > tick:
+            supersedes = box[0]
         else:
-            start = box[1] + lead
-    return start if at is None else max(start, int(round(at * d.rate)))
+            tick = box[1] + lead
+    if at is not None:
+        tick = max(tick, int(round(at * d.rate)))
+    return Start(tick, supersedes)
 
 
-def setpoint_at(d: Daemon, start: int) -> tuple[float, float, float]:
-    """The setpoint state (m, m/s, m/s^2) a trajectory starting at `start` (from start_tick)
-    continues: without the mailbox's trajectory when it is being superseded."""
-    return d.loop.setpoint_state(start, skip_mailbox=d.superseding is not None)
+def setpoint_at(d: Daemon, start: Start) -> tuple[float, float, float]:
+    """The setpoint state (m, m/s, m/s^2) a trajectory starting at `start` continues: without
+    the mailbox's trajectory when it supersedes that one."""
+    return d.loop.setpoint_state(start.tick, skip_mailbox=start.supersedes is not None)
 
 
-def queue(d: Daemon, t: Trajectory, start: int) -> dict[str, Any]:
-    """Queue `t` from tick `start` (it supersedes what is active): to the loop now when its
+def queue(d: Daemon, t: Trajectory, start: Start) -> dict[str, Any]:
+    """Queue `t` from `start` (it supersedes what is active): to the loop now when its
     mailbox is free, else it waits in the registry for the serve loop to hand it over.  A
-    superseded trajectory in the mailbox is withdrawn first: BUSY (nothing changed) if it
-    is about to start meanwhile."""
-    sup, d.superseding = d.superseding, None
-    if sup is not None:
+    superseded trajectory in the mailbox is withdrawn first: BUSY, before anything changes,
+    if it is about to start meanwhile."""
+    if start.supersedes is not None:
         box = d.loop.mailbox()
-        if box is not None and box[0] == sup:
+        if box is not None and box[0] == start.supersedes:
             if box[1] <= d.loop.tick + 2:
-                raise ProtocolError(Code.BUSY, f"trajectory {sup} in the loop's mailbox is "
+                raise ProtocolError(Code.BUSY, f"trajectory {box[0]} in the loop's mailbox is "
                                                f"about to start: ask again")
             d.loop.withdraw()
-    handed = d.loop.queue(t.x, t.v, t.a, start, t.id)
-    d.registry.queue(t, start, handed)
-    return {"id": t.id, "start_time": start / d.rate, "duration": t.n / d.rate,
+    handed = d.loop.queue(t.x, t.v, t.a, start.tick, t.id)
+    d.registry.queue(t, start.tick, handed)
+    return {"id": t.id, "start_time": start.tick / d.rate, "duration": t.n / d.rate,
             "samples": t.n}
 
 

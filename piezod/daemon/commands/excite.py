@@ -15,8 +15,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from piezod import core, references
-from piezod.daemon.commands.common import (Frames, Params, need_running, number, queue,
-                                           setpoint_at, start_tick)
+from piezod.daemon.commands.common import (Frames, Params, Start, need_running, number,
+                                           queue, setpoint_at, start_tick)
 from piezod.daemon.commands.controller import apply_gains
 from piezod.daemon.registry import FINISHED, Trajectory
 from piezod.params import ControllerParams
@@ -54,8 +54,8 @@ def restore_after_excite(d: Daemon) -> None:
     d.excite = None
 
 
-def _volts(d: Daemon, sig: str, settle: float, start: int) -> tuple[np.ndarray, int]:
-    """The voltages a tick (V) from tick `start`: a ramp from the held voltage, `settle` s
+def _volts(d: Daemon, sig: str, settle: float, start: Start) -> tuple[np.ndarray, int]:
+    """The voltages a tick (V) from `start`: a ramp from the held voltage, `settle` s
     there, the signal; and the length of that prefix."""
     cp = d.cp
     ref = references.make(SIGNALS[sig])
@@ -122,9 +122,11 @@ def excite(d: Daemon, params: Params, frames: Frames) -> dict[str, Any]:
     _within_envelope(d, sig, x)
     zeros = np.zeros_like(x)
     old = d.cp
-    apply_gains(d, dataclasses.replace(old, kind="open", hysteresis_compensation=False))
+    # kept first (the registry may refuse it, LIMIT), so the open loop is never left on
+    # without the excitation that restores the gains after it
     t = d.registry.new("excite", x, zeros, zeros)
+    apply_gains(d, dataclasses.replace(old, kind="open", hysteresis_compensation=False))
     d.excite = ExciteRun(t, old)
-    out = queue(d, t, start)
+    out = queue(d, t, start)    # nothing is active (checked above): nothing to supersede
     out.update(prefix=prefix, signal=sig)
     return out

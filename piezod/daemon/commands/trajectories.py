@@ -102,8 +102,15 @@ def start_trajectory(d: Daemon, params: Params, frames: Frames) -> dict[str, Any
                 f"the trajectory starts at {t.x[0]:.6g} m, {t.v[0]:.3g} m/s; the setpoint "
                 f"at its start will be {s0[0]:.6g} m, {s0[1]:.3g} m/s: pass approach=true "
                 f"for an approach move"))
+        before = t.x, t.v, t.a, t.approach
         _prepend_approach(d, t, s0)
-    out = queue(d, t, start)
+        try:
+            out = queue(d, t, start)
+        except ProtocolError:               # refused: the trajectory is as it was loaded
+            t.x, t.v, t.a, t.approach = before
+            raise
+    else:
+        out = queue(d, t, start)
     out["approach"] = t.approach
     return out
 
