@@ -14,7 +14,6 @@ fails on the code before the change (the figures are in the tests' comments).
 
 import threading
 import time
-from types import SimpleNamespace
 
 import pytest
 
@@ -35,7 +34,10 @@ RAMP = 300.0                 # V/s: safety.ramp_rate, set in the configuration b
 SLEW = 1e4                   # V/s: limits.slew (the default), set below
 STEP = RAMP / RATE           # V: the most the output may move a write outside closed loop
 TOL = 0.02                   # V: a code is 4.6 mV at 150 V; the ramp's own rounding
-EXTRA = f'[safety]\nramp_rate = "{RAMP:g} V/s"\n[limits]\nslew = "{SLEW:g} V/s"\n'
+# apt.timeout 200 ms, not 50: this VM stalls the I/O thread past 50 ms now and then, and a
+# stale-sensor fault in the set-up is not what these tests are about (it lands in [apt])
+EXTRA = (f'timeout = "200 ms"\n[safety]\nramp_rate = "{RAMP:g} V/s"\n'
+         f'[limits]\nslew = "{SLEW:g} V/s"\n')
 
 
 # ---------------------------------------------------------------- fixtures (as test_apt_hil.py)
@@ -268,14 +270,13 @@ def test_a_termios_error_while_reopening_does_not_stop_the_reconnects(rig):
 
 
 class _Loop:
-    """What the I/O thread reads of the loop (piezod.core.rtloop.RtLoop): its clock, state
-    and configuration.  The voltages are the test's: mailbox writes."""
+    """What the I/O thread reads of the loop (piezod.core.rtloop.RtLoop): its clock and
+    state.  The voltages are the test's: mailbox writes."""
 
     def __init__(self, rate):
         self.period_ns = int(1e9 / rate)
         self.t0_ns = now_ns()
         self.state_code = State.IDLE
-        self.cfg = SimpleNamespace(ramp_rate=RAMP, envelope=SimpleNamespace(slew=SLEW))
 
 
 @pytest.fixture
@@ -285,7 +286,7 @@ def backend(tmp_path):
     emu = InProcessEmulator(link_dir=tmp_path / "dev")
     emu.start()
     emu.inject("output", "kpz", 30)
-    b = AptBackend(emu.kpz.port.path, emu.ksg.port.path, RATE)
+    b = AptBackend(emu.kpz.port.path, emu.ksg.port.path, RATE, ramp_rate=RAMP, slew=SLEW)
     b.configure()
     b.activate(_Loop(RATE))
     try:

@@ -25,7 +25,10 @@ SLEW = 400.0                 # V/s: limits.slew, tight enough that a step would 
 RAMP = 300.0                 # V/s: safety.ramp_rate
 V_MAX = 1e-3                 # m/s, the trajectory speed limit (default)
 TOL = 0.02                   # V: a KPZ101 code is 4.6 mV at 150 V
-EXTRA = f'[safety]\nramp_rate = "{RAMP:g} V/s"\n[limits]\nslew = "{SLEW:g} V/s"\n'
+# apt.timeout 200 ms, not 50: this VM stalls the I/O thread past 50 ms now and then, and a
+# stale-sensor fault in the set-up is not what these tests are about (it lands in [apt])
+EXTRA = (f'timeout = "200 ms"\n[safety]\nramp_rate = "{RAMP:g} V/s"\n'
+         f'[limits]\nslew = "{SLEW:g} V/s"\n')
 
 @pytest.fixture(scope="module")
 def rig(tmp_path_factory):

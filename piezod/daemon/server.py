@@ -56,7 +56,7 @@ def make_backend(cfg: DaemonConfig, preset: Preset) -> Backend:
                           timeout=a["timeout"], latency_timer=a["latency_timer"],
                           safe_u=cfg.loop.safe_u, stuck_samples=a["stuck_samples"],
                           max_jump=a["max_jump"],
-                          ramp_rate=min(cfg.loop.ramp_rate, cfg.loop.envelope.slew))
+                          ramp_rate=cfg.loop.ramp_rate, slew=cfg.loop.envelope.slew)
     x0 = core.curve_eval(preset.plant.curve, cfg.loop.safe_u)
     plant = core.Plant(preset.plant, PlantOptions(noise_rms=cfg.noise), cfg.rate, x0=x0,
                        seed=cfg.seed)

@@ -63,7 +63,7 @@ STUCK = "the KSG101 reading is stuck"
 IMPLAUSIBLE = "the KSG101 readings are implausible"
 DEAD = "the apt I/O thread died"
 MODELS = ("KPZ101", "KSG101")
-RAMP_RATE = 300.0            # V/s, when the loop has no configuration to say (tests)
+RAMP_RATE = 300.0            # V/s, the configuration's default safety.ramp_rate
 ERROR_LOG_EVERY = 100        # after the first few, one io_errors log line per this many
 
 
@@ -74,12 +74,13 @@ class AptBackend(Backend):
     def __init__(self, kpz: str, ksg: str, rate: float, voltage_limit: float = 150.0,
                  timeout: float = 0.05, latency_timer: float = 1e-3, safe_u: float = 0.0,
                  stuck_samples: int = 500, baud: float = 115200.0,
-                 max_jump: float = 0.5e-6, ramp_rate: float = RAMP_RATE) -> None:
+                 max_jump: float = 0.5e-6, ramp_rate: float = RAMP_RATE,
+                 slew: float = float("inf")) -> None:
         self.budget = LinkBudget(baud=baud, latency_timer=latency_timer)
         self.budget.check(rate)
         self.rate, self.period = rate, 1.0 / rate
         self.voltage_limit, self.timeout, self.safe_u = voltage_limit, timeout, safe_u
-        self.ramp_rate = ramp_rate         # V/s, before a loop exists to say (close)
+        self.ramp_rate = min(ramp_rate, slew)   # V/s: the loop's ramp, within its slew
         self.filter = SampleFilter(stuck_samples, max_jump)
         self.plausibility = Plausibility(max(1, round(PLAUSIBILITY_WINDOW * rate)))
         self.connector = Connector(kpz, ksg, voltage_limit, timeout, self._other_frame)
@@ -91,7 +92,9 @@ class AptBackend(Backend):
         self.kpz: Kpz101 | None = None
         self.ksg: Ksg101 | None = None
         self.reason: str | None = None
-        self.output = HvOutput(voltage_limit, safe_u, self.mailbox.post_actual)
+        self.output = HvOutput(voltage_limit, safe_u, self.mailbox.post_actual,
+                               ramp_step=self.ramp_rate * self.period,
+                               slew_step=slew * self.period)
         self.loop: Any = None
         self.io_thread = "not started"           # "running", "stopped" or "dead: <reason>"
         self.last_io_error: str | None = None
@@ -135,10 +138,6 @@ class AptBackend(Backend):
 
     def activate(self, loop: Any) -> None:
         self.loop = loop
-        self.output.ramp_step = self._ramp_rate() * self.period                # V
-        env = getattr(getattr(loop, "cfg", None), "envelope", None)
-        self.output.slew = env.slew if env is not None else float("inf")       # V/s
-        self.output.period = self.period                                       # s
         self.io_thread = "running"
         self._thread = threading.Thread(target=self._run, name="piezod-apt", daemon=True)
         self._thread.start()
@@ -164,7 +163,7 @@ class AptBackend(Backend):
             try:
                 log.warning("apt: the KPZ101 output is still enabled at %.3f V: ramping it "
                             "down before closing", self.output.volts)
-                self.output.ramp_down(kpz, self._ramp_rate(), self.period)
+                self.output.ramp_down(kpz, self.ramp_rate, self.period)
             except Exception as exc:
                 log.critical("apt: could not ramp the KPZ101 down (%s): run `piezod safe-off`",
                              exc)
@@ -340,23 +339,15 @@ class AptBackend(Backend):
         its last voltage at the ramp rate and disabled, here (blocking)."""
         self.io_thread = f"dead: {why}"
         self._fail(f"{DEAD} ({why}); restart the daemon")
-        self.reason = f"{DEAD} ({why}); restart the daemon"
         log.critical("apt: %s", self.reason)
         kpz = self.kpz
         if kpz is None or kpz.link.port is None:
             return
         try:
-            self.output.ramp_down(kpz, self._ramp_rate(), self.period)
+            self.output.ramp_down(kpz, self.ramp_rate, self.period)
             log.warning("apt: the KPZ101 output is ramped down and disabled")
         except Exception as exc:
             log.critical("apt: could not ramp the KPZ101 down (%s): run `piezod safe-off`", exc)
-
-    def _ramp_rate(self) -> float:
-        """V/s: the loop's ramp to the safe voltage (its ramp rate, within its slew)."""
-        cfg = getattr(self.loop, "cfg", None)
-        rate = float(getattr(cfg, "ramp_rate", self.ramp_rate))
-        env = getattr(cfg, "envelope", None)
-        return min(rate, env.slew) if env is not None else rate
 
     def _serve(self) -> None:
         """Two timed actions a tick, on the loop's own clock (CLOCK_MONOTONIC, ns):

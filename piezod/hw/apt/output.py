@@ -14,9 +14,9 @@ thread late by a tick or more, or started after the loop) its voltage can be sev
 past the device's; the write then moves one step, and the posting brings the loop back to
 it.  The output so never moves more than a ramp step a write, whatever the I/O thread's
 timing.  In closed loop the voltage is written as the loop computed it (its envelope bounds
-each tick), but never more than one tick of the slew limit (`slew`, V/s, the envelope's,
-times the period) from the last voltage written: after a write skipped (the I/O thread late)
-the output follows the loop a tick behind until it catches up, instead of moving two ticks'
+each tick), but never more than one tick of the slew limit (`slew_step`, V: the envelope's
+slew times the period) from the last voltage written: after a write skipped (the I/O thread
+late) the output follows the loop a tick behind until it catches up, instead of moving two ticks'
 worth at once.  So every write, in every state, moves the KPZ101 at most one tick of the
 slew limit, whatever the I/O thread's timing.
 """
@@ -33,14 +33,14 @@ __all__ = ["HvOutput"]
 
 class HvOutput:
     def __init__(self, voltage_limit: float, safe_u: float,
-                 post: Callable[[float], None] = lambda u: None) -> None:
+                 post: Callable[[float], None] = lambda u: None,
+                 ramp_step: float = float("inf"), slew_step: float = float("inf")) -> None:
         self.voltage_limit, self.safe_u = voltage_limit, safe_u
         self.post = post
         self.on = False                    # as last commanded (or found at start)
         self.volts = 0.0                   # V the output is at, as last written or read back
-        self.ramp_step = float("inf")      # V a write outside closed loop (set by the backend)
-        self.slew = float("inf")           # V/s in closed loop (the envelope's; the backend)
-        self.period = 0.0                  # s, the loop's
+        self.ramp_step = ramp_step         # V a write outside closed loop (ramp rate x period)
+        self.slew_step = slew_step         # V a write in closed loop (slew limit x period)
 
     def clip(self, u: float) -> float:
         return min(max(u, 0.0), self.voltage_limit)
@@ -73,7 +73,7 @@ class HvOutput:
             if self.on and not running:
                 step = self.ramp_step
             elif self.on:
-                step = self.slew * self.period
+                step = self.slew_step
             else:
                 step = float("inf")
             u = min(max(u, self.volts - step), self.volts + step)
