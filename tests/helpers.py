@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -22,11 +23,28 @@ from piezod.paths import endpoints
 from piezod.records import STATE_NAMES, unpack_flags
 from piezod.testing.daemon import piezod_command, running_daemon, start_daemon, stop_daemon
 
-__all__ = ["RATE", "piezod_cli", "piezod_popen", "python_c", "start_sim_daemon",
+__all__ = ["RATE", "wait_for", "piezod_cli", "piezod_popen", "python_c", "start_sim_daemon",
            "start_config_daemon", "write_config", "running_daemon", "stop_daemon", "raw_socket",
            "raw_reply", "raw_request", "sigterm_and_watch_the_ramp", "Client"]
 
 RATE = 1000.0        # Hz, the simulated daemon's loop rate in the tests
+
+
+def wait_for(pred, timeout: float = 10.0, what: str = "", poll: float = 0.02,
+             each: Any = None):
+    """pred()'s first true value, asked every `poll` s until `timeout` s (AssertionError
+    naming `what` then); `each()` runs before every ask (an in-process daemon's periodic
+    work)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        if each is not None:
+            each()
+        v = pred()
+        if v:
+            return v
+        if time.monotonic() > deadline:
+            raise AssertionError(f"not within {timeout} s: {what}")
+        time.sleep(poll)
 
 
 def piezod_cli(*args: object, timeout: float = 60, check: bool = False, **kw: Any

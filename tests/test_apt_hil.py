@@ -15,6 +15,7 @@ from piezod.testing.apt import EmulatorProcess, apt_config
 from piezod.testing.daemon import start_daemon, stop_daemon
 from piezod.client import Client, DaemonError
 from piezod.protocol import Code
+from helpers import wait_for
 
 RATE = 250.0      # Hz: below the 390 Hz the links carry, with room for a loaded CI machine
 
@@ -41,17 +42,6 @@ def rig(tmp_path):
     finally:
         stop_daemon(proc)
         emu.close()
-
-
-def wait_for(pred, timeout, what):
-    deadline = time.monotonic() + timeout
-    while True:
-        v = pred()
-        if v:
-            return v
-        if time.monotonic() > deadline:
-            raise AssertionError(f"not within {timeout} s: {what}")
-        time.sleep(0.02)
 
 
 def hold_at(c, x):

@@ -26,6 +26,7 @@ from piezod.hw.apt.emulator import Emulator as InProcessEmulator
 from piezod.protocol import Code
 from piezod.testing.apt import EmulatorProcess, apt_config
 from piezod.testing.daemon import start_daemon, stop_daemon
+from helpers import wait_for
 
 pytestmark = pytest.mark.hil
 
@@ -41,17 +42,6 @@ EXTRA = (f'timeout = "200 ms"\n[safety]\nramp_rate = "{RAMP:g} V/s"\n'
 
 
 # ---------------------------------------------------------------- fixtures (as test_apt_hil.py)
-
-def wait_for(pred, timeout, what):
-    deadline = time.monotonic() + timeout
-    while True:
-        v = pred()
-        if v:
-            return v
-        if time.monotonic() > deadline:
-            raise AssertionError(f"not within {timeout} s: {what}")
-        time.sleep(0.02)
-
 
 def start(tmp, emu):
     cfg = apt_config(tmp, emu, RATE, extra=EXTRA)
@@ -106,6 +96,17 @@ def hold_steady(c, x):
         c.call("clear_fault")
     assert st["state"] == "running", st["fault"]
     return st["voltage"]
+
+
+def recovers_to(c, x):
+    """After the fault: cleared, closed loop again (the gains that hold on apt), moved to x
+    (m) and there."""
+    c.call("clear_fault")
+    set_controller(c, {"kind": "smcpe-pid", "lambda1": 300.0})
+    c.enable()
+    c.move_to(x, wait=True)
+    st = c.status()
+    assert st["state"] == "running" and abs(st["position"] - x) < 1e-6, st["fault"]
 
 
 def fault_within(c, timeout, what):
@@ -232,12 +233,7 @@ def test_a_ksg101_reconnect_never_holds_up_the_kpz101_writes(rig, tmp_path):
     assert step <= STEP + TOL, where
     st = c.status()
     assert st["backend"]["reconnects"] == 1 and not st["backend"]["output_enabled"]
-    c.call("clear_fault")
-    set_controller(c, {"kind": "smcpe-pid", "lambda1": 300.0})
-    c.enable()
-    c.move_to(12e-6, wait=True)
-    st = c.status()
-    assert st["state"] == "running" and abs(st["position"] - 12e-6) < 1e-6, st["fault"]
+    recovers_to(c, 12e-6)
 
 
 # ---------------------------------------------------------------- (d) exceptions
@@ -261,12 +257,7 @@ def test_a_termios_error_while_reopening_does_not_stop_the_reconnects(rig):
     # 50 ms wait between the purges)
     assert b.get("io_errors", 0) >= 1 and "error" in b["last_io_error"], b
     assert b["io_thread"] == "running" and b["reconnects"] == 1
-    c.call("clear_fault")
-    set_controller(c, {"kind": "smcpe-pid", "lambda1": 300.0})
-    c.enable()
-    c.move_to(15e-6, wait=True)
-    st = c.status()
-    assert st["state"] == "running" and abs(st["position"] - 15e-6) < 1e-6, st["fault"]
+    recovers_to(c, 15e-6)
 
 
 class _Loop:

@@ -12,6 +12,7 @@ import time
 import numpy as np
 import pytest
 
+from helpers import wait_for
 from piezod import core
 from piezod._core import lib
 from piezod.core.mailbox import Mailbox
@@ -29,12 +30,8 @@ ENV = Envelope(x_min=2e-6, x_max=30e-6, v_max=2e-3, u_min=0.0, u_max=100.0, slew
 COL = {f: i for i, (f, _unit) in enumerate(RECORD_FIELDS)}
 
 
-def until(pred, timeout=10.0, what=""):
-    deadline = time.monotonic() + timeout
-    while not (v := pred()):
-        assert time.monotonic() < deadline, f"not within {timeout} s: {what}"
-        time.sleep(0.002)
-    return v
+def until(pred, timeout=10.0, what="", each=None):
+    return wait_for(pred, timeout, what, poll=0.002, each=each)
 
 
 def sim_loop(env=ENV, gains=None, x0=10e-6, **kw):
@@ -68,7 +65,6 @@ def test_a_trajectory_that_steps_is_cut_to_the_speed_limit_and_flagged(running):
     x = np.concatenate([np.full(200, 25e-6), np.full(200, 40e-6), np.full(200, 12e-6)])
     z = np.zeros_like(x)
     assert loop.queue(x, z, z, loop.tick + 20, 1)
-    until(lambda: loop.progress()[0] == 0 or loop.L.traj_done_id == 1, what="played")
     until(lambda: loop.L.traj_done_id == 1, what="done")
     r = rows_from(loop, seq0)
     xd = r[:, COL["x_d"]]
@@ -176,7 +172,7 @@ def daemon(tmp_path_factory):
 
 def set_controller(d, **params):
     d.refresh()
-    until(lambda: d.retune is None or (d.periodic() or False), what="the last retune taken")
+    until(lambda: d.retune is None, what="the last retune taken", each=d.periodic)
     return d.commands["set_controller"].handler(d, params, [])
 
 

@@ -9,6 +9,7 @@ import time
 import numpy as np
 import pytest
 
+from helpers import wait_for
 from piezod.daemon.config import parse_config
 from piezod.daemon.registry import TrajState
 from piezod.daemon.server import Daemon, DaemonConfig
@@ -19,12 +20,8 @@ RATE = 1000.0
 
 
 def until(pred, d, timeout=10.0, what=""):
-    deadline = time.monotonic() + timeout
-    while not (v := pred()):
-        d.periodic()
-        assert time.monotonic() < deadline, f"not within {timeout} s: {what}"
-        time.sleep(0.002)
-    return v
+    """pred()'s first true value, with the serve loop's periodic work between asks."""
+    return wait_for(pred, timeout, what, poll=0.002, each=d.periodic)
 
 
 @pytest.fixture
