@@ -359,6 +359,22 @@ def test_a_dead_io_thread_faults_for_good_and_ramps_the_output_down(backend):
     assert _read_error(b) != 0 and b.status()["io_thread"].startswith("dead")
 
 
+def test_stopping_short_of_the_safe_voltage_is_ramped_down_not_dropped(backend):
+    # Before: deactivate() wrote the loop's last voltage and disabled the output, so a loop
+    # stopped short of the safe voltage (here: one that never ramped the 30 V it was found
+    # at) stepped the KPZ101 to 0 V in one write.
+    b, emu = backend
+    wait_for(lambda: b.counts["writes"] >= 1, 3.0, "a write")
+    u0 = emu.kpz.volts
+    assert u0 > 25.0 and emu.kpz.enabled
+    t0 = time.monotonic()
+    b.deactivate()
+    wait_for(lambda: not emu.kpz.enabled and emu.kpz.volts == 0.0, 3.0, "disabled at 0 V")
+    outs = [e[4] for e in emu.output_log() if e[0] >= t0 - 1.0]
+    assert max(abs(y - x) for x, y in zip(outs, outs[1:])) <= STEP + TOL
+    assert len(outs) >= (u0 - STEP) / STEP                   # a ramp, a step a write
+
+
 # ---------------------------------------------------------------- (e) corruption
 
 def test_sustained_corruption_faults_and_the_output_ramps_down(rig, tmp_path):

@@ -144,14 +144,15 @@ class AptBackend(Backend):
         self.reopener.start()
 
     def deactivate(self) -> None:
-        """After the loop has stopped: its last (safe) voltage out, output disabled."""
+        """After the loop has stopped: the output at the safe voltage (ramped there, should
+        the loop have stopped short of it) and disabled."""
         self._stop.set()
         if self._thread:
             self._thread.join(2.0)
         self.reopener.stop()
         if self.kpz and self.kpz.link.port is not None and not self.io_thread.startswith("dead"):
             try:
-                self.output.shut(self.kpz, self.mailbox.take()[0])
+                self.output.ramp_down(self.kpz, self.ramp_rate, self.period)
             except Exception as exc:
                 log.warning("apt: could not make the output safe at shutdown: %s", exc)
 
@@ -320,18 +321,15 @@ class AptBackend(Backend):
     def _run(self) -> None:
         """The I/O thread: _serve until stopped.  Nothing it meets in its work kills it
         (_guard); should it die anyway (a bug), its last act is _died."""
-        why = "it returned"
         try:
             self._serve()
-            why = ""
         except BaseException as exc:
-            why = f"{type(exc).__name__}: {exc}"
+            self._died(f"{type(exc).__name__}: {exc}")
             raise
-        finally:
-            if why or not self._stop.is_set():
-                self._died(why or "it returned")
-            else:
-                self.io_thread = "stopped"
+        if self._stop.is_set():
+            self.io_thread = "stopped"
+        else:
+            self._died("it returned")
 
     def _died(self, why: str) -> None:
         """The I/O thread is ending on an exception: the loop faults for good (the backend

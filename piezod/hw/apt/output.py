@@ -85,18 +85,12 @@ class HvOutput:
             self._at(0.0)
         return new
 
-    def shut(self, kpz: Kpz101, u: float) -> None:
-        """The last (safe) voltage out and the output disabled, at shutdown."""
-        kpz.link.send(kpz.set_volts_bytes(self.clip(u)))
-        kpz.enable(False)
-        self.on = False
-        self._at(0.0)
-
     def ramp_down(self, kpz: Kpz101, rate: float, period: float,
                   sleep: Callable[[float], None] = time.sleep) -> None:
-        """Without the loop (its I/O thread has died): from the voltage last written down to
-        the safe voltage at `rate` (V/s), a step every `period` (s), then disabled.  Blocks
-        for as long as the ramp takes."""
+        """Without the loop (stopped, never started, or its I/O thread dead): from the
+        voltage last written down to the safe voltage at `rate` (V/s), a step every `period`
+        (s), then disabled.  Blocks for as long as the ramp takes (nothing to ramp when the
+        loop has brought it there)."""
         if self.on:
             u = self.volts
             step = rate * period                                          # V
