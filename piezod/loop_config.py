@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from piezod.trajectory import Limits
+
 __all__ = ["LoopConfig", "Envelope"]
 
 
@@ -14,11 +16,12 @@ class Envelope:
     output whatever their source (pz_envelope): setpoint range (m) and speed (m/s), output
     range (V) and slew (V/s).  A value outside a range only moves back towards it, at the
     rate limit; a client may tighten the controller's limits inside these, never widen them.
-    The defaults are the configuration's [limits] defaults."""
+    The defaults are the configuration's [limits] defaults (its schema takes the voltage
+    ones from here, the position ones from trajectory.Limits, as this does)."""
 
-    x_min: float = 0.5e-6           # m
-    x_max: float = 37.5e-6          # m
-    v_max: float = 1e-3             # m/s
+    x_min: float = Limits.x_min     # m
+    x_max: float = Limits.x_max     # m
+    v_max: float = Limits.v_max     # m/s
     u_min: float = 0.0              # V
     u_max: float = 150.0            # V
     slew: float = 1e4               # V/s
@@ -26,12 +29,13 @@ class Envelope:
     def widened(self, u_min: float, u_max: float, slew: float) -> str | None:
         """What in output limits (V, V, V/s) asked of a controller would widen these (a
         message naming it), or None."""
+        # .10g: a value just beyond a limit does not print as the limit itself
         if u_min < self.u_min:
-            return f"u_min {u_min:g} V is below the configured limits.u_min {self.u_min:g} V"
+            return f"u_min {u_min:.10g} V is below the configured limit of {self.u_min:.10g} V"
         if u_max > self.u_max:
-            return f"u_max {u_max:g} V is above the configured limit of {self.u_max:g} V"
+            return f"u_max {u_max:.10g} V is above the configured limit of {self.u_max:.10g} V"
         if slew > self.slew:
-            return f"slew {slew:g} V/s is above the configured limits.slew {self.slew:g} V/s"
+            return f"slew {slew:.10g} V/s is above the configured limit of {self.slew:.10g} V/s"
         return None
 
 

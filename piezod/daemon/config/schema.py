@@ -6,7 +6,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from piezod.hw.apt.codec import SERIAL_PREFIX, VOLTAGE_LIMITS
-from piezod.loop_config import LoopConfig
+from piezod.loop_config import Envelope, LoopConfig
 from piezod.params import CONTROLLER_KINDS
 from piezod.trajectory import Limits
 
@@ -29,6 +29,7 @@ GAIN_UNITS = {"lambda1": "1/s", "lambda2": "1/s^2", "eta": "V", "delta": "m/s", 
               "ki": "V/(m s)", "filter_hz": "Hz"}
 
 _L = LoopConfig()                  # the loop's defaults are the file's
+_E = Envelope()                    # and the envelope's, [limits]' voltage ones
 
 SCHEMA: dict[str, dict[str, Opt]] = {
     "daemon": {
@@ -69,9 +70,9 @@ SCHEMA: dict[str, dict[str, Opt]] = {
         **{k: Opt(u, None, 0.0) for k, u in GAIN_UNITS.items()},
     },
     "limits": {
-        "u_min": Opt("V", 0.0, 0.0, 150.0),
-        "u_max": Opt("V", 150.0, 0.0, 150.0),
-        "slew": Opt("V/s", 1e4, 1.0, 1e6),
+        "u_min": Opt("V", _E.u_min, 0.0, 150.0),
+        "u_max": Opt("V", _E.u_max, 0.0, 150.0),
+        "slew": Opt("V/s", _E.slew, 1.0, 1e6),
         "x_min": Opt("m", Limits.x_min, -1e-3, 1e-3),
         "x_max": Opt("m", Limits.x_max, -1e-3, 1e-3),
         "v_max": Opt("m/s", Limits.v_max, 1e-9, 1.0),
