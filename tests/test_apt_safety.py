@@ -229,6 +229,7 @@ def test_a_ksg101_reconnect_never_holds_up_the_kpz101_writes(rig, tmp_path):
     ev = output_since(emu, tmp_path, t0)
     gap = largest_write_gap(ev, t0, t1)
     assert gap < 0.05, f"{gap * 1e3:.1f} ms without a KPZ101 write"
+    print(f"KSG101 reconnect: longest gap between KPZ101 writes {gap * 1e3:.1f} ms")
     step, where = largest_step(ev)
     assert step <= STEP + TOL, where
     st = c.status()
