@@ -24,8 +24,16 @@ def Emulator(link_dir):
     return EmulatorProcess(link_dir)
 
 
+# apt.timeout 200 ms (as test_apt_safety.py): a VM stall of the I/O thread past 50 ms is not
+# a stale-sensor fault these tests are about.  lambda1 = 300 1/s: the default gains are past
+# their delay limit over these links (about two ticks of loop delay at 250 Hz: issue 17) and
+# limit-cycle by 0.4-13 um on this VM, so a hold after a fault missed its target by 2.4 um
+# in a CI run; these tests are of the path, not of the gains.
+EXTRA = 'timeout = "200 ms"\n[controller]\nlambda1 = "300 1/s"\n'
+
+
 def config(tmp, emu, rate=RATE, kpz=None):
-    return apt_config(tmp, emu, rate, kpz=kpz)
+    return apt_config(tmp, emu, rate, kpz=kpz, extra=EXTRA)
 
 
 def start(cfg, rd):
@@ -66,12 +74,10 @@ def test_paper_sine_and_ramp_track_over_the_apt_links(rig):
     emu, c, _ = rig
     hello = c.hello()
     assert hello["backend"] == "apt" and hello["rate_hz"] == RATE
-    # The default gains are past their delay limit over these links (about two ticks of
-    # loop delay at 250 Hz: issue 17) and limit-cycle, by 0.4-13 um on this project's VM
-    # depending on its stalls. This test is of the path, so it closes the loop with
-    # lambda1 = 300 1/s, which holds there. What it bounds is the recorded error (each
-    # sample against the reference at its tick), not the stage's true error.
-    c.call("set_controller", {"lambda1": 300.0})
+    # The rig's configuration closes the loop with lambda1 = 300 1/s (EXTRA). What this
+    # bounds is the recorded error (each sample against the reference at its tick), not
+    # the stage's true error.
+    assert c.call("get_controller")["lambda1"] == 300.0
     c.enable()
     # bounds for a 250 Hz loop closed over the links (one tick of sensor delay):
     # the simulated plant at 1 kHz reaches ~1e-7 m s; see docs/apt.md for the figures
@@ -292,7 +298,7 @@ def test_replies_later_than_the_timeout_are_a_stale_fault(rig):
     s0 = c.status()["backend"]["samples"]
     wait_for(lambda: c.status()["backend"]["samples"] > s0 + 100, 5.0, "late samples")
     assert c.status()["state"] == "running"         # late but within apt.timeout: held
-    emu.inject("delay", "ksg", 0.2)                 # beyond the 50 ms timeout
+    emu.inject("delay", "ksg", 0.5)                 # beyond the 200 ms timeout (EXTRA)
     st = fault_within(c, 3.0, "stale fault")
     assert "stale sensor" in st["fault"]
     emu.inject("delay", "ksg", 0)
