@@ -11,7 +11,7 @@
 #define PZ_EINVAL -1
 #define PZ_ERANGE -2
 
-#define PZ_MAX_DELAY 64       /* ticks of command delay the plant can model */
+#define PZ_MAX_DELAY 64       /* ticks of delay the plant and the predictor can model */
 #define PZ_NOISE_BLOCK 64     /* sensor noise samples drawn at a time (pz_plant_measure) */
 
 /* controller kinds */
@@ -82,7 +82,10 @@ typedef struct {
     double noise_rms;        /* sensor noise, m (Gaussian, seeded) */
     double sensor_lsb;       /* sensor quantum, m; 0 = none */
     double dac_lsb;          /* output quantum, V; 0 = none */
-    int delay_ticks;         /* transport delay of the command, 0..PZ_MAX_DELAY */
+    double actuator_delay;   /* transport delay of the command, ticks, 0..PZ_MAX_DELAY; a
+                                fraction f changes the voltage f of a tick after the tick */
+    double sensor_delay;     /* age of each sample, ticks, 0..PZ_MAX_DELAY: the position
+                                that long before the tick (cubic Hermite between ticks) */
     double creep_gain;       /* creep: static extra displacement as a fraction of the curve, 1 */
     double creep_tau;        /* creep time constant, s */
     double p_const;          /* constant perturbation force, N */
@@ -98,6 +101,10 @@ typedef struct {
     double u;                 /* voltage applied now, V */
     double line[PZ_MAX_DELAY + 1];   /* delay line of commands, V */
     int head;
+    double seg_phi[18], seg_gam[18]; /* exact steps over the two parts of a tick that a
+                                        fractional actuator delay splits it into */
+    double past_x[PZ_MAX_DELAY + 2], past_v[PZ_MAX_DELAY + 2];  /* true x, v at past ticks */
+    int past_head;
     double phi[9], gam[9];    /* exact step of one substep: states (x, v, creep), inputs
                                  (curve(u), h, force), row-major */
     unsigned long long rng;
@@ -120,6 +127,10 @@ double pz_plant_rest_voltage(const pz_plant_params *p, double x, int *status);
  * generator runs apart from the closed loop's chain of dependent steps. */
 double pz_plant_measure(pz_plant *pl);
 double pz_plant_quantize(const pz_plant *pl, double u); /* what the DAC makes of u, V */
+/* The value `age` ticks before the newest of the past ticks' values xs (with their
+ * derivatives vs, per s) in a ring of PZ_MAX_DELAY + 2 whose newest is at head: cubic
+ * Hermite between the two ticks around it; T the tick, s.  age in [0, PZ_MAX_DELAY]. */
+double pz_past_hermite(const double *xs, const double *vs, int head, double T, double age);
 void pz_plant_step(pz_plant *pl, double u_cmd);          /* one tick with u_cmd held */
 
 /* ---- controllers (paper 2.3) ---- */
@@ -139,6 +150,13 @@ typedef struct {
     double filter_omega;     /* differentiator / estimator bandwidth, rad/s */
     double u_min, u_max;     /* output clamp, V */
     double slew;             /* slew limit, V/s */
+    /* the loop's delays, s: each sample's age when the law uses it, and from the tick to
+     * the instant its voltage reaches the actuator.  The error the law reports is the
+     * sample against the reference at the sample's instant; with predict = 1 the law acts
+     * on the position predicted at the actuation instant (a Smith predictor over the
+     * nominal model) against the reference at that instant.  All 0: the undelayed law. */
+    double sensor_delay, actuator_delay;
+    int predict;
 } pz_ctrl_params;
 
 typedef struct {
@@ -157,6 +175,12 @@ typedef struct {
     double m_k, inv_delta, integ_lim;  /* from p, set with it: m/k (s^2), 1/delta (s/m),
                                           delta/lambda2 (m s); divisions off the tick */
     int flags;               /* PZ_FLAG_* of the last step */
+    /* the predictor: the nominal model driven by the voltages applied, run actuator_delay
+     * ahead of the ticks, and its past positions (ring, newest at model_head) */
+    pz_plant model;
+    double ds_ticks, da_ticks;   /* the delays in ticks, from p */
+    double age;              /* the next sample's age, ticks (pz_ctrl_set_age), < 0: ds_ticks */
+    double x_pred;           /* the position the law used last, m */
 } pz_ctrl;
 
 /* The switching function of eq. (8) (PZ_SW_SGN) or (9) (PZ_SW_SAT, layer delta, m/s). */
@@ -166,6 +190,9 @@ int pz_ctrl_check(const pz_ctrl_params *p, double T);
 int pz_ctrl_init(pz_ctrl *c, const pz_ctrl_params *p, double T, double x0, double u0);
 /* One tick: measured x, reference x_d, x_d', x_d'' (m, m/s, m/s^2) -> voltage (V). */
 double pz_ctrl_step(pz_ctrl *c, double x, double xd, double xd1, double xd2);
+/* The age (s) of the sample the next step is given, as measured (the loop sets it from
+ * the backend's sample times); it stands for sensor_delay in that one step. */
+void pz_ctrl_set_age(pz_ctrl *c, double age_s);
 /* Tell the controller what was really applied (e.g. after DAC quantisation), V. */
 void pz_ctrl_set_applied(pz_ctrl *c, double u);
 /* Change parameters while running, keeping u continuous (bumpless). */
@@ -216,6 +243,7 @@ int pz_run_open(pz_plant *pl, const double *u, long n, double *x_meas, double *x
 #define PZ_FAULT_OVERRUN 3
 #define PZ_FAULT_BACKEND 4
 #define PZ_FAULT_STALE 6      /* no new sensor sample for stale_limit ticks */
+#define PZ_FAULT_OSCILLATION 7    /* the closed loop oscillates or swings rail to rail */
 
 #define PZ_REQ_ENABLE 1
 #define PZ_REQ_DISABLE 2
@@ -230,7 +258,8 @@ int pz_run_open(pz_plant *pl, const double *u, long n, double *x_meas, double *x
 #define PZ_REC_T 0            /* tick time since the loop started, s */
 #define PZ_REC_X 1            /* position read, m */
 #define PZ_REC_XD 2           /* setpoint, m */
-#define PZ_REC_E 3            /* x - x_d, m */
+#define PZ_REC_E 3            /* x - x_d, m: the sample against the setpoint at the sample's
+                                 instant (its age back from the tick) */
 #define PZ_REC_S 4            /* sliding variable, m/s */
 #define PZ_REC_U 5            /* output, V */
 #define PZ_REC_H 6            /* Bouc-Wen state, m */
@@ -239,7 +268,9 @@ int pz_run_open(pz_plant *pl, const double *u, long n, double *x_meas, double *x
 #define PZ_REC_COMPUTE 9      /* read to record, s */
 #define PZ_REC_FLAGS 10       /* PZ_FLAG_* | state << PZ_REC_STATE_SHIFT | fault << PZ_REC_FAULT_SHIFT */
 #define PZ_REC_TRAJ 11        /* id of the trajectory playing, 0 = none */
-#define PZ_REC_FIELDS 12
+#define PZ_REC_AGE 12         /* age of the sample read at the tick, s (backend sample times;
+                                 else the controller's sensor_delay) */
+#define PZ_REC_FIELDS 13
 #define PZ_REC_FLAG_MASK 255
 #define PZ_REC_STATE_SHIFT 8
 #define PZ_REC_STATE_MASK 15
@@ -262,6 +293,9 @@ typedef struct {
      * Outside closed loop the loop ramps from it, so a device that was reset, replugged or
      * left enabled by someone else never sees a step.  NULL: what was last written. */
     int (*readback)(void *ctx, double *u);
+    /* optional: the instant the sample last read was taken, ns on CLOCK_MONOTONIC; 0 = known.
+     * The loop gives the controller each sample's age from it.  NULL: sensor_delay. */
+    int (*sample_time)(void *ctx, long long *t_ns);
     void *ctx;
 } pz_backend;
 
@@ -288,6 +322,14 @@ typedef struct {
     long long id;
 } pz_traj;
 
+typedef struct {                 /* the oscillation guard's state (the loop's own) */
+    double u_last, u_hp;         /* output last tick and high-passed, V */
+    double ms_u, ms_e;           /* mean squares, V^2, m^2 */
+    double over;                 /* s both have been over their limits */
+    int side, swings;            /* the rail reached last (+1 high, -1 low), swings between */
+    long long side_tick;         /* the tick it was last at a rail */
+} pz_osc;
+
 typedef struct {
     /* configuration, set before pz_loop_run */
     long long period_ns;
@@ -300,6 +342,19 @@ typedef struct {
     int rt_mlock, rt_cpu;        /* mlockall if 1; CPU to pin to, -1 = none */
     long long spin_ns;           /* busy-wait this long before each deadline, 0 = sleep to it */
     long long stall_ns;          /* test hook: how long PZ_REQ_STALL stalls the loop */
+    int measured_age;            /* 1: each sample's age, from backend.sample_time, is the
+                                    controller's sensor delay for its tick */
+    /* The oscillation guard, in closed loop (PZ_FAULT_OSCILLATION; a limit 0 = that test
+     * off).  Oscillation: the output's content above 5 Hz (first-order high-pass) and the
+     * error, each as an RMS over 0.2 s (exponential), both above their limits for osc_time
+     * s in a row.  Rail to rail: the output reaching within 5 % of the envelope's output
+     * range of its two ends in turn, osc_swings times, each reach within 0.5 s of the last
+     * (the constants: piezod_loop.c, OSC_*). */
+    double osc_u_rms;            /* V */
+    double osc_e_rms;            /* m */
+    double osc_time;             /* s */
+    int osc_swings;
+    pz_osc osc;
     pz_backend backend;
     pz_ctrl *ctrl;
     double *ring;                /* cap x PZ_REC_FIELDS doubles, owner-owned */
@@ -354,11 +409,13 @@ int pz_sim_write(void *plant, double u);
 #define PZ_BACKEND_STALE 2
 typedef struct {
     double x;                    /* newest sample, m (I/O thread -> loop) */
+    long long x_t_ns;            /* the instant it was taken, ns, CLOCK_MONOTONIC; 0 = unknown */
     long long x_seq;             /* samples posted */
     int error;
     double u;                    /* newest voltage, V (loop -> I/O thread) */
     long long u_seq;             /* voltages left */
     long long seen_seq;          /* the loop's own */
+    long long seen_t_ns;         /* the loop's own: the instant of the sample it read last */
     int stale, stale_limit;
     double u_actual;             /* the voltage the device is at, V (I/O thread -> loop) */
     long long u_actual_seq;      /* voltages posted so far */
@@ -370,6 +427,10 @@ typedef struct {
 void pz_mailbox_post_actual(pz_mailbox *mb, double u);
 int pz_mailbox_readback(void *mb, double *u);
 void pz_mailbox_post(pz_mailbox *mb, double x);
+/* The same with the instant the sample was taken (ns, CLOCK_MONOTONIC) */
+void pz_mailbox_post_at(pz_mailbox *mb, double x, long long t_ns);
+/* the instant of the sample the loop's last read took; PZ_BACKEND_STALE when unknown */
+int pz_mailbox_sample_time(void *mb, long long *t_ns);
 void pz_mailbox_set_error(pz_mailbox *mb, int error);
 /* the newest voltage and its sequence number */
 double pz_mailbox_take(pz_mailbox *mb, long long *seq);

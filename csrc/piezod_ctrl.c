@@ -12,6 +12,7 @@
  */
 #include <math.h>
 #include <stddef.h>
+#include <string.h>
 #include "piezod_core.h"
 
 #define PZ_PI 3.14159265358979323846
@@ -67,13 +68,58 @@ int pz_ctrl_check(const pz_ctrl_params *p, double T)
         return PZ_EINVAL;
     if (!pos_finite(p->slew))
         return PZ_EINVAL;
+    if (!(nonneg_finite(p->sensor_delay) && nonneg_finite(p->actuator_delay) &&
+          p->sensor_delay + p->actuator_delay <= PZ_MAX_DELAY * T))
+        return PZ_EINVAL;
+    if (p->predict != 0 && p->predict != 1)
+        return PZ_EINVAL;
     return PZ_OK;
+}
+
+/* The predictor's model: the nominal plant (no noise, creep, delay or force) at rest at
+ * u0, or, keeping its states (x, v, h, u), with new parameters */
+static void model_init(pz_ctrl *c, double u0, int keep)
+{
+    const pz_ctrl_params *p = &c->p;
+    pz_plant_params mp = {0};
+    mp.m = p->m;
+    mp.b = p->b;
+    mp.k = p->k;
+    mp.curve = p->curve;
+    mp.bw = p->bw;
+    mp.substeps = 1;          /* the inputs are held over the tick: one exact step */
+    mp.creep_tau = 1.0;
+    pz_plant *m = &c->model;
+    double x = m->x, v = m->v, h = m->h, u = m->u;
+    double past_x[PZ_MAX_DELAY + 2], past_v[PZ_MAX_DELAY + 2];
+    int head = m->past_head;
+    if (keep) {
+        memcpy(past_x, m->past_x, sizeof past_x);
+        memcpy(past_v, m->past_v, sizeof past_v);
+    }
+    pz_plant_init(m, &mp, c->T, keep ? u : u0, 0);
+    if (keep) {                   /* its states and its past go on: a retune is bumpless */
+        m->x = x;
+        m->v = v;
+        m->h = h;
+        memcpy(m->past_x, past_x, sizeof past_x);
+        memcpy(m->past_v, past_v, sizeof past_v);
+        m->past_head = head;
+    } else {
+        for (int i = 0; i <= PZ_MAX_DELAY + 1; i++) {
+            m->past_x[i] = m->x;
+            m->past_v[i] = 0.0;
+        }
+        m->past_head = 0;
+    }
 }
 
 /* the constants of the law that the tick would otherwise divide for, each time */
 static void set_params(pz_ctrl *c, const pz_ctrl_params *p)
 {
     c->p = *p;
+    c->ds_ticks = p->sensor_delay / c->T;
+    c->da_ticks = p->actuator_delay / c->T;
     c->m_k = p->m / p->k;
     c->inv_delta = 1.0 / p->delta;
     c->integ_lim = p->lambda2 > 0.0 ? p->delta / p->lambda2 : INFINITY;
@@ -83,9 +129,13 @@ int pz_ctrl_init(pz_ctrl *c, const pz_ctrl_params *p, double T, double x0, doubl
 {
     if (pz_ctrl_check(p, T) != PZ_OK || !isfinite(x0) || !isfinite(u0))
         return PZ_EINVAL;
-    set_params(c, p);
     c->T = T;
+    set_params(c, p);
     c->u = clampd(u0, p->u_min, p->u_max);
+    c->age = -1.0;
+    c->x_pred = x0;
+    if (p->predict)
+        model_init(c, c->u, 0);
     c->h = 0.0;
     c->u_prev = c->u;
     c->h_prev = 0.0;
@@ -166,6 +216,34 @@ double pz_ctrl_step(pz_ctrl *c, double x, double xd, double xd1, double xd2)
     const double T = c->T;
     if (!isfinite(x))
         x = c->fx.z[0];   /* never feed NaN into the states; the loop owner faults on it */
+    double ds = c->age >= 0.0 ? c->age : c->ds_ticks;    /* this sample's age, ticks */
+    c->age = -1.0;
+    double e_sample = 0.0;
+    if (ds > 0.0 || c->da_ticks > 0.0 || c->ds_ticks > 0.0) {
+        /* the sample against the reference at the sample's instant (what is reported) */
+        double tau = -ds * T;
+        e_sample = x - (xd + tau * (xd1 + 0.5 * tau * xd2));
+        if (p->predict) {
+            /* the model, driven by the voltage applied over the tick that just ended, is
+             * now at the instant this tick's voltage takes effect (it runs actuator_delay
+             * ahead); the sample plus what the model moved since the sample's instant is
+             * the position predicted there */
+            pz_plant_step(&c->model, c->u);
+            pz_plant *m = &c->model;
+            m->past_head = m->past_head == PZ_MAX_DELAY + 1 ? 0 : m->past_head + 1;
+            m->past_x[m->past_head] = m->x;
+            m->past_v[m->past_head] = m->v;
+            double d = ds + c->da_ticks;
+            if (d > PZ_MAX_DELAY)
+                d = PZ_MAX_DELAY;
+            x += m->x - pz_past_hermite(m->past_x, m->past_v, m->past_head, T, d);
+            /* and the reference at that instant */
+            double ta = c->da_ticks * T;
+            xd += ta * (xd1 + 0.5 * ta * xd2);
+            xd1 += ta * xd2;
+        }
+    }
+    c->x_pred = x;
     /* eq. (3) with the filter F standing in for the delay T.  Both filters advance over the
      * tick that just ended: the input side held the voltage applied then, the position is
      * taken as the mean of the samples at its ends, so neither path leads the other. */
@@ -176,7 +254,8 @@ double pz_ctrl_step(pz_ctrl *c, double x, double xd, double xd1, double xd2)
     const double xf = c->fx.z[0], xf1 = c->fx.z[1], xf2 = c->fx.z[2];
     const double e = x - xd;          /* eq. (5), raw position: no filter lag in e */
     const double e1 = xf1 - xd1;
-    c->e = e;
+    /* reported: with a delay, the sample against the reference at its own instant */
+    c->e = (ds > 0.0 || c->da_ticks > 0.0 || c->ds_ticks > 0.0) ? e_sample : e;
     c->e1 = e1;
     c->p_est = p->m * xf2 + p->b * xf1 + p->k * xf - p->k * c->fv.z[0];
 
@@ -253,6 +332,14 @@ double pz_ctrl_step(pz_ctrl *c, double x, double xd, double xd1, double xd2)
     return u;
 }
 
+void pz_ctrl_set_age(pz_ctrl *c, double age_s)
+{
+    if (isfinite(age_s) && age_s >= 0.0) {
+        double a = age_s / c->T;
+        c->age = a < PZ_MAX_DELAY ? a : PZ_MAX_DELAY;
+    }
+}
+
 void pz_ctrl_set_applied(pz_ctrl *c, double u)
 {
     if (!isfinite(u))
@@ -268,6 +355,7 @@ int pz_ctrl_retune(pz_ctrl *c, const pz_ctrl_params *p, double x, double xd)
     if (pz_ctrl_check(p, c->T) != PZ_OK || !isfinite(x) || !isfinite(xd))
         return PZ_EINVAL;
     int old_kind = c->p.kind;
+    int was_predicting = c->p.predict;
     double omega_old = c->p.filter_omega;
     set_params(c, p);
     if (p->filter_omega != omega_old) {
@@ -283,6 +371,10 @@ int pz_ctrl_retune(pz_ctrl *c, const pz_ctrl_params *p, double x, double xd)
     }
     if (!p->hyst_comp)
         c->h = 0.0;
+    /* the predictor's model takes the new parameters from its present state; turned on,
+     * it starts at rest where the controller is */
+    if (p->predict)
+        model_init(c, c->u, was_predicting);
     /* the series inverse starts from a voltage where the (new) curve is increasing */
     c->u_sol = clampd(c->u_sol, p->curve.u_min, p->curve.u_max);
     /* bumpless: the PI integrator takes the present voltage; the PID surface restarts */

@@ -12,7 +12,7 @@
 #include <time.h>
 #include "piezod_core.h"
 
-_Static_assert(PZ_REC_TRAJ + 1 == PZ_REC_FIELDS, "PZ_REC_* name every column of a record");
+_Static_assert(PZ_REC_AGE + 1 == PZ_REC_FIELDS, "PZ_REC_* name every column of a record");
 _Static_assert((PZ_FLAG_SAT_HIGH | PZ_FLAG_SAT_LOW | PZ_FLAG_SLEW | PZ_FLAG_ENVELOPE)
                    <= PZ_REC_FLAG_MASK &&
                PZ_REC_FLAG_MASK < (1 << PZ_REC_STATE_SHIFT) &&
@@ -66,10 +66,27 @@ int pz_sim_write(void *plant, double u)
     return 0;
 }
 
+void pz_mailbox_post_at(pz_mailbox *mb, double x, long long t_ns)
+{
+    /* x and its instant go in before the sequence number that publishes them; the loop
+     * reads the number again after them and retries once if a post came in between.  A
+     * read between this function's stores can still pair the new x with the instant before
+     * it: that tick's age is then a sample period too long (never a wrong position) */
+    __atomic_store(&mb->x, &x, __ATOMIC_RELAXED);
+    __atomic_store_n(&mb->x_t_ns, t_ns, __ATOMIC_RELAXED);
+    __atomic_fetch_add(&mb->x_seq, 1, __ATOMIC_RELEASE);
+}
+
 void pz_mailbox_post(pz_mailbox *mb, double x)
 {
-    __atomic_store(&mb->x, &x, __ATOMIC_RELAXED);
-    __atomic_fetch_add(&mb->x_seq, 1, __ATOMIC_RELEASE);
+    pz_mailbox_post_at(mb, x, 0);
+}
+
+int pz_mailbox_sample_time(void *ctx, long long *t_ns)
+{
+    pz_mailbox *mb = ctx;
+    *t_ns = mb->seen_t_ns;
+    return mb->seen_t_ns > 0 ? 0 : PZ_BACKEND_STALE;
 }
 
 void pz_mailbox_set_error(pz_mailbox *mb, int error)
@@ -92,8 +109,16 @@ int pz_mailbox_read(void *ctx, double *x)
     pz_mailbox *mb = ctx;
     if (__atomic_load_n(&mb->error, __ATOMIC_ACQUIRE) != 0)
         return PZ_BACKEND_ERROR;
-    long long s = __atomic_load_n(&mb->x_seq, __ATOMIC_ACQUIRE);
-    __atomic_load(&mb->x, x, __ATOMIC_RELAXED);
+    long long s = 0, t = 0;
+    for (int tries = 0; tries < 2; tries++) {     /* bounded: the loop never waits */
+        s = __atomic_load_n(&mb->x_seq, __ATOMIC_ACQUIRE);
+        __atomic_load(&mb->x, x, __ATOMIC_RELAXED);
+        t = __atomic_load_n(&mb->x_t_ns, __ATOMIC_RELAXED);
+        __atomic_thread_fence(__ATOMIC_ACQUIRE);
+        if (__atomic_load_n(&mb->x_seq, __ATOMIC_RELAXED) == s)
+            break;
+    }
+    mb->seen_t_ns = t;
     if (s != mb->seen_seq) {
         mb->seen_seq = s;
         mb->stale = 0;
@@ -264,6 +289,51 @@ static void fault(pz_loop *L, int why)
     }
 }
 
+#define OSC_HP_HZ 5.0         /* the oscillation guard's high-pass corner, Hz */
+#define OSC_WINDOW 0.2        /* its RMS time constant, s */
+#define OSC_RAIL 0.05         /* a rail's end: this fraction of the output range, 1 */
+#define OSC_SWING_S 0.5       /* the longest time from one rail to the other, s */
+
+/* The oscillation guard (pz_loop's osc_*): 1 when this closed-loop tick's output u and
+ * error e (m) make the loop's oscillation or its rail-to-rail swings too long-lasting */
+static int oscillating(pz_loop *L, double u, double e, double T)
+{
+    pz_osc *o = &L->osc;
+    double tau = 1.0 / (2.0 * 3.14159265358979323846 * OSC_HP_HZ);
+    o->u_hp = tau / (tau + T) * (o->u_hp + u - o->u_last);
+    o->u_last = u;
+    double a = T / OSC_WINDOW;
+    o->ms_u += a * (o->u_hp * o->u_hp - o->ms_u);
+    o->ms_e += a * (e * e - o->ms_e);
+    int trip = 0;
+    if (L->osc_u_rms > 0.0 && L->osc_e_rms > 0.0) {
+        int over = o->ms_u > L->osc_u_rms * L->osc_u_rms && o->ms_e > L->osc_e_rms * L->osc_e_rms;
+        o->over = over ? o->over + T : 0.0;
+        trip |= o->over >= L->osc_time;
+    }
+    if (L->osc_swings > 0) {
+        double span = OSC_RAIL * (L->env.u_max - L->env.u_min);
+        int side = u >= L->env.u_max - span ? 1 : (u <= L->env.u_min + span ? -1 : 0);
+        if (side != 0 && side != o->side) {
+            long long gap = L->tick - o->side_tick;
+            o->swings = (o->side != 0 && gap * T <= OSC_SWING_S) ? o->swings + 1 : 0;
+            o->side = side;
+        }
+        if (side != 0)
+            o->side_tick = L->tick;
+        else if ((L->tick - o->side_tick) * T > OSC_SWING_S)
+            o->side = 0, o->swings = 0;
+        trip |= o->swings >= L->osc_swings;
+    }
+    return trip;
+}
+
+static void osc_reset(pz_loop *L, double u)
+{
+    memset(&L->osc, 0, sizeof L->osc);
+    L->osc.u_last = u;
+}
+
 /* toward the safe voltage at ramp_rate (and never faster than the envelope's slew) */
 static double ramp_to_safe(const pz_loop *L, double T)
 {
@@ -372,6 +442,16 @@ long long pz_loop_run(pz_loop *L)
         else if (x < L->x_min || x > L->x_max)
             fault(L, PZ_FAULT_SENSOR_RANGE);
         take_requests(L, x);
+        /* the sample's age at this tick, s: from its instant where the backend knows it */
+        double age = L->ctrl->p.sensor_delay;
+        long long t_sample = 0;
+        if (L->measured_age && rs == 0 && L->backend.sample_time &&
+            L->backend.sample_time(L->backend.ctx, &t_sample) == 0) {
+            age = (next - t_sample) * 1e-9;
+            if (age < 0.0)
+                age = 0.0;
+            pz_ctrl_set_age(L->ctrl, age);
+        }
 
         double xd = L->x_hold, xd1 = 0.0, xd2 = 0.0;
         long long tid = 0;   /* the trajectory this tick's setpoint came from */
@@ -407,7 +487,12 @@ long long pz_loop_run(pz_loop *L)
             u = pz_bound(uc, L->u, L->env.u_min, L->env.u_max, L->env.slew * T, &cut_u);
             if (cut_u)
                 pz_ctrl_set_applied(L->ctrl, u);    /* the law knows what was applied */
+            if (oscillating(L, u, L->ctrl->e, T)) {
+                fault(L, PZ_FAULT_OSCILLATION);
+                u = L->u;                           /* from here the ramp to safe takes over */
+            }
         } else {
+            osc_reset(L, L->u);
             /* outside closed loop, from the voltage the device reports it is at */
             double ua;
             if (L->backend.readback && L->backend.readback(L->backend.ctx, &ua) == 0 &&
@@ -432,7 +517,9 @@ long long pz_loop_run(pz_loop *L)
         r[PZ_REC_T] = (next - L->t0_ns) * 1e-9;
         r[PZ_REC_X] = x;
         r[PZ_REC_XD] = xd;
-        r[PZ_REC_E] = x - xd;
+        /* the law's own error when it ran (the sample against the setpoint at the
+         * sample's instant), else the sample against the setpoint of the tick */
+        r[PZ_REC_E] = L->state == PZ_STATE_RUNNING ? L->ctrl->e : x - xd;
         r[PZ_REC_S] = L->ctrl->s;
         r[PZ_REC_U] = u;
         r[PZ_REC_H] = L->ctrl->h;
@@ -443,6 +530,7 @@ long long pz_loop_run(pz_loop *L)
                                    | (L->state << PZ_REC_STATE_SHIFT)
                                    | (L->fault << PZ_REC_FAULT_SHIFT));
         r[PZ_REC_TRAJ] = (double)tid;
+        r[PZ_REC_AGE] = age;
         __atomic_store_n(&L->seq, L->seq + 1, __ATOMIC_RELEASE);
         L->tick++;
         next += L->period_ns;

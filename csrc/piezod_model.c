@@ -290,7 +290,8 @@ int pz_plant_check(const pz_plant_params *p)
     if (!(nonneg_finite(p->noise_rms) && nonneg_finite(p->sensor_lsb) &&
           nonneg_finite(p->dac_lsb)))
         return PZ_EINVAL;
-    if (p->delay_ticks < 0 || p->delay_ticks > PZ_MAX_DELAY)
+    if (!(nonneg_finite(p->actuator_delay) && p->actuator_delay <= PZ_MAX_DELAY &&
+          nonneg_finite(p->sensor_delay) && p->sensor_delay <= PZ_MAX_DELAY))
         return PZ_EINVAL;
     if (!(nonneg_finite(p->creep_gain) && (p->creep_gain == 0.0 || pos_finite(p->creep_tau))))
         return PZ_EINVAL;
@@ -323,10 +324,9 @@ double pz_plant_quantize(const pz_plant *pl, double u)
  * held inputs q = (curve(u), h, force):
  *   x' = v,  v' = (k (curve - h) + force + k c creep - b v - k x) / m,
  *   creep' = (curve - creep) / tau  (0 without creep).                                  */
-static void plant_transition(pz_plant *pl)
+static void transition(const pz_plant *pl, double dt, double *phi, double *gam)
 {
     const pz_plant_params *p = &pl->p;
-    double dt = pl->T / p->substeps;
     double it = p->creep_gain > 0.0 ? 1.0 / p->creep_tau : 0.0;
     double M[36] = {
         0, 1, 0, 0, 0, 0,
@@ -343,9 +343,49 @@ static void plant_transition(pz_plant *pl)
     expm_n(6, M, E);
     for (int i = 0; i < 3; i++)
         for (int j = 0; j < 3; j++) {
-            pl->phi[3 * i + j] = E[6 * i + j];
-            pl->gam[3 * i + j] = E[6 * i + 3 + j];
+            phi[3 * i + j] = E[6 * i + j];
+            gam[3 * i + j] = E[6 * i + 3 + j];
         }
+}
+
+/* the fraction of a tick into it at which a delayed command takes over, 0 = at its start */
+static double delay_fraction(const pz_plant_params *p)
+{
+    return p->actuator_delay - floor(p->actuator_delay);
+}
+
+static void plant_transition(pz_plant *pl)
+{
+    transition(pl, pl->T / pl->p.substeps, pl->phi, pl->gam);
+    double f = delay_fraction(&pl->p);
+    if (f > 0.0) {
+        transition(pl, f * pl->T, pl->seg_phi, pl->seg_gam);
+        transition(pl, (1.0 - f) * pl->T, pl->seg_phi + 9, pl->seg_gam + 9);
+    }
+}
+
+static void remember(pz_plant *pl)
+{
+    pl->past_head = pl->past_head == PZ_MAX_DELAY + 1 ? 0 : pl->past_head + 1;
+    pl->past_x[pl->past_head] = pl->x;
+    pl->past_v[pl->past_head] = pl->v;
+}
+
+double pz_past_hermite(const double *xs, const double *vs, int head, double T, double age)
+{
+    /* the interval [t - (n + 1) T, t - n T] that holds t - age T, and where in it */
+    int n = (int)floor(age);
+    if (n > PZ_MAX_DELAY)
+        n = PZ_MAX_DELAY;
+    double s = 1.0 - (age - n);          /* 0 at the older end, 1 at the newer */
+    int i1 = head - n, i0 = head - n - 1;
+    if (i1 < 0)
+        i1 += PZ_MAX_DELAY + 2;
+    if (i0 < 0)
+        i0 += PZ_MAX_DELAY + 2;
+    double s2 = s * s, s3 = s2 * s;
+    return (2 * s3 - 3 * s2 + 1) * xs[i0] + (s3 - 2 * s2 + s) * T * vs[i0] +
+           (3 * s2 - 2 * s3) * xs[i1] + (s3 - s2) * T * vs[i1];
 }
 
 static void zig_init(pz_plant *pl);   /* the noise generator's tables, below */
@@ -368,6 +408,11 @@ int pz_plant_init(pz_plant *pl, const pz_plant_params *p, double T, double u0,
     for (int i = 0; i <= PZ_MAX_DELAY; i++)
         pl->line[i] = pl->u;
     pl->head = 0;
+    for (int i = 0; i <= PZ_MAX_DELAY + 1; i++) {
+        pl->past_x[i] = pl->x;
+        pl->past_v[i] = 0.0;
+    }
+    pl->past_head = 0;
     plant_transition(pl);
     pl->rng = seed ^ 0x9E3779B97F4A7C15ULL;
     zig_init(pl);
@@ -439,7 +484,10 @@ static double gauss(pz_plant *pl)
 
 double pz_plant_measure(pz_plant *pl)
 {
-    double y = pl->x;
+    double y = pl->p.sensor_delay > 0.0
+                   ? pz_past_hermite(pl->past_x, pl->past_v, pl->past_head, pl->T,
+                                     pl->p.sensor_delay)
+                   : pl->x;
     if (pl->p.noise_rms > 0.0) {
         if (pl->ahead_i == pl->ahead_n) {
             for (int i = 0; i < PZ_NOISE_BLOCK; i++)
@@ -454,19 +502,48 @@ double pz_plant_measure(pz_plant *pl)
     return y;
 }
 
+/* one exact step of the linear states under the held inputs, with the force at t_mid */
+static void step_part(pz_plant *pl, const double *P, const double *G, double t_mid)
+{
+    const pz_plant_params *p = &pl->p;
+    double force = p->p_const;
+    if (p->p_amp != 0.0)
+        force += p->p_amp * sin(6.283185307179586 * p->p_freq * t_mid);
+    double drive = pz_curve_eval(&p->curve, pl->u), h = pl->h;
+    double x = pl->x, v = pl->v, z = pl->creep;
+    pl->x = P[0] * x + P[1] * v + P[2] * z + G[0] * drive + G[1] * h + G[2] * force;
+    pl->v = P[3] * x + P[4] * v + P[5] * z + G[3] * drive + G[4] * h + G[5] * force;
+    pl->creep = P[6] * x + P[7] * v + P[8] * z + G[6] * drive + G[7] * h + G[8] * force;
+}
+
 void pz_plant_step(pz_plant *pl, double u_cmd)
 {
     const pz_plant_params *p = &pl->p;
     double u_in = isfinite(u_cmd) ? u_cmd : pl->u;
-    if (p->delay_ticks > 0) {
-        /* transport delay: the command enters the line, the one delay_ticks old comes out
+    int n_delay = (int)floor(p->actuator_delay);
+    if (n_delay > 0 || p->actuator_delay > 0.0) {
+        /* transport delay: the command enters the line, the one n_delay old comes out
          * (without a delay the line is left alone: the command goes straight through) */
         pl->line[pl->head] = u_in;
-        int out = pl->head - p->delay_ticks;
+        int out = pl->head - n_delay;
         if (out < 0)
             out += PZ_MAX_DELAY + 1;
         u_in = pl->line[out];
         pl->head = (pl->head == PZ_MAX_DELAY) ? 0 : pl->head + 1;
+    }
+    double f = delay_fraction(p);
+    if (f > 0.0) {
+        /* the voltage before holds for f of the tick, then the delayed command for the
+         * rest: two exact steps (a force is held at each part's midpoint) */
+        step_part(pl, pl->seg_phi, pl->seg_gam, pl->t + 0.5 * f * pl->T);
+        double u = pz_plant_quantize(pl, u_in);
+        pl->h = pz_bw_step(&p->bw, pl->h, u - pl->u);
+        pl->u = u;
+        step_part(pl, pl->seg_phi + 9, pl->seg_gam + 9, pl->t + (f + 0.5 * (1.0 - f)) * pl->T);
+        pl->t += pl->T;
+        if (p->sensor_delay > 0.0)
+            remember(pl);
+        return;
     }
     double u = pz_plant_quantize(pl, u_in);
     /* the held voltage jumps at the tick's start: eq. (2) integrated over the jump */
@@ -482,6 +559,8 @@ void pz_plant_step(pz_plant *pl, double u_cmd)
         pl->x = P[0] * x + P[1] * v + G[0] * drive + G[1] * h;
         pl->v = P[3] * x + P[4] * v + G[3] * drive + G[4] * h;
         pl->t += pl->T;
+        if (p->sensor_delay > 0.0)
+            remember(pl);
         return;
     }
     for (int i = 0; i < p->substeps; i++) {
@@ -501,6 +580,8 @@ void pz_plant_step(pz_plant *pl, double u_cmd)
     pl->v = v;
     pl->creep = z;
     pl->t += pl->T;
+    if (p->sensor_delay > 0.0)
+        remember(pl);
 }
 
 int pz_run_open(pz_plant *pl, const double *u, long n, double *x_meas, double *x_true,

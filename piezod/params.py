@@ -157,11 +157,18 @@ class PlantOptions:
     dac_lsb: float = 0.0
     delay_ticks: int = 0
     substeps: int | None = None
+    actuator_delay: float = 0.0      # ticks, a fraction allowed: added to delay_ticks
+    sensor_delay: float = 0.0        # ticks: each sample is the position this long before
     creep_gain: float = 0.0
     creep_tau: float = 1.0
     p_const: float = 0.0
     p_amp: float = 0.0
     p_freq: float = 0.0
+
+    @property
+    def total_actuator_delay(self) -> float:
+        """The command's transport delay, ticks: delay_ticks + actuator_delay."""
+        return self.delay_ticks + self.actuator_delay
 
     def substeps_for(self, model: ModelParams, rate: float) -> int:
         if self.substeps is not None:
@@ -175,6 +182,13 @@ class PlantOptions:
                 raise ParamError(f"{key} must be >= 0 (got {v:g})")
         if not 0 <= self.delay_ticks <= MAX_DELAY_TICKS:
             raise ParamError(f"delay_ticks must be 0..{MAX_DELAY_TICKS} (got {self.delay_ticks})")
+        for key in ("actuator_delay", "sensor_delay"):
+            v = getattr(self, key)
+            if not (math.isfinite(v) and 0.0 <= v <= MAX_DELAY_TICKS):
+                raise ParamError(f"{key} must be 0..{MAX_DELAY_TICKS} ticks (got {v:g})")
+        if not self.total_actuator_delay <= MAX_DELAY_TICKS:
+            raise ParamError(f"delay_ticks + actuator_delay must be at most {MAX_DELAY_TICKS} ticks "
+                             f"(got {self.total_actuator_delay:g})")
         if self.creep_gain > 0 and not self.creep_tau > 0:
             raise ParamError("creep_tau must be positive when creep_gain is set")
 
@@ -206,6 +220,12 @@ class ControllerParams:
     u_min: float = 0.0
     u_max: float = 150.0
     slew: float = 1.0e4
+    # the loop's delays (s): a sample's age when the law uses it, and from a tick to the
+    # instant its voltage reaches the actuator; the predictor (a Smith predictor over the
+    # nominal model) gives the law the position at that instant.  0, 0: no delay
+    sensor_delay: float = 0.0
+    actuator_delay: float = 0.0
+    predictor: bool = True
 
     def validate(self) -> None:
         if self.kind not in CONTROLLER_KINDS:
@@ -232,6 +252,10 @@ class ControllerParams:
             raise ParamError("u_min must be below u_max")
         if not self.slew > 0:
             raise ParamError(f"slew must be positive (got {self.slew:g} V/s)")
+        for key in ("sensor_delay", "actuator_delay"):
+            v = getattr(self, key)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ParamError(f"{key} must be >= 0 s (got {v:g} s)")
 
     def check_rate(self, rate: float) -> None:
         self.validate()
@@ -241,6 +265,12 @@ class ControllerParams:
             raise ParamError(
                 f"filter_hz ({self.filter_hz:g} Hz) must be below {FILTER_MAX_FRACTION:g} x the "
                 f"loop rate ({FILTER_MAX_FRACTION * rate:g} Hz at {rate:g} Hz)")
+        ticks = (self.sensor_delay + self.actuator_delay) * rate
+        if not ticks <= MAX_DELAY_TICKS:
+            raise ParamError(
+                f"sensor_delay + actuator_delay ({(self.sensor_delay + self.actuator_delay) * 1e3:g} "
+                f"ms) must be at most {MAX_DELAY_TICKS} ticks ({MAX_DELAY_TICKS / rate * 1e3:g} ms "
+                f"at {rate:g} Hz); got {ticks:.3g} ticks")
 
     def with_(self, **kw: Any) -> "ControllerParams":
         return replace(self, **kw)

@@ -15,7 +15,7 @@ __all__ = ["RECORD_FIELDS", "FIELD_NAMES", "FIELD_UNITS", "FLAG_MASK", "STATE_SH
 # (name, unit) of each column, in order; the C names are PZ_REC_<NAME upper> (x_d: XD)
 RECORD_FIELDS = (("t", "s"), ("x", "m"), ("x_d", "m"), ("e", "m"), ("s", "m/s"), ("u", "V"),
                  ("h", "m"), ("p_est", "N"), ("late", "s"), ("compute", "s"), ("flags", "1"),
-                 ("traj", "1"))
+                 ("traj", "1"), ("age", "s"))
 FIELD_NAMES = tuple(n for n, _ in RECORD_FIELDS)
 FIELD_UNITS = tuple(u for _, u in RECORD_FIELDS)
 

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from piezod import core, references
+from piezod.core.model import lib
 from piezod.offline import pyref
 from piezod.gains import default_gains
 from piezod.params import PlantOptions
@@ -42,11 +43,117 @@ def test_closed_loop_trajectory_matches_python(pk4, kind, ref, delay, isa):
     assert pl.measure() == pytest.approx(ppl.measure(), abs=1e-12)
 
 
-def test_open_loop_plant_matches_python(paper):
+# the plant's delays, ticks: (delay_ticks, actuator_delay, sensor_delay)
+DELAYS = {
+    "int2": (2, 0.0, 0.0),
+    "act0.4": (0, 0.4, 0.0),
+    "act1.4": (0, 1.4, 0.0),
+    "sens1.8": (0, 0.0, 1.8),
+    "all": (1, 0.4, 1.8),
+}
+
+
+def _closed_loop_pair(model_preset, kind, ref, delays, predictor, isa="auto", n=3000,
+                      rate=2000.0):
+    """The same delayed closed loop in C and in pyref, the controller told the plant's
+    delays; (C trace, pyref signals, C plant, pyref plant)."""
+    dt, ad, sd = delays
+    t, xd, xd1, xd2 = references.make(ref).sample(rate)
+    xd, xd1, xd2 = xd[:n], xd1[:n], xd2[:n]
+    opts = PlantOptions(noise_rms=2e-9, delay_ticks=dt, actuator_delay=ad, sensor_delay=sd)
+    cp = default_gains(kind).with_(sensor_delay=sd / rate,
+                                   actuator_delay=opts.total_actuator_delay / rate,
+                                   predictor=predictor)
+    pl = core.Plant(model_preset.plant, opts, rate, x0=xd[0], seed=7)
+    ct = core.Controller(cp, model_preset.model, rate, xd[0], pl.u0)
+    tr = core.run_closed_loop(pl, ct, xd, xd1, xd2, isa=isa)
+    ppl = pyref.PyPlant(model_preset.plant, opts, rate, u0=pl.u0, seed=7)
+    pct = pyref.PyController(cp, model_preset.model, rate, xd[0], ppl.u)
+    out = pyref.run(ppl, pct, xd, xd1, xd2)
+    return tr, out, pl, ppl
+
+
+def _assert_traces_agree(tr, out):
+    # the tolerances of the undelayed comparison above
+    np.testing.assert_allclose(tr.x, out["x"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(tr.x_true, out["x_true"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(tr.u, out["u"], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(tr.e, out["e"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(tr.h, out["h"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(tr.s, out["s"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(tr.p_est, out["p_est"], rtol=1e-6, atol=1e-9)
+
+
+@pytest.mark.parametrize("kind", ["open", "pi", "smcpe-pid"])
+@pytest.mark.parametrize("delays", list(DELAYS), ids=list(DELAYS))
+@pytest.mark.parametrize("predictor", [True, False], ids=["predict", "no-predict"])
+def test_delayed_closed_loop_matches_python(pk4, kind, delays, predictor):
+    """Fractional actuator delay (two exact steps a tick), sensor delay (Hermite between
+    past ticks) and the controller told both, with its predictor on and off."""
+    tr, out, pl, ppl = _closed_loop_pair(pk4, kind, "sine", DELAYS[delays], predictor)
+    _assert_traces_agree(tr, out)
+    assert pl.measure() == pytest.approx(ppl.measure(), abs=1e-12)
+
+
+@pytest.mark.parametrize("delays", list(DELAYS), ids=list(DELAYS))
+@pytest.mark.parametrize("isa", ["auto", "baseline"])
+def test_delayed_smcpe_with_its_predictor_matches_python(pk4, delays, isa):
+    # (without its predictor the delayed smcpe loop chatters at its switching gain, and the
+    # two implementations' rounding differences grow past the voltage tolerance)
+    tr, out, _, _ = _closed_loop_pair(pk4, "smcpe", "ramp", DELAYS[delays], True, isa=isa)
+    _assert_traces_agree(tr, out)
+
+
+def test_predictor_changes_the_delayed_run(pk4):
+    """The comparisons above are not of two runs that ignore the delays: with them told the
+    predictor moves the law's voltages, in C and in pyref alike."""
+    on, on_py, _, _ = _closed_loop_pair(pk4, "smcpe-pid", "sine", DELAYS["all"], True)
+    off, off_py, _, _ = _closed_loop_pair(pk4, "smcpe-pid", "sine", DELAYS["all"], False)
+    assert np.max(np.abs(on.u - off.u)) > 1e-3
+    assert np.max(np.abs(on_py["u"] - off_py["u"])) > 1e-3
+
+
+@pytest.mark.parametrize("kind", ["pi", "smcpe-pid"])
+def test_controller_with_measured_ages_matches_python(pk4, kind):
+    """pz_ctrl_set_age: each sample's own age stands for sensor_delay in its step (a loop
+    that knows its samples' instants); ages from 0 to 3 ticks, some steps without one."""
+    rate = 2000.0
+    t, xd, xd1, xd2 = references.make("sine").sample(rate)
+    n = 2000
+    xd, xd1, xd2 = xd[:n], xd1[:n], xd2[:n]
+    opts = PlantOptions(noise_rms=2e-9, delay_ticks=1, sensor_delay=1.3)
+    cp = default_gains(kind).with_(sensor_delay=1.3 / rate, actuator_delay=1.0 / rate)
+    pl = core.Plant(pk4.plant, opts, rate, x0=xd[0], seed=11)
+    x = core.run_closed_loop(pl, core.Controller(cp, pk4.model, rate, xd[0], pl.u0),
+                             xd, xd1, xd2).x
+    rng = np.random.default_rng(1)
+    ages = rng.uniform(0.0, 3.0 / rate, n)
+    ages[::7] = np.nan            # no age given: the step takes sensor_delay
+    ct = core.Controller(cp, pk4.model, rate, xd[0], pl.u0)
+    pct = pyref.PyController(cp, pk4.model, rate, xd[0], pl.u0)
+    u_c, u_py, e_c, e_py = [], [], [], []
+    for i in range(n):
+        if not np.isnan(ages[i]):
+            lib.pz_ctrl_set_age(ct.struct, ages[i])
+            pct.set_age(ages[i])
+        u_c.append(ct.step(x[i], xd[i], xd1[i], xd2[i]))
+        u_py.append(pct.step(x[i], xd[i], xd1[i], xd2[i]))
+        e_c.append(ct.struct.e)
+        e_py.append(pct.e)
+        assert ct.struct.x_pred == pytest.approx(pct.x_pred, abs=1e-12)
+    np.testing.assert_allclose(u_c, u_py, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(e_c, e_py, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("delays", [(0, 0.0, 0.0), (0, 0.4, 0.0), (2, 0.7, 0.0), (0, 0.0, 1.8),
+                                    (1, 0.4, 2.5)], ids=str)
+def test_open_loop_plant_matches_python(paper, delays):
     rate = 1000.0
     u = 75 + 65 * np.sin(2 * np.pi * 0.2 * np.arange(3000) / rate - np.pi / 2)
+    dt, ad, sd = delays
     opts = PlantOptions(noise_rms=5e-9, sensor_lsb=1e-9, creep_gain=0.05, creep_tau=0.5,
-                        p_const=1e-4, p_amp=2e-4, p_freq=3.0)
+                        p_const=1e-4, p_amp=2e-4, p_freq=3.0, delay_ticks=dt,
+                        actuator_delay=ad, sensor_delay=sd)
     x0 = paper.plant.curve(10.0) * 1.05 + 1e-4 / 262.78
     pl = core.Plant(paper.plant, opts, rate, x0=x0, seed=3)
     assert pl.u0 == pytest.approx(10.0, abs=1e-9)

@@ -8,6 +8,7 @@ import tempfile
 import time
 
 import msgpack
+from piezod.records import RECORD_FIELDS
 import numpy as np
 import pytest
 import zmq
@@ -225,7 +226,7 @@ def test_record_cli_writes_every_tick(daemon, tmp_path):
                        timeout=30, cwd=tempfile.gettempdir())
     assert r.returncode == 0, r.stderr
     d = np.load(out)
-    assert d["data"].shape == (500, 12) and int(d["gaps"]) == 0 and float(d["rate"]) == RATE
+    assert d["data"].shape == (500, len(RECORD_FIELDS)) and int(d["gaps"]) == 0 and float(d["rate"]) == RATE
     t = d["data"][:, list(d["fields"]).index("t")]
     np.testing.assert_allclose(np.diff(t), 1 / RATE, rtol=1e-6)
     assert list(d["units"])[list(d["fields"]).index("u")] == "V"

@@ -51,6 +51,33 @@ def nonneg(units: str, symbol: str):
     return conv
 
 
+def delay(flag: str):
+    """A converter for a delay: ticks as a bare number ("1.8"), or a time with its unit
+    ("4.6 ms"), kept as (value, "ticks" | "s") until the rate is known (`ticks_at`)."""
+    def conv(text: str) -> tuple[float, str]:
+        from piezod.units import UnitError, parse_quantity
+
+        try:
+            v, unit = float(text), "ticks"
+        except ValueError:
+            try:
+                v, unit = parse_quantity(flag, text, "s"), "s"
+            except UnitError as e:
+                raise argparse.ArgumentTypeError(
+                    f"{flag} takes ticks (a bare number, e.g. 1.8) or a time (e.g. '4.6 ms'): "
+                    f"{e}") from None
+        if not (math.isfinite(v) and v >= 0):
+            raise argparse.ArgumentTypeError(f"{flag} must be >= 0, got {text!r}")
+        return v, unit
+    return conv
+
+
+def ticks_at(value: tuple[float, str], rate: float) -> float:
+    """A `delay` in ticks at `rate` (Hz)."""
+    v, unit = value
+    return v * rate if unit == "s" else v
+
+
 def metres(text: str) -> float:
     """A position: metres as a bare number, or with a unit ("20 um")."""
     from piezod.units import UnitError, parse_quantity

@@ -7,8 +7,8 @@ import argparse
 import json
 import sys
 
-from piezod.cli._common import (CliError, add_commands, client, client_opts, nonneg, positive,
-                                say)
+from piezod.cli._common import (CliError, add_commands, client, client_opts, delay, nonneg,
+                                positive, say, ticks_at)
 from piezod.params import CONTROLLER_KINDS, MAX_DELAY_TICKS
 
 __all__ = ["register"]
@@ -31,8 +31,11 @@ def _cmd_simulate(a: argparse.Namespace) -> int:
     if a.eta is not None:
         cp = cp.with_(eta=a.eta)
     opts = PlantOptions(noise_rms=a.noise, delay_ticks=a.delay, dac_lsb=a.dac_lsb,
-                        sensor_lsb=a.sensor_lsb)
-    r = simulate(preset, cp, a.reference, a.rate, seed=a.seed, options=opts)
+                        sensor_lsb=a.sensor_lsb,
+                        actuator_delay=ticks_at(a.actuator_delay, a.rate),
+                        sensor_delay=ticks_at(a.sensor_delay, a.rate))
+    r = simulate(preset, cp, a.reference, a.rate, seed=a.seed, options=opts,
+                 predictor=not a.no_predictor)
     m = r.metrics
     if a.out:
         import numpy as np
@@ -50,28 +53,45 @@ def _cmd_simulate(a: argparse.Namespace) -> int:
     if a.json:
         print(json.dumps({**m, "plant": preset.name, "controller": a.controller,
                           "reference": a.reference, "rate": a.rate, "noise": a.noise,
-                          "seed": a.seed}))
+                          "seed": a.seed, "sensor_delay_ticks": opts.sensor_delay,
+                          "actuator_delay_ticks": opts.total_actuator_delay,
+                          "predictor": r.controller.predictor}))
     else:
         print(f"{a.reference} | {a.controller} | {preset.name} | {a.rate:g} Hz | "
               f"noise {a.noise:g} m RMS | seed {a.seed}")
+        if opts.sensor_delay or opts.total_actuator_delay:
+            print(f"  delays         sensor {opts.sensor_delay:g}, actuator "
+                  f"{opts.total_actuator_delay:g} ticks; predictor "
+                  f"{'on' if r.controller.predictor else 'off'}")
         print(f"  IAE            {m['iae']:.4e} m s")
         print(f"  RMS error      {m['rms'] * 1e6:.4f} um")
         print(f"  max |e|        {m['max_abs'] * 1e6:.4f} um  (after {m['settle']:g} s)")
         print(f"  peak-to-peak   {m['p2p'] * 1e6:.4f} um")
         print(f"  du RMS         {m['du_rms']:.4f} V per tick (chattering)")
         print(f"  voltage range  {m['u_min']:.2f} .. {m['u_max']:.2f} V")
+        print(f"  true IAE       {m['true_iae']:.4e} m s  (the stage against the reference at "
+              f"the same instant)")
+        print(f"  true max |e|   {m['true_max_abs'] * 1e6:.4f} um")
     return 0
 
 
 def _cmd_experiments(a: argparse.Namespace) -> int:
     from piezod.offline.experiments import format_table, run_experiments
 
+    from piezod.params import PlantOptions
+
+    opts = PlantOptions(delay_ticks=a.delay, actuator_delay=ticks_at(a.actuator_delay, a.rate),
+                        sensor_delay=ticks_at(a.sensor_delay, a.rate))
+    opts.validate()
     rows = run_experiments(plant=a.plant, rate=a.rate, noise=a.noise, seed=a.seed,
-                           plot_dir=a.plot_dir)
+                           plot_dir=a.plot_dir, options=opts, predictor=not a.no_predictor)
     if a.json:
         print(json.dumps(rows))
     else:
         print(f"Section 3 on {a.plant} at {a.rate:g} Hz, {a.noise:g} m RMS sensor noise")
+        if opts.sensor_delay or opts.total_actuator_delay:
+            print(f"delays: sensor {opts.sensor_delay:g}, actuator {opts.total_actuator_delay:g} "
+                  f"ticks; predictor {'off' if a.no_predictor else 'on'}")
         print(format_table(rows))
     return 0
 
@@ -183,7 +203,7 @@ def _add_simulate(sub) -> None:
     s.add_argument("--rate", type=positive(float, "--rate"), default=10000.0, help="loop rate, Hz")
     s.add_argument("--noise", type=nonneg("metres", "m"), default=0.0, help="sensor noise, m RMS")
     s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--delay", type=int, default=0, help=f"transport delay, ticks (0-{MAX_DELAY_TICKS})")
+    _delay_args(s)
     s.add_argument("--dac-lsb", type=nonneg("volts", "V"), default=0.0, help="DAC quantum, V")
     s.add_argument("--sensor-lsb", type=nonneg("metres", "m"), default=0.0,
                    help="sensor quantum, m")
@@ -196,12 +216,27 @@ def _add_simulate(sub) -> None:
     s.set_defaults(func=_cmd_simulate)
 
 
+def _delay_args(s) -> None:
+    """The plant's delays, which the controller is told (as the daemon measures them)."""
+    s.add_argument("--delay", type=int, default=0,
+                   help=f"transport delay of the command, whole ticks (0-{MAX_DELAY_TICKS})")
+    s.add_argument("--actuator-delay", type=delay("--actuator-delay"), default=(0.0, "ticks"),
+                   metavar="D", help="more actuator delay: ticks (fractions allowed, e.g. 0.4) "
+                                     "or a time ('1 ms'); added to --delay")
+    s.add_argument("--sensor-delay", type=delay("--sensor-delay"), default=(0.0, "ticks"),
+                   metavar="D", help="age of each sample: ticks (e.g. 1.8) or a time ('4.6 ms')")
+    s.add_argument("--no-predictor", action="store_true",
+                   help="the controller is told the delays but does not predict over them "
+                        "(by default it predicts the position at the actuation instant)")
+
+
 def _add_experiments(sub) -> None:
     e = sub.add_parser("experiments", help="rerun the paper's Section 3")
     e.add_argument("--plant", default="pk4fyc2")
     e.add_argument("--rate", type=positive(float, "--rate"), default=10000.0)
     e.add_argument("--noise", type=nonneg("metres", "m"), default=2e-9)
     e.add_argument("--seed", type=int, default=0)
+    _delay_args(e)
     e.add_argument("--json", action="store_true")
     e.add_argument("--plot-dir", metavar="DIR")
     e.set_defaults(func=_cmd_experiments)

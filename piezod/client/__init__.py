@@ -59,10 +59,16 @@ class TrajectoryResult:
     x: np.ndarray         # m
     x_d: np.ndarray       # m
     u: np.ndarray         # V
+    # m: the daemon's recorded error, each sample against the setpoint at the sample's own
+    # instant (its age back from the tick: the same instant); None: x - x_d
+    e_sample: np.ndarray | None = None
 
     @property
     def e(self) -> np.ndarray:
-        return self.x - self.x_d
+        """The tracking error, m: each sample against the setpoint at the instant the sample
+        was taken (x - x_d compares it with the setpoint of the tick that used it, a sample
+        age later)."""
+        return self.e_sample if self.e_sample is not None else self.x - self.x_d
 
     @property
     def iae(self) -> float:
@@ -226,7 +232,8 @@ class Client:
         data = data[int(started.get("approach", 0) or 0):]
         return TrajectoryResult(id=info["id"], state=state, t=data[:, f.index("t")],
                                 x=data[:, f.index("x")], x_d=data[:, f.index("x_d")],
-                                u=data[:, f.index("u")])
+                                u=data[:, f.index("u")],
+                                e_sample=data[:, f.index("e")] if "e" in f else None)
 
     def collect(self, sub: Iterator[TelemetryBlock], tid: int, samples: int, duration: float,
                 timeout: float = 60.0, progress: Callable[[str], None] | None = None,

@@ -28,11 +28,13 @@ class Mailbox:
         self.c_read = ffi.addressof(lib, "pz_mailbox_read")
         self.c_write = ffi.addressof(lib, "pz_mailbox_write")
         self.c_readback = ffi.addressof(lib, "pz_mailbox_readback")
+        self.c_sample_time = ffi.addressof(lib, "pz_mailbox_sample_time")
         self.c_ctx = self._mb
 
-    def post(self, x: float) -> None:
-        """A new sample (m) for the loop's next read."""
-        lib.pz_mailbox_post(self._mb, x)
+    def post(self, x: float, t_ns: int = 0) -> None:
+        """A new sample (m) for the loop's next read, taken at t_ns (CLOCK_MONOTONIC, ns,
+        the clock of `now_ns`; 0 = unknown): the loop gives the controller its age."""
+        lib.pz_mailbox_post_at(self._mb, x, t_ns)
 
     def take(self) -> tuple[float, int]:
         """The newest voltage the loop left (V) and its sequence number."""

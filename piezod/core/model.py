@@ -137,7 +137,8 @@ def _plant_params(model: ModelParams, opts: PlantOptions, rate: float):
     p.noise_rms = opts.noise_rms
     p.sensor_lsb = opts.sensor_lsb
     p.dac_lsb = opts.dac_lsb
-    p.delay_ticks = opts.delay_ticks
+    p.actuator_delay = opts.total_actuator_delay
+    p.sensor_delay = opts.sensor_delay
     p.creep_gain = opts.creep_gain
     p.creep_tau = opts.creep_tau
     p.p_const = opts.p_const
@@ -200,6 +201,8 @@ def _ctrl_params(cp: ControllerParams, model: ModelParams):
     p.filter_omega = 2.0 * np.pi * cp.filter_hz
     p.u_min, p.u_max = cp.u_min, cp.u_max
     p.slew = cp.slew
+    p.sensor_delay, p.actuator_delay = cp.sensor_delay, cp.actuator_delay
+    p.predict = 1 if cp.predictor else 0
     return p
 
 

@@ -47,13 +47,15 @@ class Fault(IntEnum):
     OVERRUN = lib.PZ_FAULT_OVERRUN
     BACKEND = lib.PZ_FAULT_BACKEND
     STALE = lib.PZ_FAULT_STALE
+    OSCILLATION = lib.PZ_FAULT_OSCILLATION
 
 
 STATES = {s.value: s.name.lower() for s in State}
 FAULTS = {Fault.NONE: None, Fault.SENSOR_NAN: "sensor reading is not a number",
           Fault.SENSOR_RANGE: "sensor reading outside the plausible range",
           Fault.OVERRUN: "overrun streak", Fault.BACKEND: "backend error",
-          Fault.STALE: "no new sensor sample (stale sensor)"}
+          Fault.STALE: "no new sensor sample (stale sensor)",
+          Fault.OSCILLATION: "the closed loop oscillates (oscillation guard, [safety])"}
 
 
 def _check_record_layout() -> None:
@@ -124,6 +126,11 @@ class RtLoop:
         L.backend.read = backend.c_read
         L.backend.write = backend.c_write
         L.backend.readback = backend.c_readback if backend.c_readback is not None else ffi.NULL
+        st = backend.c_sample_time
+        L.backend.sample_time = st if st is not None else ffi.NULL
+        L.measured_age = int(cfg.measured_age)
+        L.osc_u_rms, L.osc_e_rms = cfg.osc_u_rms, cfg.osc_e_rms
+        L.osc_time, L.osc_swings = cfg.osc_time, cfg.osc_swings
         L.backend.ctx = backend.c_ctx
         env = cfg.envelope
         L.env.x_min, L.env.x_max, L.env.v_max = env.x_min, env.x_max, env.v_max

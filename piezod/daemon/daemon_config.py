@@ -33,6 +33,7 @@ class DaemonConfig:
     backend: str                         # "sim" or "apt"
     plant: str                           # preset of the simulated plant
     noise: float                         # sensor noise of the simulated plant, m RMS
+    sim_delays: tuple[float, float]      # its sensor and actuator delays, s
     seed: int                            # of the simulated sensor noise
     model: str | None                    # the controller's nominal model; None = the plant's
     controller_params: ControllerParams  # the gains the daemon starts with (SI)
@@ -66,11 +67,18 @@ class DaemonConfig:
                           ring_seconds=g("telemetry.ring"), rt_priority=g("realtime.priority"),
                           rt_mlock=g("realtime.mlock"), rt_cpu=g("realtime.cpu"),
                           spin=g("realtime.spin"), keep_awake=g("realtime.keep_awake"),
-                          envelope=env)
+                          envelope=env,
+                          measured_age=(g("daemon.backend") == "apt"
+                                        and g("controller.sensor_delay") is None),
+                          osc_u_rms=g("safety.oscillation_voltage"),
+                          osc_e_rms=g("safety.oscillation_error"),
+                          osc_time=g("safety.oscillation_time"),
+                          osc_swings=g("safety.rail_swings"))
         rd = g("daemon.runtime_dir")
         return cls(runtime_dir=Path(rd) if rd else default_runtime_dir(), name=g("daemon.name"),
                    backend=g("daemon.backend"), plant=g("sim.plant"), noise=g("sim.noise"),
                    seed=g("sim.seed"), model=g("model.file") or None,
+                   sim_delays=(g("sim.sensor_delay"), g("sim.actuator_delay")),
                    controller_params=cfg.controller, limits=cfg.limits, loop=loop,
                    telemetry_hz=g("telemetry.rate"), status_hz=g("telemetry.status_rate"),
                    apt={k: g(f"apt.{k}") for k in _APT_KEYS},

@@ -58,8 +58,11 @@ def make_backend(cfg: DaemonConfig, preset: Preset) -> Backend:
                           max_jump=a["max_jump"],
                           ramp_rate=cfg.loop.ramp_rate, slew=cfg.loop.envelope.slew)
     x0 = core.curve_eval(preset.plant.curve, cfg.loop.safe_u)
-    plant = core.Plant(preset.plant, PlantOptions(noise_rms=cfg.noise), cfg.rate, x0=x0,
-                       seed=cfg.seed)
+    sensor, actuator = cfg.sim_delays
+    opts = PlantOptions(noise_rms=cfg.noise, sensor_delay=sensor * cfg.rate,
+                        actuator_delay=actuator * cfg.rate)
+    opts.validate()
+    plant = core.Plant(preset.plant, opts, cfg.rate, x0=x0, seed=cfg.seed)
     return SimBackend(plant)
 
 

@@ -21,6 +21,8 @@ class Backend:
     c_write: Any
     c_ctx: Any
     c_readback: Any = None       # optional: the voltage the device reports it is at (V)
+    c_sample_time: Any = None    # optional: the instant (ns, CLOCK_MONOTONIC) of the last
+                                 # sample read, whose age the loop gives the controller
 
     def configure(self) -> tuple[float, float]:
         raise NotImplementedError

@@ -35,11 +35,15 @@ def _cases() -> list[tuple[str, str, str, Any, str]]:
 
 
 def run_experiments(plant: str = "pk4fyc2", rate: float = 10000.0, noise: float = 2e-9,
-                    seed: int = 0, plot_dir: str | Path | None = None) -> list[dict[str, Any]]:
-    """One row per run: experiment, controller, variant, iae (m s), metrics, paper_iae."""
+                    seed: int = 0, plot_dir: str | Path | None = None,
+                    options: PlantOptions | None = None, predictor: bool = True
+                    ) -> list[dict[str, Any]]:
+    """One row per run: experiment, controller, variant, iae (m s), metrics, paper_iae.
+    options: the plant's delays etc. (told to the controller, as simulate does)."""
     rows = []
     for exp, kind, variant, cp, ref in _cases():
-        r = simulate(plant, cp, ref, rate, noise=noise, seed=seed, options=PlantOptions())
+        r = simulate(plant, cp, ref, rate, noise=noise, seed=seed,
+                     options=options or PlantOptions(), predictor=predictor)
         row: dict[str, Any] = {"experiment": exp, "controller": kind, "variant": variant,
                                "reference": ref, **r.metrics,
                                "paper_iae": PAPER_IAE.get((exp, kind)) if not variant else None}

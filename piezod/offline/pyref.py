@@ -11,11 +11,26 @@ import math
 
 import numpy as np
 
-from piezod.params import ControllerParams, Hysteresis, ModelParams, PlantOptions
+from piezod.params import (MAX_DELAY_TICKS, ControllerParams, Hysteresis, ModelParams,
+                           PlantOptions)
 
-__all__ = ["bw_advance", "curve_inverse", "Svf", "PyController", "PyPlant", "run"]
+__all__ = ["bw_advance", "curve_inverse", "past_hermite", "Svf", "PyController", "PyPlant",
+           "run"]
 
 _MASK = (1 << 64) - 1
+_RING = MAX_DELAY_TICKS + 2      # past ticks' states kept (PZ_MAX_DELAY + 2)
+
+
+def past_hermite(xs, vs, head: int, T: float, age: float) -> float:
+    """pz_past_hermite: the value `age` ticks before the newest of the ring xs (newest at
+    head, derivatives vs per s), by cubic Hermite between the two ticks around it."""
+    n = min(int(math.floor(age)), MAX_DELAY_TICKS)
+    s = 1.0 - (age - n)              # 0 at the older end, 1 at the newer
+    i1, i0 = (head - n) % _RING, (head - n - 1) % _RING
+    s2 = s * s
+    s3 = s2 * s
+    return ((2 * s3 - 3 * s2 + 1) * xs[i0] + (s3 - 2 * s2 + s) * T * vs[i0] +
+            (3 * s2 - 2 * s3) * xs[i1] + (s3 - s2) * T * vs[i1])
 
 
 def bw_advance(hy: Hysteresis, h: float, du: float) -> float:
@@ -109,7 +124,8 @@ class Svf:
 
 
 class PyController:
-    """The controller of csrc/piezod_ctrl.c, step for step."""
+    """The controller of csrc/piezod_ctrl.c, step for step, with its predictor over the
+    nominal model when it is told the loop's delays (which needs scipy)."""
 
     def __init__(self, cp: ControllerParams, model: ModelParams, rate: float, x0: float,
                  u0: float) -> None:
@@ -122,6 +138,30 @@ class PyController:
         self.fv = Svf(om, self.T, model.curve(self.u))
         self.integ = self.u if cp.kind == "pi" else 0.0
         self.e = self.s = self.p_est = 0.0
+        # the loop's delays in ticks; the next sample's age (set_age), < 0: ds_ticks
+        self.ds_ticks = cp.sensor_delay / self.T
+        self.da_ticks = cp.actuator_delay / self.T
+        self.age = -1.0
+        self.x_pred = x0
+        # the predictor's model starts at rest at this voltage (model_init); it is built on
+        # its first use (it needs scipy; nothing steps it before), which is the same
+        self.model: PyPlant | None = None
+        self._model_u0 = self.u
+
+    def _model(self) -> "PyPlant":
+        """The predictor's model (model_init): the nominal plant, one exact step a tick, no
+        noise, creep, force or delay, at rest at the controller's first voltage, its past
+        ring filled with that rest."""
+        if self.model is None:
+            self.model = PyPlant(self.mod, PlantOptions(substeps=1), 1.0 / self.T,
+                                 self._model_u0)
+        return self.model
+
+    def set_age(self, age_s: float) -> None:
+        """pz_ctrl_set_age: the age (s) of the sample the next step is given."""
+        if math.isfinite(age_s) and age_s >= 0.0:
+            a = age_s / self.T
+            self.age = a if a < MAX_DELAY_TICKS else float(MAX_DELAY_TICKS)
 
     def _solve(self, w: float) -> float:
         c, hy = self.mod.curve, self.mod.hysteresis
@@ -142,13 +182,36 @@ class PyController:
 
     def step(self, x: float, xd: float, xd1: float, xd2: float) -> float:
         cp, mod, T = self.cp, self.mod, self.T
+        if not math.isfinite(x):
+            x = self.fx.z[0]
+        ds = self.age if self.age >= 0.0 else self.ds_ticks    # this sample's age, ticks
+        self.age = -1.0
+        delayed = ds > 0.0 or self.da_ticks > 0.0
+        e_sample = 0.0
+        if delayed:
+            # reported: the sample against the reference at the sample's instant
+            tau = -ds * T
+            e_sample = x - (xd + tau * (xd1 + 0.5 * tau * xd2))
+            if cp.predictor:
+                # the model, stepped with the voltage applied over the tick that ended, is
+                # at the instant this tick's voltage acts: the sample plus what the model
+                # moved since the sample's instant, against the reference there
+                m = self._model()
+                m.step(self.u)
+                m.remember()
+                d = min(ds + self.da_ticks, float(MAX_DELAY_TICKS))
+                x += m.x - past_hermite(m.past_x, m.past_v, m.past_head, T, d)
+                ta = self.da_ticks * T
+                xd += ta * (xd1 + 0.5 * ta * xd2)
+                xd1 += ta * xd2
+        self.x_pred = x
         self.fx.update(0.5 * (x + self.x_last))
         self.x_last = x
         hin = self.h if cp.hysteresis_compensation else 0.0
         self.fv.update(mod.curve(self.u) - hin)
         xf, xf1, xf2 = self.fx.z
         e, e1 = x - xd, xf1 - xd1
-        self.e = e
+        self.e = e_sample if delayed else e
         self.p_est = mod.m * xf2 + mod.b * xf1 + mod.k * xf - mod.k * self.fv.z[0]
         if cp.kind == "pi":
             self.s = 0.0
@@ -192,7 +255,8 @@ class PyController:
 
 class PyPlant:
     """The plant of csrc/piezod_model.c: exact substeps with held inputs, the same seeded
-    noise generator.  Needs scipy (tests only)."""
+    noise generator, the actuator delay (a fraction of a tick splits it in two exact steps)
+    and the sensor delay (Hermite between past ticks).  Needs scipy (tests only)."""
 
     def __init__(self, model: ModelParams, opts: PlantOptions, rate: float, u0: float,
                  seed: int = 0) -> None:
@@ -203,7 +267,12 @@ class PyPlant:
         self.h, self.creep = 0.0, xc
         self.x = xc * (1 + opts.creep_gain) + opts.p_const / model.k
         self.v, self.t = 0.0, 0.0
-        self.line = [self.u] * opts.delay_ticks
+        self.delay = opts.total_actuator_delay          # ticks
+        self.line = [self.u] * int(math.floor(self.delay))
+        self.f = self.delay - math.floor(self.delay)    # the switch's place in the tick
+        self.past_x = [self.x] * _RING                  # true x, v at past ticks
+        self.past_v = [0.0] * _RING
+        self.past_head = 0
         self._transition(model, opts)
         self.rng = (seed ^ 0x9E3779B97F4A7C15) & _MASK
         self._zig_init()
@@ -221,6 +290,18 @@ class PyPlant:
         E = expm(A * (self.T / self.n))
         self.P = E[:3, :3].tolist()
         self.G = E[:3, 3:].tolist()
+        # a fractional actuator delay: one exact step over each part of the tick
+        self.seg = []
+        if self.f > 0.0:
+            for dt in (self.f * self.T, (1.0 - self.f) * self.T):
+                E = expm(A * dt)
+                self.seg.append((E[:3, :3].tolist(), E[:3, 3:].tolist()))
+
+    def remember(self) -> None:
+        """Push the true (x, v) of this tick into the past ring."""
+        self.past_head = 0 if self.past_head == _RING - 1 else self.past_head + 1
+        self.past_x[self.past_head] = self.x
+        self.past_v[self.past_head] = self.v
 
     def quantize(self, u: float) -> float:
         """What the DAC makes of u (V): clamped to the drive range, rounded to its quantum."""
@@ -275,17 +356,46 @@ class PyPlant:
                 return x
 
     def measure(self) -> float:
-        y = self.x
+        if self.o.sensor_delay > 0:
+            y = past_hermite(self.past_x, self.past_v, self.past_head, self.T,
+                             self.o.sensor_delay)
+        else:
+            y = self.x
         if self.o.noise_rms > 0:
             y += self.o.noise_rms * self._gauss()
         if self.o.sensor_lsb > 0:
             y = round(y / self.o.sensor_lsb) * self.o.sensor_lsb
         return y
 
+    def _part(self, P, G, t_mid: float) -> None:
+        """One exact step of the linear states under the held inputs, force at t_mid."""
+        o = self.o
+        force = o.p_const
+        if o.p_amp != 0.0:
+            force += o.p_amp * math.sin(2 * math.pi * o.p_freq * t_mid)
+        drive, h = self.mod.curve(self.u), self.h
+        x, v, z = self.x, self.v, self.creep
+        self.x, self.v, self.creep = (
+            P[i][0] * x + P[i][1] * v + P[i][2] * z + G[i][0] * drive + G[i][1] * h +
+            G[i][2] * force for i in range(3))
+
     def step(self, u_cmd: float) -> None:
         o, m = self.o, self.mod
         self.line.append(u_cmd if math.isfinite(u_cmd) else self.u)
-        u = self.quantize(self.line.pop(0))
+        u_in = self.line.pop(0)
+        if self.f > 0.0:
+            # the voltage before holds for f of the tick, then the delayed command
+            (P1, G1), (P2, G2) = self.seg
+            self._part(P1, G1, self.t + 0.5 * self.f * self.T)
+            u = self.quantize(u_in)
+            self.h = bw_advance(m.hysteresis, self.h, u - self.u)
+            self.u = u
+            self._part(P2, G2, self.t + (self.f + 0.5 * (1.0 - self.f)) * self.T)
+            self.t += self.T
+            if o.sensor_delay > 0:
+                self.remember()
+            return
+        u = self.quantize(u_in)
         self.h = bw_advance(m.hysteresis, self.h, u - self.u)
         self.u = u
         drive = m.curve(u)
@@ -300,6 +410,8 @@ class PyPlant:
                  for pr, gr in zip(self.P, self.G)]
         self.x, self.v, self.creep = s
         self.t += self.T
+        if o.sensor_delay > 0:
+            self.remember()
 
 
 def run(plant: PyPlant, ctrl: PyController, xd, xd1, xd2) -> dict[str, np.ndarray]:

@@ -96,7 +96,31 @@ def controller_params(cfg: Config) -> ControllerParams:
     kw = {k: ct[k] for k in ("switching", "hysteresis_compensation") if k in cfg.given["controller"]}
     kw.update({k: ct[k] for k in GAIN_UNITS if ct[k] is not None})
     kw.update(u_min=lim["u_min"], u_max=lim["u_max"], slew=lim["slew"])
+    kw.update(predictor=ct["predictor"], **link_delays(cfg))
     return dataclasses.replace(base, **kw)
+
+
+APT_REPLY_MARGIN = 0.3e-3     # s: piezod.hw.apt.pipeline.MARGIN
+APT_WRITE_PICKUP = 0.2e-3     # s: from the tick to the I/O thread's write, a guess
+
+
+def link_delays(cfg: Config) -> dict[str, float]:
+    """The controller's sensor and actuator delays (s): the file's, else on apt the link's
+    estimates (each sample's own age replaces the sensor's at run time), else the simulated
+    plant's ([sim])."""
+    ct, d = cfg.values["controller"], cfg.values["daemon"]
+    sensor, actuator = cfg.values["sim"]["sensor_delay"], cfg.values["sim"]["actuator_delay"]
+    if d["backend"] == "apt":
+        from piezod.hw.apt.link_budget import LinkBudget
+
+        b = LinkBudget(latency_timer=cfg.values["apt"]["latency_timer"])
+        # until the loop has a sample's own time: the reply's wire time, the latency timer
+        # it waits for and the margin it is aimed ahead of the tick by
+        sensor = b.KSG_IN * b.byte_time + b.latency_timer + APT_REPLY_MARGIN
+        # the SET_OUTPUTVOLTS on the wire after the I/O thread takes the voltage
+        actuator = b.kpz_wire + APT_WRITE_PICKUP
+    return {"sensor_delay": sensor if ct["sensor_delay"] is None else ct["sensor_delay"],
+            "actuator_delay": actuator if ct["actuator_delay"] is None else ct["actuator_delay"]}
 
 
 def derive_controller(cfg: Config, bad: set[str]) -> None:
@@ -256,7 +280,8 @@ def check_controller(cfg: Config, add: Add, bad: set[str]) -> None:
         controller_params(cfg).check_rate(cfg.values["daemon"]["rate"])
     except ParamError as exc:
         msg = str(exc)
-        key = next((k for k in GAIN_UNITS if msg.startswith(k)), "kind")
+        keys = (*GAIN_UNITS, "sensor_delay", "actuator_delay")
+        key = next((k for k in keys if msg.startswith(k)), "kind")
         add(("controller", key), msg)
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from piezod.daemon.config.schema import SCHEMA, TABLE_HELP, Opt
+from piezod.daemon.config.schema import GAIN_UNITS, SCHEMA, TABLE_HELP, Opt
 
 __all__ = ["example_text", "SERVICE"]
 
@@ -57,7 +57,10 @@ def example_text() -> str:
         out.append(f"[{table}]")
         for key, opt in opts.items():
             notes = _notes(opt)
-            if opt.default is None:    # a gain: show the default kind's default
+            if opt.default is None and key not in GAIN_UNITS:   # unset: its help says what then
+                notes.insert(0, "unset by default")
+                out.append(f"#{key} = {_show(opt, opt.lo)}   # {'; '.join(notes)}")
+            elif opt.default is None:    # a gain: show the default kind's default
                 from piezod.gains import default_gains
                 v = getattr(default_gains(kind), key)
                 notes.insert(0, f"{kind} default {_show(opt, v)}")

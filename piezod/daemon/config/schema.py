@@ -44,6 +44,10 @@ SCHEMA: dict[str, dict[str, Opt]] = {
         "plant": Opt("str", "pk4fyc2", help="preset name or model file of the simulated plant"),
         "noise": Opt("m", 2e-9, 0.0, 1e-6, help="sensor noise, RMS"),
         "seed": Opt("int", 0, 0, 2**63 - 1),
+        "sensor_delay": Opt("s", 0.0, 0.0, 0.1, help="age of each sample the simulated sensor "
+                                                     "gives (a link's, e.g. \"4.6 ms\")"),
+        "actuator_delay": Opt("s", 0.0, 0.0, 0.1, help="from a tick to the instant the "
+                                                       "simulated actuator takes its voltage"),
     },
     "apt": {
         "kpz101": Opt("str", "", help=f"KPZ101 serial ({SERIAL_PREFIX['KPZ101']}xxxxxx) or device path"),
@@ -68,6 +72,15 @@ SCHEMA: dict[str, dict[str, Opt]] = {
         "switching": Opt("choice", "sat", choices=("sat", "sgn")),
         "hysteresis_compensation": Opt("bool", True),
         **{k: Opt(u, None, 0.0) for k, u in GAIN_UNITS.items()},
+        "predictor": Opt("bool", True, help="act on the position predicted at the instant the "
+                                            "voltage takes effect (a Smith predictor over the "
+                                            "nominal model; docs/controller.md)"),
+        "sensor_delay": Opt("s", None, 0.0, 1.0, help="age of each sample when the law uses it; "
+                                                     "default: each sample's own, measured (apt), "
+                                                     "0 (sim)"),
+        "actuator_delay": Opt("s", None, 0.0, 1.0, help="from a tick to the instant its voltage "
+                                                       "reaches the actuator; default: the link's "
+                                                       "estimate (apt), 0 (sim)"),
     },
     "limits": {
         "u_min": Opt("V", _E.u_min, 0.0, 150.0),
@@ -86,6 +99,17 @@ SCHEMA: dict[str, dict[str, Opt]] = {
         "overrun_limit": Opt("int", _L.overrun_limit, 1, 1_000_000, help="consecutive late ticks that fault"),
         "sensor_min": Opt("m", _L.sensor_min, -1e-3, 1e-3, help="plausible sensor range"),
         "sensor_max": Opt("m", _L.sensor_max, -1e-3, 1e-3),
+        "oscillation_voltage": Opt("V", _L.osc_u_rms, 0.0, 150.0,
+                                   help="the closed loop faults when its output's RMS above 5 Hz "
+                                        "is over this and ..."),
+        "oscillation_error": Opt("m", _L.osc_e_rms, 0.0, 1e-3,
+                                 help="... its error's RMS is over this (both over 0.2 s) ..."),
+        "oscillation_time": Opt("s", _L.osc_time, 1e-3, 10.0, help="... for this long; 0 V or "
+                                                                   "0 m turns it off"),
+        "rail_swings": Opt("int", _L.osc_swings, 0, 1000,
+                           help="the closed loop faults after this many swings of its output "
+                                "from one end of the voltage range to the other (within 5 % of "
+                                "each), each within 0.5 s of the last; 0 = never"),
     },
     "endpoints": {
         "tcp_command": Opt("str", "", help="extra command endpoint, e.g. \"tcp://127.0.0.1:5555\"; "
