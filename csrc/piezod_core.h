@@ -322,13 +322,38 @@ typedef struct {
     long long id;
 } pz_traj;
 
-typedef struct {                 /* the oscillation guard's state (the loop's own) */
-    double u_last, u_hp;         /* output last tick and high-passed, V */
-    double ms_u, ms_e;           /* mean squares, V^2, m^2 */
-    double over;                 /* s both have been over their limits */
-    int side, swings;            /* the rail reached last (+1 high, -1 low), swings between */
-    long long side_tick;         /* the tick it was last at a rail */
+
+
+/* The oscillation guard, run on each closed-loop tick by the loop: it trips when, for
+ * lim.time s in a row, the output above 5 Hz (first-order high-pass) has an RMS over lim.u_rms
+ * and the error above 5 Hz (second-order high-pass: a slow tracking error is no oscillation)
+ * an RMS over lim.e_rms and over twice the setpoint's own (a reference the loop is asked to
+ * follow fast is no oscillation either), each RMS an exponential average over 0.2 s; or when
+ * the output reaches within 5 % of each end of [u_lo, u_hi] in turn lim.swings times, each
+ * within 0.5 s of the last.  A limit 0 turns its test off. */
+typedef struct {
+    double u_rms;                /* V */
+    double e_rms;                /* m */
+    double time;                 /* s */
+    int swings;
+} pz_osc_limits;
+
+typedef struct {
+    int primed;                  /* 0 after a reset: the next step takes its inputs as the last */
+    double u_last, e_last, r_last, e1_last, r1_last;   /* V, m */
+    double hu, he1, he, hr1, hr; /* the high-passed output (V), error and setpoint (m): first
+                                    stage (1) and second */
+    double ms_u, ms_e, ms_r;     /* their mean squares, V^2, m^2 */
+    double over;                 /* s the first test has been over its limits */
+    int side, swings;            /* the end of the range reached last (+1 high, -1 low) */
+    long long ticks, side_tick;  /* steps taken, the one that arrived at that end */
 } pz_osc;
+
+void pz_osc_reset(pz_osc *o);
+/* One closed-loop tick of output u (V), error e and setpoint xd (m), T the tick (s), [u_lo,
+ * u_hi] the output range (V): 1 when the guard trips, else 0. */
+int pz_osc_step(pz_osc *o, const pz_osc_limits *lim, double T, double u, double e, double xd,
+                double u_lo, double u_hi);
 
 typedef struct {
     /* configuration, set before pz_loop_run */
@@ -344,16 +369,8 @@ typedef struct {
     long long stall_ns;          /* test hook: how long PZ_REQ_STALL stalls the loop */
     int measured_age;            /* 1: each sample's age, from backend.sample_time, is the
                                     controller's sensor delay for its tick */
-    /* The oscillation guard, in closed loop (PZ_FAULT_OSCILLATION; a limit 0 = that test
-     * off).  Oscillation: the output's content above 5 Hz (first-order high-pass) and the
-     * error, each as an RMS over 0.2 s (exponential), both above their limits for osc_time
-     * s in a row.  Rail to rail: the output reaching within 5 % of the envelope's output
-     * range of its two ends in turn, osc_swings times, each reach within 0.5 s of the last
-     * (the constants: piezod_loop.c, OSC_*). */
-    double osc_u_rms;            /* V */
-    double osc_e_rms;            /* m */
-    double osc_time;             /* s */
-    int osc_swings;
+    pz_osc_limits osc_lim;       /* the oscillation guard (PZ_FAULT_OSCILLATION) in closed
+                                    loop, over the envelope's output range */
     pz_osc osc;
     pz_backend backend;
     pz_ctrl *ctrl;

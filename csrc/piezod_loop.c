@@ -294,44 +294,62 @@ static void fault(pz_loop *L, int why)
 #define OSC_RAIL 0.05         /* a rail's end: this fraction of the output range, 1 */
 #define OSC_SWING_S 0.5       /* the longest time from one rail to the other, s */
 
-/* The oscillation guard (pz_loop's osc_*): 1 when this closed-loop tick's output u and
- * error e (m) make the loop's oscillation or its rail-to-rail swings too long-lasting */
-static int oscillating(pz_loop *L, double u, double e, double T)
+void pz_osc_reset(pz_osc *o)
 {
-    pz_osc *o = &L->osc;
-    double tau = 1.0 / (2.0 * 3.14159265358979323846 * OSC_HP_HZ);
-    o->u_hp = tau / (tau + T) * (o->u_hp + u - o->u_last);
-    o->u_last = u;
-    double a = T / OSC_WINDOW;
-    o->ms_u += a * (o->u_hp * o->u_hp - o->ms_u);
-    o->ms_e += a * (e * e - o->ms_e);
-    int trip = 0;
-    if (L->osc_u_rms > 0.0 && L->osc_e_rms > 0.0) {
-        int over = o->ms_u > L->osc_u_rms * L->osc_u_rms && o->ms_e > L->osc_e_rms * L->osc_e_rms;
-        o->over = over ? o->over + T : 0.0;
-        trip |= o->over >= L->osc_time;
-    }
-    if (L->osc_swings > 0) {
-        double span = OSC_RAIL * (L->env.u_max - L->env.u_min);
-        int side = u >= L->env.u_max - span ? 1 : (u <= L->env.u_min + span ? -1 : 0);
-        if (side != 0 && side != o->side) {
-            long long gap = L->tick - o->side_tick;
-            o->swings = (o->side != 0 && gap * T <= OSC_SWING_S) ? o->swings + 1 : 0;
-            o->side = side;
-        }
-        if (side != 0)
-            o->side_tick = L->tick;
-        else if ((L->tick - o->side_tick) * T > OSC_SWING_S)
-            o->side = 0, o->swings = 0;
-        trip |= o->swings >= L->osc_swings;
-    }
-    return trip;
+    memset(o, 0, sizeof *o);
 }
 
-static void osc_reset(pz_loop *L, double u)
+/* a first-order high-pass step: y from its last value, the input now and last */
+static double hp(double y, double in, double last, double c)
 {
-    memset(&L->osc, 0, sizeof L->osc);
-    L->osc.u_last = u;
+    return c * (y + in - last);
+}
+
+int pz_osc_step(pz_osc *o, const pz_osc_limits *lim, double T, double u, double e, double xd,
+                double u_lo, double u_hi)
+{
+    if (!o->primed) {
+        pz_osc_reset(o);
+        o->u_last = u;
+        o->e_last = e;
+        o->r_last = xd;
+        o->primed = 1;
+    }
+    double tau = 1.0 / (2.0 * 3.14159265358979323846 * OSC_HP_HZ), c = tau / (tau + T);
+    o->hu = hp(o->hu, u, o->u_last, c);
+    double he1 = hp(o->he1, e, o->e_last, c), hr1 = hp(o->hr1, xd, o->r_last, c);
+    o->he = hp(o->he, he1, o->he1, c);
+    o->hr = hp(o->hr, hr1, o->hr1, c);
+    o->he1 = he1;
+    o->hr1 = hr1;
+    o->u_last = u;
+    o->e_last = e;
+    o->r_last = xd;
+    double a = T / OSC_WINDOW;
+    o->ms_u += a * (o->hu * o->hu - o->ms_u);
+    o->ms_e += a * (o->he * o->he - o->ms_e);
+    o->ms_r += a * (o->hr * o->hr - o->ms_r);
+    int trip = 0;
+    if (lim->u_rms > 0.0 && lim->e_rms > 0.0) {
+        int over = o->ms_u > lim->u_rms * lim->u_rms && o->ms_e > lim->e_rms * lim->e_rms &&
+                   o->ms_e > 4.0 * o->ms_r;
+        o->over = over ? o->over + T : 0.0;
+        trip |= o->over >= lim->time;
+    }
+    if (lim->swings > 0) {
+        double span = OSC_RAIL * (u_hi - u_lo);
+        int side = u >= u_hi - span ? 1 : (u <= u_lo + span ? -1 : 0);
+        if (side != 0 && side != o->side) {
+            /* an arrival at the other end: a swing if within OSC_SWING_S of the last one */
+            long long gap = o->ticks - o->side_tick;
+            o->swings = (o->side != 0 && gap * T <= OSC_SWING_S) ? o->swings + 1 : 0;
+            o->side = side;
+            o->side_tick = o->ticks;
+        }
+        trip |= o->swings >= lim->swings;
+    }
+    o->ticks++;
+    return trip;
 }
 
 /* toward the safe voltage at ramp_rate (and never faster than the envelope's slew) */
@@ -487,12 +505,13 @@ long long pz_loop_run(pz_loop *L)
             u = pz_bound(uc, L->u, L->env.u_min, L->env.u_max, L->env.slew * T, &cut_u);
             if (cut_u)
                 pz_ctrl_set_applied(L->ctrl, u);    /* the law knows what was applied */
-            if (oscillating(L, u, L->ctrl->e, T)) {
+            if (pz_osc_step(&L->osc, &L->osc_lim, T, u, L->ctrl->e, xd, L->env.u_min,
+                            L->env.u_max)) {
                 fault(L, PZ_FAULT_OSCILLATION);
                 u = L->u;                           /* from here the ramp to safe takes over */
             }
         } else {
-            osc_reset(L, L->u);
+            L->osc.primed = 0;             /* the guard starts afresh at the next enable */
             /* outside closed loop, from the voltage the device reports it is at */
             double ua;
             if (L->backend.readback && L->backend.readback(L->backend.ctx, &ua) == 0 &&

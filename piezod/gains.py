@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from piezod.params import ControllerParams
 
-__all__ = ["DEFAULT_GAINS", "default_gains"]
+__all__ = ["DEFAULT_GAINS", "LINK_GAINS", "default_gains"]
 
 DEFAULT_GAINS: dict[str, ControllerParams] = {
     "open": ControllerParams(kind="open", filter_hz=50.0),
@@ -24,8 +24,20 @@ DEFAULT_GAINS: dict[str, ControllerParams] = {
 }
 
 
-def default_gains(kind: str) -> ControllerParams:
-    """The default ControllerParams of a controller kind (open, pi, smcpe, smcpe-pid)."""
+# The loop over the APT links (about 2.2 ticks, 5.6 ms, of delay at 390 Hz, with the
+# predictor): a lower lambda1 and filter for margin.  Chosen on a grid (filter 35-50 Hz,
+# lambda1 150-300, lambda2 150-400, eta 5-12) for the lowest nominal sine error among the sets
+# whose true sine IAE stays under 4e-7 m s with the plant's k x 2, x 0.5, b x 0.7 or gain x 1.3;
+# `piezod robustness --gains link` prints their table and margins (docs/controller.md).
+LINK_GAINS: dict[str, ControllerParams] = {
+    "smcpe-pid": DEFAULT_GAINS["smcpe-pid"].with_(lambda1=250.0, lambda2=300.0, eta=5.0,
+                                                  filter_hz=45.0),
+}
+
+
+def default_gains(kind: str, link: bool = False) -> ControllerParams:
+    """The default ControllerParams of a controller kind (open, pi, smcpe, smcpe-pid); with
+    link, those for a loop closed over the APT links where the kind has its own."""
     if kind not in DEFAULT_GAINS:
         raise ValueError(f"unknown controller {kind!r} (known: {', '.join(DEFAULT_GAINS)})")
-    return DEFAULT_GAINS[kind]
+    return LINK_GAINS.get(kind, DEFAULT_GAINS[kind]) if link else DEFAULT_GAINS[kind]

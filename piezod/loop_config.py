@@ -58,11 +58,12 @@ class LoopConfig:
     keep_awake: bool = False        # keep rt_cpu from going idle (piezod.core.awake)
     measured_age: bool = False      # each sample's age (backend sample times) is the
                                     # controller's sensor delay for its tick
-    # the oscillation guard (PZ_FAULT_OSCILLATION, csrc/piezod_core.h): the output above 5 Hz
-    # and the error, as RMS over 0.2 s, both over their limits for osc_time; or osc_swings
-    # rail-to-rail swings, each within 0.5 s.  0 turns a test off
+    # the oscillation guard (pz_osc_step, csrc/piezod_core.h): the output and the error above
+    # 5 Hz, as RMS over 0.2 s, both over their limits (the error also over twice the
+    # setpoint's own) for osc_time; or osc_swings rail-to-rail swings, each within 0.5 s.
+    # 0 turns a test off
     osc_u_rms: float = 10.0         # V
-    osc_e_rms: float = 0.2e-6       # m
+    osc_e_rms: float = 0.1e-6       # m
     osc_time: float = 0.2           # s
     osc_swings: int = 4
     envelope: Envelope = field(default_factory=Envelope)   # hard bounds (m, m/s, V, V/s)

@@ -14,7 +14,7 @@ __all__ = ["CliError", "main"]
 
 # (group, its commands) in the order `piezod --help` lists them
 _ORDER = ((offline, ("simulate", "experiments")), (daemon, ("run",)),
-          (offline, ("excite", "identify", "plot")), (daemon, ("check-config",)),
+          (offline, ("excite", "identify", "plot", "robustness")), (daemon, ("check-config",)),
           (emulate, ("emulate",)), (daemon, ("safe-off",)),
           (client, ("status", "move", "trajectory", "record", "shutdown")), (bench, ("bench",)),
           (service, ("systemd",)))

@@ -68,21 +68,32 @@ def _show_loop_load(r: dict) -> None:
     print(f"  memory: {r['memory']}")
 
 
+def _ticks(v: float | None) -> str:
+    return "-" if v is None else f"{v:.2f}"
+
+
 def _show_apt(r: dict) -> None:
-    print(f"APT emulator, 115200 baud, {r['latency_timer_s'] * 1e3:g} ms latency timer; "
-          f"{r['seconds_per_rate']:g} s held at each rate:")
+    print(f"APT emulator, 115200 baud, {r['latency_timer_s'] * 1e3:g} ms latency timer "
+          f"({r.get('latency_mode', 'fixed')}); {r['seconds_per_rate']:g} s held at each rate:")
     for t in r["trials"]:
         print(f"  {t['rate_hz']:6.0f} Hz  misses {t['misses']:4d}  lost replies "
               f"{t['no_reply']:4d}  samples/ticks {t['samples'] / max(1, t['ticks']):.3f}  "
-              f"{'held' if t['held'] else 'NOT held'}"
-              + (f"  sine IAE {t['iae_sine']:.2e} m s, max |e| {t['max_abs_sine'] * 1e6:.2f} um"
-                 if "iae_sine" in t else ""))
+              f"{'held' if t['held'] else 'NOT held'}  sample age {_ticks(t.get('sample_age_ticks'))}"
+              f" ticks, actuator delay {_ticks(t.get('actuator_delay_ticks'))} ticks")
+        if "iae_sine" in t:
+            print(f"          sine recorded: IAE {t['iae_sine']:.2e} m s, max |e| "
+                  f"{t['max_abs_sine'] * 1e6:.2f} um; true: IAE {t['true_iae_sine']:.2e} m s, "
+                  f"max |e| {t['true_max_abs_sine'] * 1e6:.2f} um")
     print(f"highest rate held {r['max_rate_hz']:.0f} Hz, bound from the wire and latency "
           f"{r['bound_hz']:.0f} Hz: ratio {r['ratio']:.2f} (target >= 0.8)")
     if r["iae_sine"] is not None:
-        print(f"paper's sine at {r['max_rate_hz']:.0f} Hz over APT: IAE {r['iae_sine']:.3e} m s, "
-              f"max |e| {r['max_abs_sine'] * 1e6:.3f} um; simulated plant at 1 kHz: "
-              f"IAE {r['iae_sim_1khz']:.3e} m s")
+        print(f"paper's sine at {r['max_rate_hz']:.0f} Hz over APT: recorded IAE "
+              f"{r['iae_sine']:.3e} m s, max |e| {r['max_abs_sine'] * 1e6:.3f} um; true IAE "
+              f"{r['true_iae_sine']:.3e} m s, max |e| {r['true_max_abs_sine'] * 1e6:.3f} um; "
+              f"simulated plant at 1 kHz: IAE {r['iae_sim_1khz']:.3e} m s")
+        print(f"  delays there (the backend's estimates): sample age "
+              f"{_ticks(r['sample_age_ticks'])} ticks (p50), actuator delay "
+              f"{_ticks(r['actuator_delay_ticks'])} ticks")
     print(f"real-time settings of the daemon's loop: {r['rt']}")
     q = r["parser"]
     print(f"parser: {q['frames_per_s']:.0f} frames/s; after {q['garbage_bytes']} random bytes: "
@@ -169,7 +180,8 @@ def _run_loop_load(a: argparse.Namespace) -> dict:
 def _run_apt(a: argparse.Namespace) -> dict:
     from piezod.bench.apt import bench_apt
 
-    return bench_apt(seconds=min(a.seconds or 5.0, 30.0), rt_priority=a.rt_priority or 50)
+    return bench_apt(seconds=min(a.seconds or 5.0, 30.0), rt_priority=a.rt_priority or 50,
+                     rates=[a.rate] if a.rate else None)
 
 
 def _run_identify(a: argparse.Namespace) -> dict:
@@ -227,7 +239,8 @@ def _add_bench(sub) -> None:
                                           "soak"])
     b.add_argument("--rate", type=positive(float, "--rate"),
                    help="loop: Hz (default 1000); telemetry: Hz (default 10000); "
-                        "fuzz, soak: Hz (default 1000)")
+                        "fuzz, soak: Hz (default 1000); apt: only this rate (default: "
+                        "60-100 %% of the bound)")
     b.add_argument("--requests", type=positive(int, "--requests"), default=100_000,
                    help="fuzz: requests to send (default 100000)")
     b.add_argument("--seed", type=int, default=0, help="fuzz, soak: the generator's seed (default 0)")

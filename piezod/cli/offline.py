@@ -96,6 +96,22 @@ def _cmd_experiments(a: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_robustness(a: argparse.Namespace) -> int:
+    from piezod.gains import default_gains
+    from piezod.offline.robustness import format_robustness, robustness
+    from piezod.params import load_preset
+
+    preset = load_preset(a.plant)
+    cp = (preset.gains.get(a.controller) if a.gains == "default" else None) or \
+        default_gains(a.controller, link=a.gains == "link")
+    if a.no_predictor:
+        cp = cp.with_(predictor=False)
+    r = robustness(preset, cp, a.rate, ticks_at(a.sensor_delay, a.rate),
+                   ticks_at(a.actuator_delay, a.rate), noise=a.noise)
+    print(json.dumps(r) if a.json else format_robustness(r))
+    return 0
+
+
 def _cmd_excite(a: argparse.Namespace) -> int:
     from piezod.offline.identify import excite_offline, save_record
 
@@ -230,6 +246,24 @@ def _delay_args(s) -> None:
                         "(by default it predicts the position at the actuation instant)")
 
 
+def _add_robustness(sub) -> None:
+    r = sub.add_parser("robustness", help="a delayed loop's gains on perturbed plants, and "
+                                          "their delay and gain margins (simulated)")
+    r.add_argument("--plant", default="pk4fyc2")
+    r.add_argument("--controller", default="smcpe-pid", choices=CONTROLLER_KINDS)
+    r.add_argument("--gains", choices=("default", "link"), default="link",
+                   help="the default gains, or those the daemon takes on apt (default)")
+    r.add_argument("--rate", type=positive(float, "--rate"), default=390.0, help="loop rate, Hz")
+    r.add_argument("--sensor-delay", type=delay("--sensor-delay"), default=(1.8, "ticks"),
+                   metavar="D", help="age of each sample: ticks or a time (default 1.8 ticks)")
+    r.add_argument("--actuator-delay", type=delay("--actuator-delay"), default=(0.4, "ticks"),
+                   metavar="D", help="ticks or a time (default 0.4 ticks)")
+    r.add_argument("--noise", type=nonneg("metres", "m"), default=2e-9, help="sensor noise, m RMS")
+    r.add_argument("--no-predictor", action="store_true")
+    r.add_argument("--json", action="store_true")
+    r.set_defaults(func=_cmd_robustness)
+
+
 def _add_experiments(sub) -> None:
     e = sub.add_parser("experiments", help="rerun the paper's Section 3")
     e.add_argument("--plant", default="pk4fyc2")
@@ -281,7 +315,8 @@ def _add_plot(sub) -> None:
     pl.set_defaults(func=_cmd_plot)
 
 
-COMMANDS = {"simulate": _add_simulate, "experiments": _add_experiments, "excite": _add_excite,
+COMMANDS = {"simulate": _add_simulate, "experiments": _add_experiments,
+            "robustness": _add_robustness, "excite": _add_excite,
             "identify": _add_identify, "plot": _add_plot}
 
 

@@ -35,6 +35,7 @@ __all__ = [
     "run_closed_loop",
     "run_controller",
     "run_open_loop",
+    "oscillation_trip",
 ]
 
 
@@ -334,6 +335,23 @@ def run_controller(ctrl: Controller, x: np.ndarray, xd: np.ndarray, xd1: np.ndar
     u = np.empty(n)
     _check(lib.pz_ctrl_run(ctrl.struct, *(_ptr(a) for a in arrs), n, _ptr(u)), "controller run")
     return u
+
+
+def oscillation_trip(u: np.ndarray, e: np.ndarray, xd: np.ndarray, rate: float,
+                     u_rms: float, e_rms: float, time: float, swings: int, u_lo: float,
+                     u_hi: float) -> int | None:
+    """The tick at which the loop's oscillation guard (pz_osc_step, the same C code) trips on
+    a closed-loop run's output u (V), error e and setpoint xd (m), or None: the limits as
+    piezod.loop_config.LoopConfig's osc_* (V, m, s, count), [u_lo, u_hi] the output range."""
+    o = ffi.new("pz_osc *")
+    lim = ffi.new("pz_osc_limits *", {"u_rms": u_rms, "e_rms": e_rms, "time": time,
+                                      "swings": swings})
+    T = 1.0 / rate
+    step = lib.pz_osc_step
+    for i, (ui, ei, ri) in enumerate(zip(u.tolist(), e.tolist(), xd.tolist())):
+        if step(o, lim, T, ui, ei, ri, u_lo, u_hi):
+            return i
+    return None
 
 
 def run_open_loop(plant: Plant, u: np.ndarray, out: np.ndarray | None = None

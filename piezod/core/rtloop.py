@@ -129,8 +129,8 @@ class RtLoop:
         st = backend.c_sample_time
         L.backend.sample_time = st if st is not None else ffi.NULL
         L.measured_age = int(cfg.measured_age)
-        L.osc_u_rms, L.osc_e_rms = cfg.osc_u_rms, cfg.osc_e_rms
-        L.osc_time, L.osc_swings = cfg.osc_time, cfg.osc_swings
+        L.osc_lim.u_rms, L.osc_lim.e_rms = cfg.osc_u_rms, cfg.osc_e_rms
+        L.osc_lim.time, L.osc_lim.swings = cfg.osc_time, cfg.osc_swings
         L.backend.ctx = backend.c_ctx
         env = cfg.envelope
         L.env.x_min, L.env.x_max, L.env.v_max = env.x_min, env.x_max, env.v_max

@@ -103,7 +103,8 @@ SCHEMA: dict[str, dict[str, Opt]] = {
                                    help="the closed loop faults when its output's RMS above 5 Hz "
                                         "is over this and ..."),
         "oscillation_error": Opt("m", _L.osc_e_rms, 0.0, 1e-3,
-                                 help="... its error's RMS is over this (both over 0.2 s) ..."),
+                                 help="... its error's RMS above 5 Hz is over this and over "
+                                      "twice the setpoint's (each RMS over 0.2 s) ..."),
         "oscillation_time": Opt("s", _L.osc_time, 1e-3, 10.0, help="... for this long; 0 V or "
                                                                    "0 m turns it off"),
         "rail_swings": Opt("int", _L.osc_swings, 0, 1000,
