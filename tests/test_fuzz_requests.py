@@ -161,6 +161,10 @@ def _enabled(link: Link) -> None:
 
 def reach(link: Link, state: str, gains: dict) -> None:
     d = link.d
+    # the last round's requests taken first: a disable_output still in the loop's request
+    # bits would otherwise be taken after _enabled saw "running" (seen once: the queued
+    # state's start_trajectory then got NOT_ENABLED)
+    _settled(link)
     _recover(link)
     _restore_gains(link, gains)
     lim = d.cfg.limits

@@ -66,6 +66,12 @@ _GAINS = (
     Param("u_max", "number", "V", note="within the configured voltage limits (LIMIT)"),
     Param("slew", "number", "V/s", 0.0, above_min=True,
           note="at most the configured slew limit (LIMIT)"),
+    Param("predictor", "bool", note="act on the position predicted at the actuation instant"),
+    Param("sensor_delay", "number", "s", 0.0, 1.0,
+          note="a sample's age when the law uses it (apt: each sample's own, measured, "
+               "stands for it)"),
+    Param("actuator_delay", "number", "s", 0.0, 1.0,
+          note="from a tick to the instant its voltage reaches the actuator"),
 )
 
 COMMANDS: dict[str, Command] = _table(

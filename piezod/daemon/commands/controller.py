@@ -85,10 +85,13 @@ def _gains(d: Daemon, params: Params) -> ControllerParams:
     if kind not in CONTROLLER_KINDS:
         raise ProtocolError(Code.BAD_PARAMS, f"kind must be one of {', '.join(CONTROLLER_KINDS)} "
                                              f"(got {kind!r})")
-    # a new kind starts from its defaults, but the output limits stay the present ones:
-    # the built-in ones (150 V, 10 kV/s) would widen a configuration's
+    # a new kind starts from its defaults (the link's on apt), but the output limits stay
+    # the present ones (the built-in 150 V, 10 kV/s would widen a configuration's), and so
+    # do the loop's delays and the predictor: they are the link's, not the kind's
     base = cp if kind == cp.kind else dataclasses.replace(
-        default_gains(kind), u_min=cp.u_min, u_max=cp.u_max, slew=cp.slew)
+        default_gains(kind, link=d.cfg.backend == "apt"), u_min=cp.u_min, u_max=cp.u_max,
+        slew=cp.slew, sensor_delay=cp.sensor_delay, actuator_delay=cp.actuator_delay,
+        predictor=cp.predictor)
     new = dataclasses.replace(base, **kw)
     wide = d.cfg.loop.envelope.widened(new.u_min, new.u_max, new.slew)
     if wide:
