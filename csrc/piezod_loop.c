@@ -207,6 +207,12 @@ int pz_loop_init(pz_loop *L)
 
 void pz_loop_request(pz_loop *L, int bits)
 {
+    /* the later of enable and disable wins: the loop takes the bits of a tick together and
+     * disables before it enables, so a disable after an enable not yet taken would be lost
+     * (an enable not yet taken is withdrawn; one the loop has read is taken first, and this
+     * disable at its next tick) */
+    if (bits & PZ_REQ_DISABLE)
+        __atomic_fetch_and(&L->requests, ~PZ_REQ_ENABLE, __ATOMIC_ACQ_REL);
     __atomic_fetch_or(&L->requests, bits, __ATOMIC_RELEASE);
 }
 

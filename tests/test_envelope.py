@@ -246,3 +246,19 @@ def test_a_trajectory_handed_over_after_its_start_tick_plays_on_its_own_clock(ru
     played = r[r[:, COL["traj"]] == 7]
     assert played[0, COL["x_d"]] >= x[200] - 1e-15      # not x[0]: the missed ticks skipped
     assert len(played) <= n - 200
+
+
+def test_a_disable_right_after_an_enable_is_not_lost():
+    """enable then disable before the loop's next tick: the later one wins (the loop takes a
+    tick's requests together, disabling before enabling)."""
+    loop = sim_loop()
+    loop.start()
+    try:
+        for _ in range(20):
+            loop.enable()
+            loop.disable()
+            t = loop.tick
+            until(lambda: loop.tick > t + 2 and not loop.requests_pending, what="requests taken")
+            assert loop.state == "idle"
+    finally:
+        loop.shutdown()
