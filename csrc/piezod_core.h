@@ -101,6 +101,8 @@ typedef struct {
     double u;                 /* voltage applied now, V */
     double line[PZ_MAX_DELAY + 1];   /* delay line of commands, V */
     int head;
+    int delay_n;                     /* actuator_delay's whole ticks, and its fraction */
+    double delay_f;
     double seg_phi[18], seg_gam[18]; /* exact steps over the two parts of a tick that a
                                         fractional actuator delay splits it into */
     double past_x[PZ_MAX_DELAY + 2], past_v[PZ_MAX_DELAY + 2];  /* true x, v at past ticks */

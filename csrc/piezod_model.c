@@ -357,7 +357,9 @@ static double delay_fraction(const pz_plant_params *p)
 static void plant_transition(pz_plant *pl)
 {
     transition(pl, pl->T / pl->p.substeps, pl->phi, pl->gam);
-    double f = delay_fraction(&pl->p);
+    pl->delay_n = (int)floor(pl->p.actuator_delay);
+    pl->delay_f = delay_fraction(&pl->p);
+    double f = pl->delay_f;
     if (f > 0.0) {
         transition(pl, f * pl->T, pl->seg_phi, pl->seg_gam);
         transition(pl, (1.0 - f) * pl->T, pl->seg_phi + 9, pl->seg_gam + 9);
@@ -520,8 +522,8 @@ void pz_plant_step(pz_plant *pl, double u_cmd)
 {
     const pz_plant_params *p = &pl->p;
     double u_in = isfinite(u_cmd) ? u_cmd : pl->u;
-    int n_delay = (int)floor(p->actuator_delay);
-    if (n_delay > 0 || p->actuator_delay > 0.0) {
+    int n_delay = pl->delay_n;
+    if (n_delay > 0 || pl->delay_f > 0.0) {
         /* transport delay: the command enters the line, the one n_delay old comes out
          * (without a delay the line is left alone: the command goes straight through) */
         pl->line[pl->head] = u_in;
@@ -531,7 +533,7 @@ void pz_plant_step(pz_plant *pl, double u_cmd)
         u_in = pl->line[out];
         pl->head = (pl->head == PZ_MAX_DELAY) ? 0 : pl->head + 1;
     }
-    double f = delay_fraction(p);
+    double f = pl->delay_f;
     if (f > 0.0) {
         /* the voltage before holds for f of the tick, then the delayed command for the
          * rest: two exact steps (a force is held at each part's midpoint) */
