@@ -11,13 +11,16 @@ import time
 import numpy as np
 import pytest
 
+from piezod.bench.apt import true_tracking
+from piezod.gains import default_gains
+from piezod.hw.apt.link_budget import LinkBudget
 from piezod.testing.apt import EmulatorProcess, apt_config
 from piezod.testing.daemon import start_daemon, stop_daemon
 from piezod.client import Client, DaemonError
 from piezod.protocol import Code
 from helpers import wait_for
 
-RATE = 250.0      # Hz: below the 390 Hz the links carry, with room for a loaded CI machine
+RATE = 250.0      # Hz: well below the 699 Hz the links carry, with room for a loaded CI machine
 
 
 def Emulator(link_dir):
@@ -25,11 +28,10 @@ def Emulator(link_dir):
 
 
 # apt.timeout 200 ms (as test_apt_safety.py): a VM stall of the I/O thread past 50 ms is not
-# a stale-sensor fault these tests are about.  lambda1 = 300 1/s: the default gains are past
-# their delay limit over these links (about two ticks of loop delay at 250 Hz: issue 17) and
-# limit-cycle by 0.4-13 um on this VM, so a hold after a fault missed its target by 2.4 um
-# in a CI run; these tests are of the path, not of the gains.
-EXTRA = 'timeout = "200 ms"\n[controller]\nlambda1 = "300 1/s"\n'
+# a stale-sensor fault these tests are about.  The controller is the daemon's default on apt:
+# the link gains with the predictor over each sample's measured age (issue 17; before it the
+# default gains limit-cycled over these links, and a hold after a fault missed by 2.4 um)
+EXTRA = 'timeout = "200 ms"\n'
 
 
 def config(tmp, emu, rate=RATE, kpz=None):
@@ -70,20 +72,29 @@ def clear_and_move(c, x):
     assert abs(c.status()["position"] - x) < 1e-6
 
 
-def test_paper_sine_and_ramp_track_over_the_apt_links(rig):
+def test_paper_sine_and_ramp_track_over_the_apt_links(rig, tmp_path):
     emu, c, _ = rig
+    tmp = tmp_path
     hello = c.hello()
     assert hello["backend"] == "apt" and hello["rate_hz"] == RATE
-    # The rig's configuration closes the loop with lambda1 = 300 1/s (EXTRA). What this
-    # bounds is the recorded error (each sample against the reference at its tick), not
-    # the stage's true error.
-    assert c.call("get_controller")["lambda1"] == 300.0
+    cp = c.call("get_controller")
+    link = default_gains("smcpe-pid", link=True)
+    assert (cp["lambda1"], cp["lambda2"], cp["predictor"]) == (link.lambda1, link.lambda2, True)
     c.enable()
-    # bounds for a 250 Hz loop closed over the links (one tick of sensor delay):
-    # the simulated plant at 1 kHz reaches ~1e-7 m s; see docs/apt.md for the figures
-    for name, iae_bound, max_bound in (("sine", 1.5e-5, 3e-6), ("ramp", 1.5e-5, 3e-6)):
+    # Loose bounds for a loop at 250 Hz on this VM, whose stalls hold up the I/O thread now
+    # and then: simulated over the link's delays (0.65 + 0.3 ticks) the sine gives 2.2e-7 m s
+    # and 37 nm true (piezod robustness --rate 250 --sensor-delay 0.65 --actuator-delay 0.3).
+    # Recorded: each sample against the reference at its own instant; true: the emulated
+    # stage's position against the reference at the same instant (the emulator's truth).
+    for name in ("sine", "ramp"):
         r = c.run_trajectory(name)
-        assert r.iae < iae_bound and r.max_abs < max_bound, (name, r.iae, r.max_abs)
+        t0_ns = c.status()["backend"]["loop_clock"]["t0_ns"]
+        tt, tx = emu.truth(tmp / f"truth-{name}.csv", float(r.t[-1] - r.t[0]) + 5.0)
+        true_iae, true_max = true_tracking(r.t, r.x_d, t0_ns, tt, tx)
+        print(f"{name}: recorded IAE {r.iae:.3g} m s, max {r.max_abs * 1e9:.1f} nm; true IAE "
+              f"{true_iae:.3g} m s, max {true_max * 1e9:.1f} nm")
+        assert r.iae < 3e-6 and r.max_abs < 1e-6, (name, r.iae, r.max_abs)
+        assert true_iae < 3e-6 and true_max < 1e-6, (name, true_iae, true_max)
     st = c.status()
     b = st["backend"]
     assert st["state"] == "running" and b["connected"] and b["output_enabled"]
@@ -185,7 +196,7 @@ def test_a_rate_the_links_cannot_carry_is_refused(tmp_path):
         r = subprocess.run([sys.executable, "-m", "piezod.cli", "check-config", str(cfg)],
                            capture_output=True, text=True, timeout=60, cwd=tempfile.gettempdir())
         assert r.returncode == 1
-        assert "more than the APT links carry: 390 Hz" in r.stderr
+        assert f"more than the APT links carry: {LinkBudget().max_rate:.0f} Hz" in r.stderr
     finally:
         emu.close()
 

@@ -76,11 +76,11 @@ def test_state_dir_is_gone_with_a_clear_message():
 
 
 def test_checks_read_the_derived_apt_rate():
-    assert parse_config(APT).get("daemon.rate") == 312.0
+    assert parse_config(APT).get("daemon.rate") == 558.0
     [(_, key, msg)] = problems(APT + '[realtime]\nspin = "5 ms"\n')
-    assert key == "realtime.spin" and "at 312 Hz" in msg
-    [(_, key, msg)] = problems(APT + '[controller]\nfilter_hz = "200 Hz"\n')
-    assert key == "controller.filter_hz" and "at 312 Hz" in msg
+    assert key == "realtime.spin" and "at 558 Hz" in msg
+    [(_, key, msg)] = problems(APT + '[controller]\nfilter_hz = "400 Hz"\n')
+    assert key == "controller.filter_hz" and "at 558 Hz" in msg
 
 
 def test_checks_read_the_derived_position_limits():

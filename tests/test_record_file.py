@@ -18,6 +18,7 @@ import pytest
 
 from piezod.client import Client, RecordError
 from piezod.errors import PiezodError
+from piezod.records import RECORD_FIELDS
 from helpers import RATE, piezod_cli, python_c, start_sim_daemon, stop_daemon
 
 FSIZE = 4096         # bytes a file may grow to in the recording process (RLIMIT_FSIZE)
@@ -68,7 +69,7 @@ def test_a_record_is_written_whole_under_the_name_returned(daemon, tmp_path):
     assert path == tmp_path / "run.npz"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run.npz"]
     d = np.load(path)
-    assert d["data"].shape == (round(0.2 * RATE), 12) and float(d["rate"]) == RATE
+    assert d["data"].shape == (round(0.2 * RATE), len(RECORD_FIELDS)) and float(d["rate"]) == RATE
 
 
 @pytest.mark.skipif(os.geteuid() == 0, reason="root writes in a read-only directory anyway")

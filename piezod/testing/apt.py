@@ -12,7 +12,9 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["EmulatorProcess", "OutputEvent", "apt_config"]
+import numpy as np
+
+__all__ = ["EmulatorProcess", "OutputEvent", "Readings", "apt_config"]
 
 
 @dataclass(frozen=True)
@@ -24,6 +26,15 @@ class OutputEvent:
     set_v: float        # V: the voltage set (held while disabled)
     enabled: bool
     out_v: float        # V: what the output is at afterwards (0 V while disabled)
+
+
+@dataclass(frozen=True)
+class Readings:
+    """The emulated KSG101's readings (KsgDevice.samples), oldest first."""
+
+    t_ns: np.ndarray    # int64, ns CLOCK_MONOTONIC: when each was taken
+    reading: np.ndarray  # int64: the reading code sent
+    x: np.ndarray       # m: the stage's true position then (in the reading's frame)
 
 
 class EmulatorProcess:
@@ -61,6 +72,21 @@ class EmulatorProcess:
             return [OutputEvent(float(r["t_s"]), r["event"], float(r["set_v"]),
                                 r["enabled"] == "1", float(r["out_v"]))
                     for r in csv.DictReader(f)]
+
+    def samples(self, path: str | Path, n: int | None = None) -> Readings:
+        """The emulated KSG101's last n readings (all it keeps if None), via the file `path`."""
+        self.inject("samples", path, *([] if n is None else [int(n)]))
+        a = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2,
+                       dtype=[("t", np.int64), ("r", np.int64), ("x", np.float64)])
+        return Readings(a["t"].ravel(), a["r"].ravel(), a["x"].ravel())
+
+    def truth(self, path: str | Path, seconds: float = 30.0) -> tuple[np.ndarray, np.ndarray]:
+        """The stage's true position (m) at every plant step of the last `seconds`, with each
+        step's instant (int64 ns, CLOCK_MONOTONIC), via the file `path`."""
+        self.inject("truth", path, seconds)
+        a = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2,
+                       dtype=[("t", np.int64), ("x", np.float64)])
+        return a["t"].ravel(), a["x"].ravel()
 
     def close(self) -> None:
         if self.proc.poll() is None:

@@ -37,7 +37,7 @@ SCHEMA: dict[str, dict[str, Opt]] = {
         "backend": Opt("choice", "sim", choices=("sim", "apt")),
         "rate": Opt("Hz", _L.rate, 100.0, 20000.0, help="control loop rate; with the apt "
                                                     "backend the default is 80 % of what the "
-                                                    "links carry (312 Hz at a 1 ms latency timer)"),
+                                                    "links carry (558 Hz at a 1 ms latency timer)"),
         "runtime_dir": Opt("str", "", help="sockets and lock; default $RUNTIME_DIRECTORY"),
     },
     "sim": {

@@ -5,14 +5,19 @@ leaves its voltage there (piezod.core.mailbox).  An I/O thread serves the links 
 loop's own schedule (see _serve):
 - 0.1 ms after tick k it sends the voltage tick k computed to the KPZ101, and posts the
   voltage the output is then at (HvOutput): outside closed loop the loop ramps from it;
-- a measured round trip (plus a margin) before tick k+1 it asks the KSG101 for a reading,
-  and posts the reply when it arrives, so tick k+1 reads a fresh sample (ReadingPipeline).
+- a measured round trip (plus a margin) before a tick it asks the KSG101 for a reading,
+  and posts the reply when it arrives, so that tick reads a fresh sample (ReadingPipeline);
+  the reading goes with the instant it was taken, estimated from its request's send time
+  (SampleClock, piezod.hw.apt.timing), which the loop turns into the sample's age.
 Each reading passes the stuck and jump checks first (SampleFilter), and the share of
-replies seen corrupted is watched (Plausibility).
+replies seen corrupted is watched (Plausibility).  The status reports the loop's delays over
+the links, as `delays()` gives them to the daemon: each sample's age at the tick that first
+reads it (AgeMeter) and the time from a tick to its voltage applied (DelayMeter).
 
-The loop rate must leave room for that round trip (LinkBudget); a faster rate is refused at
-start.  A tick that finds no new sample holds the last one.  `apt.timeout` worth of ticks in
-a row without one is a stale-sensor fault.
+The loop rate must leave room for a round trip every two ticks (two requests in flight),
+and for a reply a tick on the KSG101's reply wire (LinkBudget); a faster rate is refused at
+start.  A tick that finds no new sample holds the last one.  `apt.timeout` worth of ticks
+in a row without one is a stale-sensor fault.
 
 Faults (the loop then ramps the output to the safe voltage on what is still reachable):
 - a link that fails to read or write (unplugged), or any exception in the I/O thread's work
@@ -35,6 +40,7 @@ then says `io_thread: "dead: <reason>"`.
 
 from __future__ import annotations
 
+import collections
 import logging
 import select
 import threading
@@ -52,6 +58,7 @@ from piezod.hw.apt.output import HvOutput
 from piezod.hw.apt.pipeline import RateMeter, ReadingPipeline
 from piezod.hw.apt.sample_filter import (PLAUSIBILITY_WINDOW, Plausibility, SampleFilter,
                                          Verdict)
+from piezod.hw.apt.timing import AgeMeter, DelayMeter, SampleClock, summary
 from piezod.hw.base import Backend
 
 __all__ = ["AptBackend"]
@@ -65,6 +72,8 @@ DEAD = "the apt I/O thread died"
 MODELS = ("KPZ101", "KSG101")
 RAMP_RATE = 300.0            # V/s, the configuration's default safety.ramp_rate
 ERROR_LOG_EVERY = 100        # after the first few, one io_errors log line per this many
+DELAY_WINDOW = 1.0           # s of samples and writes the status's delays are taken over
+SAMPLE_LOG = 4096            # readings kept with their timing (sample_log)
 
 
 class AptBackend(Backend):
@@ -89,6 +98,7 @@ class AptBackend(Backend):
         self.c_read, self.c_write, self.c_ctx = (self.mailbox.c_read, self.mailbox.c_write,
                                                  self.mailbox.c_ctx)
         self.c_readback = self.mailbox.c_readback
+        self.c_sample_time = self.mailbox.c_sample_time
         self.kpz: Kpz101 | None = None
         self.ksg: Ksg101 | None = None
         self.reason: str | None = None
@@ -101,12 +111,23 @@ class AptBackend(Backend):
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.counts = {"samples": 0, "writes": 0, "no_reply": 0, "unrequested": 0,
-                       "reconnects": 0, "garbage_bytes": 0, "io_errors": 0}
+                       "reconnects": 0, "garbage_bytes": 0, "io_errors": 0,
+                       "late_requests": 0}
         self._rates: dict[str, float] = {"sensor_hz": 0.0, "actuator_hz": 0.0}
         self._zero = threading.Event()
         self.pipeline = ReadingPipeline(self.budget, self.period)
+        self.clock = SampleClock(self.budget)
+        keep = max(1, round(DELAY_WINDOW * rate))
+        self.ages = AgeMeter(keep)
+        self.delay_meter = DelayMeter(self.budget, keep)
+        self._delays: dict[str, Any] = summary(self.ages, self.delay_meter, 1)
+        # the last readings with their timing, ns: (reading code, request sent, reply
+        # arrived, sample time estimated); for tests and benchmarks
+        self.sample_log: collections.deque[tuple[int, int, int, int]] = \
+            collections.deque(maxlen=SAMPLE_LOG)
         self._meter = RateMeter()
         self._ksg_runs = 0                       # the KSG101 parser's garbage runs, seen
+        self._deferred = False                   # a request waiting for a place in flight
 
     # ------------------------------------------------------------------ set-up
     _link = staticmethod(make_link)                # `piezod safe-off` opens its link with it
@@ -182,7 +203,22 @@ class AptBackend(Backend):
                 "last_io_error": self.last_io_error,
                 "link_bound_hz": self.budget.max_rate, **self._rates, **self.counts,
                 "rejected_jumps": self.filter.rejected_jumps,
-                "corrupt_replies": self.plausibility.total_bad, "notes": self.notes}
+                "corrupt_replies": self.plausibility.total_bad, **self._delays,
+                "loop_clock": ({"t0_ns": self.loop.t0_ns, "period_ns": self.loop.period_ns}
+                               if self.loop is not None else None),
+                "notes": self.notes}
+
+    def delays(self) -> dict[str, float] | None:
+        """The loop's delays over the links, as measured over the last DELAY_WINDOW:
+        "sample_age_s", the median age (s) of a sample at the tick that first reads it, and
+        "actuator_delay_s", the median time (s) from a tick to its voltage applied by the
+        KPZ101 (the firmware's part a guess: timing.KPZ_APPLY_GUESS).  None until both are
+        known (timing.MIN_SAMPLES of each; about a second after the loop starts)."""
+        d = self._delays
+        if d["sample_age"] is None or d["actuator_delay"] is None:
+            return None
+        return {"sample_age_s": d["sample_age"]["p50_ms"] * 1e-3,
+                "actuator_delay_s": d["actuator_delay"]["ms"] * 1e-3}
 
     def request_zero(self) -> None:
         """Zero the KSG101 reading at the present position (sent by the I/O thread)."""
@@ -288,22 +324,26 @@ class AptBackend(Backend):
         self.mailbox.post(x)
         self.counts["samples"] += 1
 
-    def _sample(self, f: codec.Frame) -> None:
-        """A reading: posted if the filter accepts it; a stuck one faults, and one that
-        moves again clears that fault."""
+    def _sample(self, f: codec.Frame, t_ns: int = 0) -> int:
+        """A reading taken at t_ns (CLOCK_MONOTONIC ns; 0: unknown): posted with it if the
+        filter accepts it; a stuck one faults, and one that moves again clears that fault.
+        Its code."""
         assert self.ksg is not None
-        x = codec.reading_to_metres(codec.decode(f).reading, self.ksg.max_travel)
+        code = codec.decode(f).reading
+        x = codec.reading_to_metres(code, self.ksg.max_travel)
         verdict = self.filter.check(x)
         self._plausible(verdict is Verdict.HOLD)
         if verdict is Verdict.STUCK:
             self._fail(f"{STUCK} at {x * 1e6:.4f} um "
                        f"({self.filter.stuck_streak} identical samples)")
-            return
+            return code
         if self.filter.moving and self.reason and self.reason.startswith(STUCK):
             self._clear()                          # it moves again: the fault may be cleared
         if verdict is Verdict.ACCEPT:
-            self.mailbox.post(x)
+            self.mailbox.post(x, t_ns)
+            self.ages.posted(t_ns, now_ns())
             self.counts["samples"] += 1
+        return code
 
     def _plausible(self, bad: bool) -> None:
         """One KSG101 reply judged (a reading held back or a garbled frame is bad): more
@@ -362,22 +402,26 @@ class AptBackend(Backend):
         k = (now_ns() - t0) // P + 1
         t_write = t0 + k * P + WRITE_OFFSET
         t_req = pipe.first_request(t0 + k * P)
+        self.ages.clock(t0, P)
         # the truth again: between configure's posting and now the loop has gone on from
         # its own voltage, and nothing has been written since
         self.mailbox.post_actual(self.output.volts)
 
-        def write(kpz: Kpz101, u: float, useq: int) -> None:
+        def write(kpz: Kpz101, u: float, useq: int, tick: int) -> None:
             running = self.loop.state_code == State.RUNNING
             new = useq != last_useq[0]
             last_useq[0] = useq
             if self.output.drive(kpz, u, new, running, self.reason is not None):
                 self.counts["writes"] += 1
+                self.delay_meter.written(tick, now_ns())
 
         def request(ksg: Ksg101, now: int) -> None:
             self.counts["no_reply"] += pipe.expire(now)
-            if pipe.can_send:
-                ksg.link.send(codec.req_tsg_reading())
-                pipe.sent(now_ns())
+            # with MAX_IN_FLIGHT out, the request waits for the next reply (_read), which
+            # frees a place; by the next request's time it is given up
+            self._deferred = not pipe.can_send
+            if not self._deferred:
+                self._ask(ksg)
 
         while not self._stop.is_set():
             self._serve_until(min(t_write, t_req))
@@ -385,7 +429,7 @@ class AptBackend(Backend):
             if now >= t_write:
                 u, useq = self.mailbox.take()      # the voltage this tick left
                 if self.kpz is not None:
-                    self._guard("KPZ101", write, self.kpz, u, useq)
+                    self._guard("KPZ101", write, self.kpz, u, useq, t_write - WRITE_OFFSET)
                 t_write += P
             if self._zero.is_set() and self.ksg is not None:
                 self._zero.clear()
@@ -421,21 +465,40 @@ class AptBackend(Backend):
             self.counts["garbage_bytes"] = sum(
                 d.link.parser.dropped for d in (self.kpz, self.ksg) if d)
 
+    def _ask(self, ksg: Ksg101) -> None:
+        """Ask the KSG101 for a reading, its send time and sample time to the pipeline."""
+        t_send = now_ns()                          # just before the write: not yet sent
+        ksg.link.send(codec.req_tsg_reading())
+        self.pipeline.sent(t_send, self.clock.sent(t_send))
+
     def _read(self, li: AptLink) -> None:
         """The frames one link has: readings to the filter (timing the round trip), the
         rest counted; on the KSG101's link, each run of garbage is a reply seen corrupted."""
+        t_arr = now_ns()                           # before the read: the replies are in
         frames = li.read_frames()
         if li.model == "KSG101":
             runs = li.parser.runs
             for _ in range(runs - self._ksg_runs):
                 self._plausible(True)
             self._ksg_runs = runs
+        readings = []
         for f in frames:
             if li.model == "KSG101" and f.msg_id == MsgId.PZ_GET_TSG_READING:
-                self.pipeline.replied(now_ns())
-                self._sample(f)
+                readings.append(f)
             else:
                 self._other_frame(f)
+        if not readings:
+            return
+        reqs = self.pipeline.replied(t_arr, len(readings))
+        for f, req in zip(readings, reqs):
+            t_send, t_est = req if req is not None else (0, 0)
+            t_ns = self.clock.taken(t_est, t_arr)
+            code = self._sample(f, t_ns)
+            self.sample_log.append((code, t_send, t_arr, t_ns))
+        if self._deferred and self.pipeline.can_send and self.ksg is not None:
+            self._deferred = False
+            self.counts["late_requests"] += 1
+            self._ask(self.ksg)
 
     def _io_counts(self) -> dict[str, int]:
         return {"sensor_hz": self.counts["samples"], "actuator_hz": self.counts["writes"]}
@@ -445,6 +508,9 @@ class AptBackend(Backend):
         the rates over one-second windows."""
         for model, dev, found in self.reopener.ready():
             self._guard(model, self._install, model, dev, found)
+        self.ages.flush(now_ns())
         rates = self._meter.update(now, self._io_counts())
         if rates is not None:
-            self._rates = {**rates, "round_trip_ms": self.pipeline.rt_est / 1e6}
+            self._rates = {**rates, "round_trip_ms": self.pipeline.rt_est / 1e6,
+                           "request_lead_ms": self.pipeline.lead / 1e6}
+            self._delays = summary(self.ages, self.delay_meter, self.loop.period_ns)

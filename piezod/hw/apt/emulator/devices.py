@@ -31,6 +31,8 @@ HW_TYPE = 16                           # HW_GET_INFO's hardware type
 OPEN_LOOP_MODES = (1, 3)               # position control modes that take a voltage
 UNREQUESTED_AFTER = 0.05               # s from an enable to its GET_INPUTVOLTSSRC
 OUTPUT_LOG = 200_000                   # KPZ101 output events kept (about 13 min at 250 Hz)
+SAMPLES_KEPT = 100_000                 # KSG101 readings kept with their instants (4 min at 390 Hz)
+TRUTH_KEPT = 1 << 20                   # plant steps of true position kept (105 s at 10 kHz)
 # the frames a device takes without an answer or a change the emulator models
 IGNORED = (MsgId.HW_NO_FLASH_PROGRAMMING, MsgId.HW_YES_FLASH_PROGRAMMING,
            MsgId.PZ_ACK_PZSTATUSUPDATE, MsgId.MOD_IDENTIFY, MsgId.HW_DISCONNECT)
@@ -48,6 +50,9 @@ class Stage:
                                 seed=seed)
         self.t0 = time.monotonic()
         self.output: KpzDevice | None = None
+        # the true position (m) at each plant step i, at t0 + i / rate, the last TRUTH_KEPT
+        self._truth = np.zeros(TRUTH_KEPT)
+        self._steps = int(round(self.plant.t * rate))   # steps recorded so far
 
     @property
     def enabled(self) -> bool:
@@ -58,7 +63,25 @@ class Stage:
         n = int((now - self.t0) * self.rate) - int(round(self.plant.t * self.rate))
         if n > 0:
             volts = self.output.volts if self.output else 0.0
-            core.run_open_loop(self.plant, np.full(n, volts))
+            _, x_true, _ = core.run_open_loop(self.plant, np.full(n, volts))
+            self._record(x_true)
+
+    def _record(self, x_true: np.ndarray) -> None:
+        """The true positions of the steps just run (each at its step's start)."""
+        n, i = len(x_true), self._steps % TRUTH_KEPT
+        if n >= TRUTH_KEPT:
+            x_true, i = x_true[-TRUTH_KEPT:], (self._steps + n - TRUTH_KEPT) % TRUTH_KEPT
+        k = min(len(x_true), TRUTH_KEPT - i)
+        self._truth[i:i + k] = x_true[:k]
+        self._truth[:len(x_true) - k] = x_true[k:]
+        self._steps += n
+
+    def truth(self, seconds: float) -> tuple[np.ndarray, np.ndarray]:
+        """The true position (m) at every plant step of the last `seconds` (as far as kept),
+        and each step's instant (s, monotonic)."""
+        n = min(self._steps, TRUTH_KEPT, max(0, int(seconds * self.rate)))
+        idx = np.arange(self._steps - n, self._steps)
+        return self.t0 + idx / self.rate, self._truth[idx % TRUTH_KEPT].copy()
 
     def measure(self, now: float) -> float:
         self.advance(now)
@@ -235,6 +258,10 @@ class KsgDevice(Device):
         self.display_mode = 1
         self.zero_offset = 0.0             # m, set by PZ_SET_ZERO
         self.stuck_reading: int | None = None
+        # every reading sent: (t s monotonic, when it was taken; the reading code; the true
+        # position then, m, in the reading's frame: the plant's position less the zero)
+        self.samples: collections.deque[tuple[float, int, float]] = \
+            collections.deque(maxlen=SAMPLES_KEPT)
         super().__init__(*args, **kw)
 
     def _handlers(self) -> dict[int, Handler]:
@@ -270,6 +297,7 @@ class KsgDevice(Device):
         else:
             self.stuck_reading = None
             r = self.reading(now)
+        self.samples.append((now, r, self.stage.plant.x - self.zero_offset))
         return codec.pack(MsgId.PZ_GET_TSG_READING, r, 0, to_host=True)
 
     def _set_io(self, f: Frame, now: float) -> None:

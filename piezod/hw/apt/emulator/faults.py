@@ -23,6 +23,7 @@ __all__ = ["LinkOptions", "FAULTS", "inject", "as_sent"]
 class LinkOptions:
     baud: float = 115200.0
     latency_timer: float = 1e-3       # FTDI latency timer, s (1-16 ms)
+    latency_mode: str = "periodic"    # "periodic" (the chip's timer) or "fixed" (wire.py)
     firmware_delay: float = 0.3e-3    # from a whole request to the start of the reply, s
     # fault injection
     drop: float = 0.0                 # probability of dropping a reply

@@ -14,6 +14,8 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
+
 from piezod.hw.apt import codec
 from piezod.hw.apt.codec import Frame
 from piezod.hw.apt.emulator import faults
@@ -67,7 +69,8 @@ class Emulator:
         if sent is None:
             return
         end = d.port.transmit(now + o.firmware_delay + o.extra_delay, len(sent), o.byte_time)
-        self.schedule.push(ftdi_delivery(end, len(sent), o.latency_timer), d.port, sent)
+        self.schedule.push(ftdi_delivery(end, len(sent), o.latency_timer, o.latency_mode,
+                                         d.port.opened), d.port, sent)
 
     def _handle(self, d: Device, f: Frame, now: float) -> None:
         reply = d.handle(f, now)
@@ -100,6 +103,20 @@ class Emulator:
         """The KPZ101's output events so far (KpzDevice.output_log)."""
         with self._lock:
             return list(self.kpz.output_log)
+
+    def samples(self, n: int | None = None) -> list[tuple[float, int, float]]:
+        """The KSG101's last n readings (all kept if None): (t s monotonic, when it was
+        taken; the reading code; the true position then, m) (KsgDevice.samples)."""
+        with self._lock:
+            out = list(self.ksg.samples)
+        return out if n is None else out[len(out) - min(n, len(out)):]
+
+    def truth(self, seconds: float) -> tuple[np.ndarray, np.ndarray]:
+        """The stage's true position (m) at every plant step (10 kHz) of the last `seconds`,
+        in the KSG101's frame (less its zero), and each step's instant (s, monotonic)."""
+        with self._lock:
+            t, x = self.stage.truth(seconds)
+            return t, x - self.ksg.zero_offset
 
     def state(self) -> dict:
         """What each device is doing: plugged in, unplugs so far, requests; the KPZ101's

@@ -1,26 +1,42 @@
 """The emulated cables: one pseudo-terminal per device, bytes timed at the baud rate in each
 direction, the FTDI latency timer on the way to the host, and the schedule of bytes due out.
+
+The latency timer, as an FTDI chip runs it: a timer of its own that fires every period
+(from when the port was opened), and sends what the chip holds when it fires ("periodic",
+the default); a reply then waits anything from 0 to a whole period.  "fixed": every reply
+waits a whole period (the worst case, as the emulator had it before).
 """
 
 from __future__ import annotations
 
 import heapq
+import math
 import os
+import time
 import tty
 from pathlib import Path
 from typing import Callable, Iterator
 
 from piezod.hw.apt.codec import Parser
 
-__all__ = ["Port", "ftdi_delivery", "Schedule", "FTDI_PACKET"]
+__all__ = ["Port", "ftdi_delivery", "Schedule", "FTDI_PACKET", "LATENCY_MODES"]
 
 FTDI_PACKET = 62       # payload bytes in an FTDI USB packet
+LATENCY_MODES = ("periodic", "fixed")
 
 
-def ftdi_delivery(end: float, n: int, latency_timer: float) -> float:
-    """When n bytes whose last left the device at `end` reach the host: an FTDI chip sends a
-    packet when it holds FTDI_PACKET bytes, or when its latency timer fires."""
-    return end + (latency_timer if n % FTDI_PACKET else 0.0)
+def ftdi_delivery(end: float, n: int, latency_timer: float, mode: str = "fixed",
+                  phase: float = 0.0) -> float:
+    """When n bytes whose last left the device at `end` (s) reach the host: an FTDI chip
+    sends a packet when it holds FTDI_PACKET bytes, or when its latency timer fires: in
+    "periodic" mode at phase + m * latency_timer, the first such instant at or after `end`;
+    in "fixed" mode a whole latency_timer after `end`."""
+    if not n % FTDI_PACKET:
+        return end
+    if mode == "periodic":
+        m = math.ceil((end - phase) / latency_timer)
+        return phase + m * latency_timer
+    return end + latency_timer
 
 
 class Port:
@@ -35,6 +51,7 @@ class Port:
         self.parser = Parser()
         self.rx_free = 0.0                   # host -> device
         self.tx_free = 0.0                   # device -> host
+        self.opened = 0.0                    # s (monotonic): the latency timer's phase
 
     @property
     def path(self) -> str:
@@ -53,6 +70,7 @@ class Port:
         self.pts = os.ttyname(self.slave)
         self.parser = Parser()
         self.rx_free = self.tx_free = 0.0
+        self.opened = time.monotonic()
         if link_dir:
             link_dir.mkdir(parents=True, exist_ok=True)
             self.link = link_dir / name
