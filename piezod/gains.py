@@ -24,14 +24,15 @@ DEFAULT_GAINS: dict[str, ControllerParams] = {
 }
 
 
-# The loop over the APT links (about 2.2 ticks, 5.6 ms, of delay at 390 Hz, with the
-# predictor): a lower lambda1 and filter for margin.  Chosen on a grid (filter 35-50 Hz,
-# lambda1 150-300, lambda2 150-400, eta 5-12) for the lowest nominal sine error among the sets
-# whose true sine IAE stays under 4e-7 m s with the plant's k x 2, x 0.5, b x 0.7 or gain x 1.3;
-# `piezod robustness --gains link` prints their table and margins (docs/controller.md).
+# The loop over the APT links (about 3.8 ms of delay in all, measured at 390-663 Hz: 1.0-1.6
+# ticks of sample age and 0.5-0.8 of actuator delay; with the predictor): for margin, lambda1
+# 300 1/s against 450.  Chosen on a grid (filter 40-70 Hz, lambda1 200-600, lambda2 150-600,
+# eta 3-8) at 558 Hz over 1.47 + 0.68 ticks, for the lowest nominal sine and ramp errors among
+# the sets whose true sine IAE stays under 4e-7 m s with the plant's k x 2, x 0.5, b x 0.7 or
+# gain x 1.3; `piezod robustness` prints their table and margins (docs/controller.md).
 LINK_GAINS: dict[str, ControllerParams] = {
-    "smcpe-pid": DEFAULT_GAINS["smcpe-pid"].with_(lambda1=250.0, lambda2=300.0, eta=5.0,
-                                                  filter_hz=45.0),
+    "smcpe-pid": DEFAULT_GAINS["smcpe-pid"].with_(lambda1=300.0, lambda2=600.0, eta=5.0,
+                                                  filter_hz=50.0),
 }
 
 

@@ -73,13 +73,16 @@ def test_the_guard_faults_a_loop_that_limit_cycles_and_ramps_it_to_safe(tmp_path
         stop_daemon(proc)
 
 
-def test_the_link_gains_hold_on_the_perturbed_plants_and_the_default_ones_do_not():
+@pytest.mark.parametrize("rate,sensor,actuator", [(558.0, 1.47, 0.68), (663.0, 1.60, 0.77)])
+def test_the_link_gains_hold_on_the_perturbed_plants_and_the_default_ones_do_not(rate, sensor,
+                                                                                  actuator):
+    # the emulated links' delays (ticks) as piezod bench apt measured them at these rates
     pre = load_preset("pk4fyc2")
-    link = robustness(pre, default_gains("smcpe-pid", link=True), RATE, 1.8, 0.4)
+    link = robustness(pre, default_gains("smcpe-pid", link=True), rate, sensor, actuator)
     for row in link["rows"]:
-        assert row["stable"] and row["true_iae"] <= 5e-7, row
-    assert link["rows"][0]["true_iae"] < 1e-7                 # nominal: 3.2e-8 m s measured
-    assert link["delay_margin"] is not None and link["delay_margin"] >= 2.0   # 3.8 measured
-    assert link["gain_margin"] is not None and link["gain_margin"] >= 1.5     # 2.2 measured
-    dflt = robustness(pre, default_gains("smcpe-pid"), RATE, 1.8, 0.4)
+        assert row["stable"] and row["guard_trip"] is None and row["true_iae"] <= 5e-7, row
+    assert link["rows"][0]["true_iae"] < 1e-7       # nominal: 2.6e-8, 4.3e-8 m s measured
+    assert link["delay_margin"] is not None and link["delay_margin"] >= 3.0   # 4.1, 5.0
+    assert link["gain_margin"] is not None and link["gain_margin"] >= 1.8     # 2.15
+    dflt = robustness(pre, default_gains("smcpe-pid"), rate, sensor, actuator)
     assert not next(r for r in dflt["rows"] if r["plant"] == "k x 2")["stable"]

@@ -13,12 +13,13 @@ from piezod.offline.robustness import guard_trip
 from piezod.offline.simulate import simulate
 from piezod.params import PlantOptions
 
-LINK = PlantOptions(sensor_delay=1.8, actuator_delay=0.4)      # ticks at 390 Hz (issue 17)
-CASES = [(1000.0, PlantOptions(), False), (10000.0, PlantOptions(), False), (390.0, LINK, True)]
+LINK = PlantOptions(sensor_delay=1.47, actuator_delay=0.68)    # ticks at 558 Hz (bench apt)
+OLD_LINK = PlantOptions(sensor_delay=1.8, actuator_delay=0.4)   # at 390 Hz, before issue 17
+CASES = [(1000.0, PlantOptions(), False), (10000.0, PlantOptions(), False), (558.0, LINK, True)]
 
 
 @pytest.mark.parametrize("reference", ["sine", "ramp", "ramp-hold"])
-@pytest.mark.parametrize("rate,opts,link", CASES, ids=["1kHz", "10kHz", "390Hz-link"])
+@pytest.mark.parametrize("rate,opts,link", CASES, ids=["1kHz", "10kHz", "558Hz-link"])
 @pytest.mark.parametrize("noise", [2e-9, 20e-9])
 def test_never_on_the_paper_references_at_the_default_gains(reference, rate, opts, link, noise):
     r = simulate(controller=default_gains("smcpe-pid", link=link), reference=reference,
@@ -27,18 +28,18 @@ def test_never_on_the_paper_references_at_the_default_gains(reference, rate, opt
 
 
 @pytest.mark.parametrize("rate,opts,link,within", [(1000.0, PlantOptions(), False, 1.0),
-                                                    (390.0, LINK, True, 4.0)],
-                         ids=["1kHz", "390Hz-link"])
+                                                    (558.0, LINK, True, 4.0)],
+                         ids=["1kHz", "558Hz-link"])
 def test_a_loop_destabilised_by_gains_x5_trips_it(rate, opts, link, within):
     cp = default_gains("smcpe-pid", link=link)
     cp = cp.with_(lambda1=5 * cp.lambda1, lambda2=5 * cp.lambda2, eta=5 * cp.eta)
     r = simulate(controller=cp, reference="sine", rate=rate, noise=2e-9, options=opts)
     t = guard_trip(r)
-    assert t is not None and t < within, t      # measured: 0.57 s (1 kHz), 3.1 s (390 Hz)
+    assert t is not None and t < within, t      # measured: see the test's output
 
 
 def test_the_delayed_loop_without_its_predictor_trips_it_within_a_second():
-    r = simulate(reference="sine", rate=390.0, noise=2e-9, options=LINK, predictor=False)
+    r = simulate(reference="sine", rate=390.0, noise=2e-9, options=OLD_LINK, predictor=False)
     t = guard_trip(r)
     assert t is not None and t < 1.0, t         # measured: 0.55 s
 

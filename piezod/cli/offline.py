@@ -253,11 +253,13 @@ def _add_robustness(sub) -> None:
     r.add_argument("--controller", default="smcpe-pid", choices=CONTROLLER_KINDS)
     r.add_argument("--gains", choices=("default", "link"), default="link",
                    help="the default gains, or those the daemon takes on apt (default)")
-    r.add_argument("--rate", type=positive(float, "--rate"), default=390.0, help="loop rate, Hz")
-    r.add_argument("--sensor-delay", type=delay("--sensor-delay"), default=(1.8, "ticks"),
-                   metavar="D", help="age of each sample: ticks or a time (default 1.8 ticks)")
-    r.add_argument("--actuator-delay", type=delay("--actuator-delay"), default=(0.4, "ticks"),
-                   metavar="D", help="ticks or a time (default 0.4 ticks)")
+    r.add_argument("--rate", type=positive(float, "--rate"), default=558.0,
+                   help="loop rate, Hz (default: apt's default at a 1 ms latency timer)")
+    r.add_argument("--sensor-delay", type=delay("--sensor-delay"), default=(1.47, "ticks"),
+                   metavar="D", help="age of each sample: ticks or a time (default 1.47 ticks, "
+                                     "measured on the emulator at 558 Hz: piezod bench apt)")
+    r.add_argument("--actuator-delay", type=delay("--actuator-delay"), default=(0.68, "ticks"),
+                   metavar="D", help="ticks or a time (default 0.68 ticks, as measured)")
     r.add_argument("--noise", type=nonneg("metres", "m"), default=2e-9, help="sensor noise, m RMS")
     r.add_argument("--no-predictor", action="store_true")
     r.add_argument("--json", action="store_true")
