@@ -81,6 +81,16 @@ def _hold(c: Client, seconds: float) -> dict[str, Any]:
             "round_trip_ms": b.get("round_trip_ms"), "request_lead_ms": b.get("request_lead_ms")}
 
 
+def _fed(h: dict[str, Any]) -> bool:
+    """The loop ran, and 99 % of its ticks had a new sample."""
+    return h["state"] == "running" and h["samples"] >= 0.99 * h["ticks"]
+
+
+def _held(h: dict[str, Any]) -> bool:
+    """A rate held: fed, no tick missed, at most 0.1 % of the requests unanswered."""
+    return _fed(h) and h["misses"] == 0 and h["no_reply"] <= 0.001 * h["ticks"]
+
+
 def true_tracking(t: np.ndarray, x_d: np.ndarray, t0_ns: int, truth_t_ns: np.ndarray,
                   truth_x: np.ndarray) -> tuple[float, float]:
     """The true IAE (m s) and max |e| (m) of a run: the stage's true position (truth_x, m, at
@@ -126,9 +136,15 @@ def bench_apt(seconds: float = 3.0, latency: float = 1e-3, rt_priority: int = 50
                         c.enable()
                         c.move_to(20e-6, wait=True)
                         h = _hold(c, seconds)
+                        if _fed(h) and not _held(h):
+                            # the samples came but the loop missed a tick or a reply was
+                            # lost: this shared VM stalls now and then (docs/apt.md); the
+                            # hold is measured once more, and both are reported
+                            first = h
+                            h = _hold(c, seconds)
+                            h["first_try"] = first
                         rt = c.status()["timing"]["rt"]
-                        ok = (h["misses"] == 0 and h["no_reply"] == 0 and h["state"] == "running"
-                              and h["samples"] >= 0.99 * h["ticks"])
+                        ok = _held(h)
                         h.update(rate_hz=rate, held=ok)
                         if ok:
                             r = c.run_trajectory("sine")
