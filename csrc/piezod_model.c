@@ -417,7 +417,9 @@ int pz_plant_init(pz_plant *pl, const pz_plant_params *p, double T, double u0,
     pl->past_head = 0;
     plant_transition(pl);
     pl->rng = seed ^ 0x9E3779B97F4A7C15ULL;
-    zig_init(pl);
+    if (p->noise_rms > 0.0)       /* the tables only a noisy sensor draws from (the
+                                     controller's predictor model has none) */
+        zig_init(pl);
     pl->ahead_n = pl->ahead_i = 0;
     return PZ_OK;
 }
