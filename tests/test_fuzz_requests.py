@@ -201,7 +201,11 @@ NATURAL = {TrajState.LOADED: {TrajState.LOADED},
 
 
 def observe(d: Daemon) -> dict:
-    return {"loop": d.loop.state, "pending": d.loop.requests_pending, "cp": d.cp,
+    # the loop's pending requests before its state: the loop takes a request (the state
+    # changes) and then clears its bit, so read the other way round an enable taken between
+    # the two reads looked like a state change with nothing pending (seen once in CI)
+    pending = d.loop.requests_pending
+    return {"pending": pending, "loop": d.loop.state, "cp": d.cp,
             "retune": d.retune, "excite": d.excite, "last_id": d.registry.last_id,
             "reg": {t.id: t.state for t in d.registry}, "waiting": d.registry.waiting,
             "held": d.registry.held_upto, "stopping": d.stopping}
