@@ -181,6 +181,7 @@ typedef struct {
      * ahead of the ticks, and its past positions (ring, newest at model_head) */
     pz_plant model;
     double ds_ticks, da_ticks;   /* the delays in ticks, from p */
+    int model_ready;             /* the model is built (predict, with a delay in p) */
     double age;              /* the next sample's age, ticks (pz_ctrl_set_age), < 0: ds_ticks */
     double x_pred;           /* the position the law used last, m */
 } pz_ctrl;
@@ -197,7 +198,10 @@ double pz_ctrl_step(pz_ctrl *c, double x, double xd, double xd1, double xd2);
 void pz_ctrl_set_age(pz_ctrl *c, double age_s);
 /* Tell the controller what was really applied (e.g. after DAC quantisation), V. */
 void pz_ctrl_set_applied(pz_ctrl *c, double u);
-/* Change parameters while running, keeping u continuous (bumpless). */
+/* Change parameters while running, keeping u continuous (bumpless).  A change of the
+ * predictor or of its delays shifts the predicted position by what the model moved over the
+ * delay: nothing at rest, a step in the law's input while moving (the daemon retunes only
+ * while holding). */
 int pz_ctrl_retune(pz_ctrl *c, const pz_ctrl_params *p, double x, double xd);
 
 /* ---- batch runner: plant + controller for n ticks, every signal into caller arrays ---- */
@@ -332,7 +336,9 @@ typedef struct {
  * an RMS over lim.e_rms and over twice the setpoint's own (a reference the loop is asked to
  * follow fast is no oscillation either), each RMS an exponential average over 0.2 s; or when
  * the output reaches within 5 % of each end of [u_lo, u_hi] in turn lim.swings times, each
- * within 0.5 s of the last.  A limit 0 turns its test off. */
+ * within 0.5 s of the last with the error's own RMS over lim.e_rms.  A limit 0 turns its test
+ * off.  The loop runs it on closed-loop ticks of a closed-loop kind (not PZ_CTRL_OPEN), over
+ * the output range the controller and the envelope leave. */
 typedef struct {
     double u_rms;                /* V */
     double e_rms;                /* m */
@@ -346,6 +352,7 @@ typedef struct {
     double hu, he1, he, hr1, hr; /* the high-passed output (V), error and setpoint (m): first
                                     stage (1) and second */
     double ms_u, ms_e, ms_r;     /* their mean squares, V^2, m^2 */
+    double ms_e0;                /* the error's own mean square, m^2 */
     double over;                 /* s the first test has been over its limits */
     int side, swings;            /* the end of the range reached last (+1 high, -1 low) */
     long long ticks, side_tick;  /* steps taken, the one that arrived at that end */
@@ -429,12 +436,13 @@ int pz_sim_write(void *plant, double u);
 typedef struct {
     double x;                    /* newest sample, m (I/O thread -> loop) */
     long long x_t_ns;            /* the instant it was taken, ns, CLOCK_MONOTONIC; 0 = unknown */
-    long long x_seq;             /* samples posted */
+    long long x_seq;             /* twice the samples posted; odd while one is being posted */
     int error;
     double u;                    /* newest voltage, V (loop -> I/O thread) */
     long long u_seq;             /* voltages left */
-    long long seen_seq;          /* the loop's own */
-    long long seen_t_ns;         /* the loop's own: the instant of the sample it read last */
+    long long seen_seq;          /* the loop's own: the number of the sample it read last, */
+    double seen_x;               /* that sample, m, */
+    long long seen_t_ns;         /* and its instant */
     int stale, stale_limit;
     double u_actual;             /* the voltage the device is at, V (I/O thread -> loop) */
     long long u_actual_seq;      /* voltages posted so far */

@@ -134,8 +134,13 @@ int pz_ctrl_init(pz_ctrl *c, const pz_ctrl_params *p, double T, double x0, doubl
     c->u = clampd(u0, p->u_min, p->u_max);
     c->age = -1.0;
     c->x_pred = x0;
-    if (p->predict)
+    /* the model costs a matrix exponential (microseconds, in the loop's tick at enable):
+     * built only where there is a delay to predict over */
+    c->model_ready = 0;
+    if (p->predict && (c->ds_ticks > 0.0 || c->da_ticks > 0.0)) {
         model_init(c, c->u, 0);
+        c->model_ready = 1;
+    }
     c->h = 0.0;
     c->u_prev = c->u;
     c->h_prev = 0.0;
@@ -223,7 +228,7 @@ double pz_ctrl_step(pz_ctrl *c, double x, double xd, double xd1, double xd2)
         /* the sample against the reference at the sample's instant (what is reported) */
         double tau = -ds * T;
         e_sample = x - (xd + tau * (xd1 + 0.5 * tau * xd2));
-        if (p->predict) {
+        if (p->predict && c->model_ready) {
             /* the model, driven by the voltage applied over the tick that just ended, is
              * now at the instant this tick's voltage takes effect (it runs actuator_delay
              * ahead); the sample plus what the model moved since the sample's instant is
@@ -355,7 +360,7 @@ int pz_ctrl_retune(pz_ctrl *c, const pz_ctrl_params *p, double x, double xd)
     if (pz_ctrl_check(p, c->T) != PZ_OK || !isfinite(x) || !isfinite(xd))
         return PZ_EINVAL;
     int old_kind = c->p.kind;
-    int was_predicting = c->p.predict;
+    int was_ready = c->model_ready;
     double omega_old = c->p.filter_omega;
     set_params(c, p);
     if (p->filter_omega != omega_old) {
@@ -373,8 +378,12 @@ int pz_ctrl_retune(pz_ctrl *c, const pz_ctrl_params *p, double x, double xd)
         c->h = 0.0;
     /* the predictor's model takes the new parameters from its present state; turned on,
      * it starts at rest where the controller is */
-    if (p->predict)
-        model_init(c, c->u, was_predicting);
+    if (p->predict && (c->ds_ticks > 0.0 || c->da_ticks > 0.0)) {
+        model_init(c, c->u, was_ready);
+        c->model_ready = 1;
+    } else {
+        c->model_ready = 0;       /* not stepped from here: built afresh if wanted again */
+    }
     /* the series inverse starts from a voltage where the (new) curve is increasing */
     c->u_sol = clampd(c->u_sol, p->curve.u_min, p->curve.u_max);
     /* bumpless: the PI integrator takes the present voltage; the PID surface restarts */

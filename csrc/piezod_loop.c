@@ -68,13 +68,15 @@ int pz_sim_write(void *plant, double u)
 
 void pz_mailbox_post_at(pz_mailbox *mb, double x, long long t_ns)
 {
-    /* x and its instant go in before the sequence number that publishes them; the loop
-     * reads the number again after them and retries once if a post came in between.  A
-     * read between this function's stores can still pair the new x with the instant before
-     * it: that tick's age is then a sample period too long (never a wrong position) */
+    /* a sequence lock with one writer: the number is odd while x and its instant are being
+     * written, even (twice the samples posted) once they are; the loop takes a pair only
+     * between two equal even readings of it, so never a new x with an old instant */
+    long long s = __atomic_load_n(&mb->x_seq, __ATOMIC_RELAXED);
+    __atomic_store_n(&mb->x_seq, s + 1, __ATOMIC_RELAXED);
+    __atomic_thread_fence(__ATOMIC_RELEASE);
     __atomic_store(&mb->x, &x, __ATOMIC_RELAXED);
     __atomic_store_n(&mb->x_t_ns, t_ns, __ATOMIC_RELAXED);
-    __atomic_fetch_add(&mb->x_seq, 1, __ATOMIC_RELEASE);
+    __atomic_store_n(&mb->x_seq, s + 2, __ATOMIC_RELEASE);
 }
 
 void pz_mailbox_post(pz_mailbox *mb, double x)
@@ -109,23 +111,30 @@ int pz_mailbox_read(void *ctx, double *x)
     pz_mailbox *mb = ctx;
     if (__atomic_load_n(&mb->error, __ATOMIC_ACQUIRE) != 0)
         return PZ_BACKEND_ERROR;
-    long long s = 0, t = 0;
-    for (int tries = 0; tries < 2; tries++) {     /* bounded: the loop never waits */
-        s = __atomic_load_n(&mb->x_seq, __ATOMIC_ACQUIRE);
-        __atomic_load(&mb->x, x, __ATOMIC_RELAXED);
-        t = __atomic_load_n(&mb->x_t_ns, __ATOMIC_RELAXED);
+    /* two tries at most (the loop never waits): a post under way (odd number) or one that
+     * came in between leaves this tick the sample it had, as a tick without a new one */
+    for (int tries = 0; tries < 2; tries++) {
+        long long s = __atomic_load_n(&mb->x_seq, __ATOMIC_ACQUIRE);
+        if (s & 1)
+            continue;
+        double xv;
+        __atomic_load(&mb->x, &xv, __ATOMIC_RELAXED);
+        long long t = __atomic_load_n(&mb->x_t_ns, __ATOMIC_RELAXED);
         __atomic_thread_fence(__ATOMIC_ACQUIRE);
-        if (__atomic_load_n(&mb->x_seq, __ATOMIC_RELAXED) == s)
-            break;
+        if (__atomic_load_n(&mb->x_seq, __ATOMIC_RELAXED) != s)
+            continue;
+        if (s != mb->seen_seq) {
+            mb->seen_seq = s;
+            mb->seen_x = xv;
+            mb->seen_t_ns = t;
+            mb->stale = -1;                       /* counted back to 0 below */
+        }
+        break;
     }
-    mb->seen_t_ns = t;
-    if (s != mb->seen_seq) {
-        mb->seen_seq = s;
-        mb->stale = 0;
-    } else if (++mb->stale >= mb->stale_limit && mb->stale_limit > 0) {
+    *x = mb->seen_x;
+    if (++mb->stale >= mb->stale_limit && mb->stale_limit > 0)
         return PZ_BACKEND_STALE;
-    }
-    return s > 0 ? 0 : PZ_BACKEND_STALE;
+    return mb->seen_seq > 0 ? 0 : PZ_BACKEND_STALE;
 }
 
 void pz_mailbox_post_actual(pz_mailbox *mb, double u)
@@ -335,6 +344,7 @@ int pz_osc_step(pz_osc *o, const pz_osc_limits *lim, double T, double u, double 
     o->ms_u += a * (o->hu * o->hu - o->ms_u);
     o->ms_e += a * (o->he * o->he - o->ms_e);
     o->ms_r += a * (o->hr * o->hr - o->ms_r);
+    o->ms_e0 += a * (e * e - o->ms_e0);
     int trip = 0;
     if (lim->u_rms > 0.0 && lim->e_rms > 0.0) {
         int over = o->ms_u > lim->u_rms * lim->u_rms && o->ms_e > lim->e_rms * lim->e_rms &&
@@ -346,9 +356,12 @@ int pz_osc_step(pz_osc *o, const pz_osc_limits *lim, double T, double u, double 
         double span = OSC_RAIL * (u_hi - u_lo);
         int side = u >= u_hi - span ? 1 : (u <= u_lo + span ? -1 : 0);
         if (side != 0 && side != o->side) {
-            /* an arrival at the other end: a swing if within OSC_SWING_S of the last one */
+            /* an arrival at the other end: a swing if within OSC_SWING_S of the last one
+             * and the loop is not tracking (its error's RMS over e_rms, when that is set):
+             * a fast scan that follows its reference across the range is no fault */
             long long gap = o->ticks - o->side_tick;
-            o->swings = (o->side != 0 && gap * T <= OSC_SWING_S) ? o->swings + 1 : 0;
+            int astray = !(lim->e_rms > 0.0) || o->ms_e0 > lim->e_rms * lim->e_rms;
+            o->swings = (o->side != 0 && gap * T <= OSC_SWING_S && astray) ? o->swings + 1 : 0;
             o->side = side;
             o->side_tick = o->ticks;
         }
@@ -511,8 +524,11 @@ long long pz_loop_run(pz_loop *L)
             u = pz_bound(uc, L->u, L->env.u_min, L->env.u_max, L->env.slew * T, &cut_u);
             if (cut_u)
                 pz_ctrl_set_applied(L->ctrl, u);    /* the law knows what was applied */
-            if (pz_osc_step(&L->osc, &L->osc_lim, T, u, L->ctrl->e, xd, L->env.u_min,
-                            L->env.u_max)) {
+            /* the guard watches the closed loop: not the open-loop kind (excite) */
+            double lo = L->ctrl->p.u_min > L->env.u_min ? L->ctrl->p.u_min : L->env.u_min;
+            double hi = L->ctrl->p.u_max < L->env.u_max ? L->ctrl->p.u_max : L->env.u_max;
+            if (L->ctrl->p.kind != PZ_CTRL_OPEN &&
+                pz_osc_step(&L->osc, &L->osc_lim, T, u, L->ctrl->e, xd, lo, hi)) {
                 fault(L, PZ_FAULT_OSCILLATION);
                 u = L->u;                           /* from here the ramp to safe takes over */
             }

@@ -376,6 +376,10 @@ static void remember(pz_plant *pl)
 double pz_past_hermite(const double *xs, const double *vs, int head, double T, double age)
 {
     /* the interval [t - (n + 1) T, t - n T] that holds t - age T, and where in it */
+    if (!(age >= 0.0))
+        age = 0.0;                       /* and NaN */
+    if (age > PZ_MAX_DELAY)
+        age = PZ_MAX_DELAY;
     int n = (int)floor(age);
     if (n > PZ_MAX_DELAY)
         n = PZ_MAX_DELAY;

@@ -100,3 +100,12 @@ def test_checking_a_file_does_not_load_the_compiled_core():
             "assert 'piezod._core' not in sys.modules, 'the core was loaded'")
     r = python_c(code)            # from a neutral directory: the installed package, not the tree
     assert r.returncode == 0, r.stderr
+
+
+def test_a_simulated_delay_beyond_what_the_plant_models_is_refused_on_its_own_key():
+    # 100 ms at 1 kHz is 100 ticks; the plant models 64 (check-config and run agree)
+    [(line, key, msg)] = problems('[sim]\nsensor_delay = "0.1 s"\n'
+                                  '[controller]\nsensor_delay = "0 s"\nactuator_delay = "0 s"\n')
+    assert (line, key) == (2, "sim.sensor_delay") and "100 ticks at 1000 Hz" in msg
+    [(line, key, msg)] = problems('[daemon]\nrate = "10 kHz"\n[sim]\nactuator_delay = "7 ms"\n')
+    assert key == "sim.actuator_delay" and "at most 64 ticks (6.4 ms" in msg

@@ -262,3 +262,38 @@ def test_a_disable_right_after_an_enable_is_not_lost():
             assert loop.state == "idle"
     finally:
         loop.shutdown()
+
+
+def _swings(loop, seconds=3.0):
+    """Play a 2 Hz sine whose open-loop voltage swings within 5 % of both ends of 0-150 V,
+    and say whether the loop is in fault after it (the oscillation guard's rail test)."""
+    curve = load_preset("pk4fyc2").plant.curve
+    lo, hi = core.curve_eval(curve, 3.0), core.curve_eval(curve, 147.0)
+    t = np.arange(int(seconds * RATE)) / RATE
+    w = 2 * np.pi * 2.0
+    mid, amp = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    x = mid - amp * np.cos(w * t)
+    v, a = amp * w * np.sin(w * t), amp * w * w * np.cos(w * t)
+    assert loop.queue(x, v, a, loop.tick + 20, 9)
+    until(lambda: loop.progress()[2] == 9 or loop.state == "fault", timeout=seconds + 10,
+          what="the sweep's end or a fault")
+    return loop.state == "fault"
+
+
+@pytest.mark.parametrize("kind,e_rms,faults", [("open", 0.0, False), ("smcpe-pid", 0.0, True)])
+def test_the_rail_swing_test_spares_open_loop(kind, e_rms, faults):
+    """The guard's rail-to-rail test never runs in open loop (excite runs the open kind with
+    the loop enabled: a stepped sine swings rail to rail); the same swings in closed loop
+    fault it (e_rms 0: every swing counts; with the error limit the test in
+    test_oscillation_guard.py shows a tracked swing does not)."""
+    loop = sim_loop(env=Envelope(x_min=0.0, x_max=40e-6, v_max=1e-3), gains=default_gains(kind),
+                    x0=core.curve_eval(load_preset("pk4fyc2").plant.curve, 3.0), osc_e_rms=e_rms)
+    loop.start()
+    try:
+        loop.enable()
+        until(lambda: loop.state == "running", what="running")
+        assert _swings(loop) is faults, loop.fault
+        if faults:
+            assert "oscillat" in loop.fault
+    finally:
+        loop.shutdown()

@@ -195,3 +195,24 @@ def test_interrupted_excitation_disables_the_output(tmp_path):
         assert not (tmp_path / "x.npz").exists()
     finally:
         stop_daemon(proc)
+
+
+def test_an_excitation_cut_short_writes_no_record_and_fails(tmp_path):
+    """An excitation another client aborts (or a fault cuts) is an error, not a short
+    record written as if it had run."""
+    proc = start_sim_daemon(tmp_path, *ID_LIMITS)
+    try:
+        ex = piezod_popen("excite", "--signal", "sine", "--out", tmp_path / "x.npz",
+                          "--runtime-dir", tmp_path)
+        with Client(runtime_dir=tmp_path) as c:
+            deadline = time.monotonic() + 20
+            while not (c.status()["trajectory"] and c.status()["voltage"] > 20.0):
+                assert time.monotonic() < deadline, "the excitation did not start"
+                time.sleep(0.05)
+            c.abort()
+            assert ex.wait(30) == 2
+        err = ex.stderr.read()
+        assert "the excitation was cancelled after" in err and "no record written" in err, err
+        assert not (tmp_path / "x.npz").exists()
+    finally:
+        stop_daemon(proc)

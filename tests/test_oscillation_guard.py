@@ -59,5 +59,13 @@ def test_rail_to_rail_swings_are_counted_and_a_slow_excursion_is_not():
     z2 = np.zeros_like(u_slow)
     assert core.oscillation_trip(u_slow, z2, z2, rate, 0.0, 0.0, lc.osc_time, lc.osc_swings,
                                  0.0, 150.0) is None
+    # with an error limit, only swings while the error is large count: a scan that tracks
+    # (10 nm) is no fault, one 0.5 um off is
+    small, large = np.full_like(u, 10e-9), np.full_like(u, 0.5e-6)
+    assert core.oscillation_trip(u, small, zero, rate, 0.0, lc.osc_e_rms, lc.osc_time,
+                                 lc.osc_swings, 0.0, 150.0) is None
+    i = core.oscillation_trip(u, large, zero, rate, 0.0, lc.osc_e_rms, lc.osc_time,
+                              lc.osc_swings, 0.0, 150.0)
+    assert i is not None and i / rate == pytest.approx(0.4, abs=2e-3)
     # limits 0: off
     assert core.oscillation_trip(u, zero, zero, rate, 0.0, 0.0, lc.osc_time, 0, 0.0, 150.0) is None

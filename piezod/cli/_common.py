@@ -67,15 +67,23 @@ def delay(flag: str):
                     f"{flag} takes ticks (a bare number, e.g. 1.8) or a time (e.g. '4.6 ms'): "
                     f"{e}") from None
         if not (math.isfinite(v) and v >= 0):
-            raise argparse.ArgumentTypeError(f"{flag} must be >= 0, got {text!r}")
+            raise argparse.ArgumentTypeError(f"{flag} must be a finite number >= 0, got {text!r}")
         return v, unit
     return conv
 
 
-def ticks_at(value: tuple[float, str], rate: float) -> float:
-    """A `delay` in ticks at `rate` (Hz)."""
+def ticks_at(value: tuple[float, str], rate: float, flag: str = "") -> float:
+    """A `delay` in ticks at `rate` (Hz); CliError beyond what the plant models."""
+    from piezod.params import MAX_DELAY_TICKS
+
     v, unit = value
-    return v * rate if unit == "s" else v
+    ticks = v * rate if unit == "s" else v
+    if ticks > MAX_DELAY_TICKS:
+        said = f"{v * 1e3:g} ms is {ticks:.4g} ticks at {rate:g} Hz" if unit == "s" else \
+            f"{ticks:g} ticks"
+        raise CliError(f"{flag or 'the delay'}: {said}; the plant models at most "
+                       f"{MAX_DELAY_TICKS} ticks")
+    return ticks
 
 
 def metres(text: str) -> float:

@@ -32,8 +32,8 @@ def _cmd_simulate(a: argparse.Namespace) -> int:
         cp = cp.with_(eta=a.eta)
     opts = PlantOptions(noise_rms=a.noise, delay_ticks=a.delay, dac_lsb=a.dac_lsb,
                         sensor_lsb=a.sensor_lsb,
-                        actuator_delay=ticks_at(a.actuator_delay, a.rate),
-                        sensor_delay=ticks_at(a.sensor_delay, a.rate))
+                        actuator_delay=ticks_at(a.actuator_delay, a.rate, "--actuator-delay"),
+                        sensor_delay=ticks_at(a.sensor_delay, a.rate, "--sensor-delay"))
     r = simulate(preset, cp, a.reference, a.rate, seed=a.seed, options=opts,
                  predictor=not a.no_predictor)
     m = r.metrics
@@ -80,8 +80,8 @@ def _cmd_experiments(a: argparse.Namespace) -> int:
 
     from piezod.params import PlantOptions
 
-    opts = PlantOptions(delay_ticks=a.delay, actuator_delay=ticks_at(a.actuator_delay, a.rate),
-                        sensor_delay=ticks_at(a.sensor_delay, a.rate))
+    opts = PlantOptions(delay_ticks=a.delay, actuator_delay=ticks_at(a.actuator_delay, a.rate, "--actuator-delay"),
+                        sensor_delay=ticks_at(a.sensor_delay, a.rate, "--sensor-delay"))
     opts.validate()
     rows = run_experiments(plant=a.plant, rate=a.rate, noise=a.noise, seed=a.seed,
                            plot_dir=a.plot_dir, options=opts, predictor=not a.no_predictor)
@@ -106,8 +106,8 @@ def _cmd_robustness(a: argparse.Namespace) -> int:
         default_gains(a.controller, link=a.gains == "link")
     if a.no_predictor:
         cp = cp.with_(predictor=False)
-    r = robustness(preset, cp, a.rate, ticks_at(a.sensor_delay, a.rate),
-                   ticks_at(a.actuator_delay, a.rate), noise=a.noise)
+    r = robustness(preset, cp, a.rate, ticks_at(a.sensor_delay, a.rate, "--sensor-delay"),
+                   ticks_at(a.actuator_delay, a.rate, "--actuator-delay"), noise=a.noise)
     print(json.dumps(r) if a.json else format_robustness(r))
     return 0
 
@@ -255,11 +255,13 @@ def _add_robustness(sub) -> None:
                    help="the default gains, or those the daemon takes on apt (default)")
     r.add_argument("--rate", type=positive(float, "--rate"), default=558.0,
                    help="loop rate, Hz (default: apt's default at a 1 ms latency timer)")
-    r.add_argument("--sensor-delay", type=delay("--sensor-delay"), default=(1.47, "ticks"),
-                   metavar="D", help="age of each sample: ticks or a time (default 1.47 ticks, "
-                                     "measured on the emulator at 558 Hz: piezod bench apt)")
-    r.add_argument("--actuator-delay", type=delay("--actuator-delay"), default=(0.68, "ticks"),
-                   metavar="D", help="ticks or a time (default 0.68 ticks, as measured)")
+    r.add_argument("--sensor-delay", type=delay("--sensor-delay"), default=(2.63e-3, "s"),
+                   metavar="D", help="age of each sample: ticks or a time (default 2.63 ms, "
+                                     "1.47 ticks at 558 Hz, measured on the emulator: "
+                                     "piezod bench apt)")
+    r.add_argument("--actuator-delay", type=delay("--actuator-delay"), default=(1.22e-3, "s"),
+                   metavar="D", help="ticks or a time (default 1.22 ms, 0.68 ticks at 558 Hz, "
+                                     "as measured)")
     r.add_argument("--noise", type=nonneg("metres", "m"), default=2e-9, help="sensor noise, m RMS")
     r.add_argument("--no-predictor", action="store_true")
     r.add_argument("--json", action="store_true")

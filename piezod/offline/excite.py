@@ -6,9 +6,14 @@ from __future__ import annotations
 from typing import Callable
 
 from piezod.client import Client, DaemonTimeout
+from piezod.errors import PiezodError
 from piezod.offline.identify import Record
 
-__all__ = ["excite_daemon"]
+__all__ = ["ExciteError", "excite_daemon"]
+
+
+class ExciteError(PiezodError):
+    """The excitation did not run to its end (cancelled, or the loop faulted)."""
 
 
 def excite_daemon(c: Client, signal: str, settle: float = 1.0,
@@ -21,14 +26,19 @@ def excite_daemon(c: Client, signal: str, settle: float = 1.0,
     sub = c.subscribe(timeout=max(2.0, c.timeout))
     try:
         info = c.call("excite", {"signal": signal, "settle": settle})
-        data, f, _, gaps = c.collect(sub, info["id"], info["samples"], info["duration"], 30.0,
-                                     say, signal)
+        data, f, state, gaps = c.collect(sub, info["id"], info["samples"], info["duration"],
+                                         30.0, say, signal)
     except KeyboardInterrupt:
         c.disable()                       # ramps the output to the safe voltage
         say("interrupted: output disabled, ramping down")
         raise
     finally:
         sub.close()
+    if state != "done" or len(data) < info["samples"]:
+        st = c.status()
+        why = f" (the loop is in fault: {st['fault']})" if st.get("fault") else ""
+        raise ExciteError(f"the excitation was {state} after {len(data)} of {info['samples']} "
+                          f"samples{why}: no record written")
     if gaps:
         raise DaemonTimeout(f"telemetry lost {gaps} samples: the record would have a hole "
                             f"(is the machine overloaded?)")

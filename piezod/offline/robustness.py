@@ -76,7 +76,9 @@ def robustness(preset: Preset, cp: ControllerParams, rate: float, sensor_delay: 
                actuator_delay: float, noise: float = 2e-9) -> dict[str, Any]:
     """The table and margins of gains `cp` at `rate` (Hz) with the link's sensor and
     actuator delays (ticks), told to the controller.  Rows: label, true_iae (m s),
-    true_max_abs (m), du_rms (V), stable; margins: delay_margin (ticks), gain_margin (1)."""
+    true_max_abs (m), du_rms (V), stable, guard_trip (s or None); margins: delay_margin
+    (ticks), gain_margin (1), None when the nominal plant is already unstable (rows[0])
+    or when stable over the whole grid (delay_grid_max, gain_grid_max)."""
     cp = cp.with_(sensor_delay=sensor_delay / rate, actuator_delay=actuator_delay / rate)
     opts = PlantOptions(sensor_delay=sensor_delay, actuator_delay=actuator_delay)
     rows = []
@@ -96,6 +98,8 @@ def robustness(preset: Preset, cp: ControllerParams, rate: float, sensor_delay: 
         return _run(preset, pl, cp, rate, opts, noise)["du_rms"] >= CHATTER_LIMIT
 
     dm, gm = _first(DELAY_GRID, late), _first(GAIN_GRID, strong)
+    if not rows[0]["stable"]:
+        dm = gm = None                   # no margin to speak of: it is unstable as it is
     return {"rate": rate, "sensor_delay": sensor_delay, "actuator_delay": actuator_delay,
             "noise": noise, "controller": cp.to_dict(), "rows": rows,
             "delay_margin": dm, "gain_margin": gm,
@@ -107,7 +111,7 @@ def format_robustness(r: dict[str, Any]) -> str:
     out = [f"{c['kind']} (lambda1 {c['lambda1']:g} 1/s, lambda2 {c['lambda2']:g} 1/s^2, eta "
            f"{c['eta']:g} V, filter {c['filter_hz']:g} Hz, predictor "
            f"{'on' if c['predictor'] else 'off'}) at {r['rate']:g} Hz, delays sensor "
-           f"{r['sensor_delay']:g} + actuator {r['actuator_delay']:g} ticks, noise "
+           f"{r['sensor_delay']:.3g} + actuator {r['actuator_delay']:.3g} ticks, noise "
            f"{r['noise']:g} m RMS; the paper's sine, true error",
            f"{'plant':12s} {'IAE (m s)':>11s} {'max |e| (nm)':>13s} {'du RMS (V)':>11s}  stable"
            f"  guard"]
@@ -118,6 +122,10 @@ def format_robustness(r: dict[str, Any]) -> str:
                    + ("  -" if g is None else f"  trips at {g:.2f} s"))
     dm = r["delay_margin"]
     gm = r["gain_margin"]
+    if not r["rows"][0]["stable"]:
+        out.append("no margins: the loop is not stable on the nominal plant")
+        out.append(f"(stable: the command's RMS step per tick under {CHATTER_LIMIT:g} V)")
+        return "\n".join(out)
     out.append("delay margin: " + (f"+{dm:g} ticks ({dm / r['rate'] * 1e3:.2f} ms) of unmodelled "
                                    f"sensor delay" if dm is not None else
                                    f"more than +{r['delay_grid_max']:g} ticks"))

@@ -269,12 +269,29 @@ def check_sensor_range(cfg: Config, add: Add, bad: set[str]) -> None:
             f"({safe['sensor_min'] * 1e6:g} .. {safe['sensor_max'] * 1e6:g} um)")
 
 
+def check_sim_delays(cfg: Config, add: Add, bad: set[str]) -> None:
+    """The simulated plant models at most MAX_DELAY_TICKS of each delay at the loop rate."""
+    from piezod.params import MAX_DELAY_TICKS
+
+    rate = cfg.values["daemon"]["rate"]
+    for key in ("sensor_delay", "actuator_delay"):
+        v = cfg.values["sim"][key]
+        if f"sim.{key}" in bad or not (isinstance(rate, float) and rate > 0):
+            continue
+        if v * rate > MAX_DELAY_TICKS:
+            add(("sim", key), f"{v * 1e3:g} ms is {v * rate:.4g} ticks at {rate:g} Hz; the "
+                              f"simulated plant models at most {MAX_DELAY_TICKS} ticks "
+                              f"({MAX_DELAY_TICKS / rate * 1e3:.4g} ms at this rate)")
+            bad.add(f"sim.{key}")           # the controller's check would repeat it
+
+
 # ---------------------------------------------------------------- controller
 
 def check_controller(cfg: Config, add: Add, bad: set[str]) -> None:
     """The gains the controller would run with are valid at the loop rate (the kinds and
     bounds are ControllerParams.check_rate's, not restated here)."""
-    if not _controller_ready(cfg, bad):
+    if not _controller_ready(cfg, bad) or any(k.startswith("sim.") and k.endswith("_delay")
+                                               for k in bad):
         return
     try:
         controller_params(cfg).check_rate(cfg.values["daemon"]["rate"])
@@ -363,5 +380,6 @@ _CHECKS_BEFORE_PRESETS: tuple[Check, ...] = (
     check_apt_devices, check_rate_vs_backend, check_spin, check_keep_awake)
 _CHECKS_AFTER_PRESETS: tuple[Check, ...] = (
     check_voltage_limits, check_safe_voltage, check_drive_range, check_position_reach,
-    check_position_order, check_sensor_range, check_controller, check_endpoint_addresses,
+    check_position_order, check_sensor_range, check_sim_delays, check_controller,
+    check_endpoint_addresses,
     check_curve_files, check_endpoint_collision, check_rate_finite)

@@ -76,11 +76,13 @@ SCHEMA: dict[str, dict[str, Opt]] = {
                                             "voltage takes effect (a Smith predictor over the "
                                             "nominal model; docs/controller.md)"),
         "sensor_delay": Opt("s", None, 0.0, 1.0, help="age of each sample when the law uses it; "
-                                                     "default: each sample's own, measured (apt), "
-                                                     "0 (sim)"),
+                                                     "default: each sample's own, measured (apt; "
+                                                     "setting it turns the measurement off), "
+                                                     "[sim] sensor_delay (sim)"),
         "actuator_delay": Opt("s", None, 0.0, 1.0, help="from a tick to the instant its voltage "
                                                        "reaches the actuator; default: the link's "
-                                                       "estimate (apt), 0 (sim)"),
+                                                       "estimate (apt), [sim] actuator_delay "
+                                                       "(sim)"),
     },
     "limits": {
         "u_min": Opt("V", _E.u_min, 0.0, 150.0),
