@@ -31,13 +31,7 @@ def test_closed_loop_trajectory_matches_python(pk4, kind, ref, delay, isa):
     pct = pyref.PyController(cp, pk4.model, rate, xd[0], ppl.u)
     out = pyref.run(ppl, pct, xd, xd1, xd2)
     # positions to 1 pm, voltages to 1 uV over 3000 ticks of noisy closed loop
-    np.testing.assert_allclose(tr.x, out["x"], rtol=0, atol=1e-12)
-    np.testing.assert_allclose(tr.x_true, out["x_true"], rtol=0, atol=1e-12)
-    np.testing.assert_allclose(tr.u, out["u"], rtol=0, atol=1e-6)
-    np.testing.assert_allclose(tr.e, out["e"], rtol=0, atol=1e-12)
-    np.testing.assert_allclose(tr.h, out["h"], rtol=0, atol=1e-12)
-    np.testing.assert_allclose(tr.s, out["s"], rtol=0, atol=1e-9)
-    np.testing.assert_allclose(tr.p_est, out["p_est"], rtol=1e-6, atol=1e-9)
+    _assert_traces_agree(tr, out)
     # the plant draws its noise 64 samples ahead (3000 is not a multiple): the stream goes
     # on where the run stopped
     assert pl.measure() == pytest.approx(ppl.measure(), abs=1e-12)
@@ -74,7 +68,7 @@ def _closed_loop_pair(model_preset, kind, ref, delays, predictor, isa="auto", n=
 
 
 def _assert_traces_agree(tr, out):
-    # the tolerances of the undelayed comparison above
+    """C and pyref agree: positions to 1 pm, voltages to 1 uV, s to 1 nm/s, p_est to 1e-6."""
     np.testing.assert_allclose(tr.x, out["x"], rtol=0, atol=1e-12)
     np.testing.assert_allclose(tr.x_true, out["x_true"], rtol=0, atol=1e-12)
     np.testing.assert_allclose(tr.u, out["u"], rtol=0, atol=1e-6)
