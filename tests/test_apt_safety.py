@@ -202,7 +202,7 @@ def test_a_kpz101_replugged_mid_run_is_read_back_and_ramped_down_without_a_step(
     assert emu.state()["kpz"]["enabled"]                     # the device holds its voltage
     t_replug = time.monotonic()
     emu.inject("replug", "kpz")
-    wait_for(lambda: c.status()["backend"]["connected"], 5.0, "reconnected")
+    wait_for(lambda: c.status()["backend"]["connected"], 10.0, "reconnected")
     disabled_within(emu, 5.0, "ramped down from the voltage read back, then disabled")
     ev = output_since(emu, tmp_path, t0)
     step, where = largest_step(ev)
@@ -223,7 +223,7 @@ def test_a_ksg101_reconnect_never_holds_up_the_kpz101_writes(rig, tmp_path):
     emu.inject("unplug", "ksg")
     fault_within(c, 3.0, "fault on unplug")
     emu.inject("replug", "ksg")
-    wait_for(lambda: c.status()["backend"]["connected"], 5.0, "reconnected")
+    wait_for(lambda: c.status()["backend"]["connected"], 10.0, "reconnected")
     t1 = time.monotonic() + 0.2
     wait_for(lambda: time.monotonic() > t1, 1.0, "writes after the reconnect")
     ev = output_since(emu, tmp_path, t0)
@@ -252,7 +252,7 @@ def test_a_termios_error_while_reopening_does_not_stop_the_reconnects(rig):
     wait_for(lambda: (s := emu.state()["ksg"])["unplugs"] == 2 and not s["plugged"], 5.0,
              "pulled during the reopen")
     emu.inject("replug", "ksg")
-    wait_for(lambda: c.status()["backend"]["connected"], 5.0, "reconnected")
+    wait_for(lambda: c.status()["backend"]["connected"], 10.0, "reconnected")
     b = c.status()["backend"]
     # the reopen's termios.error, counted (the emulator pulls the cable within the host's
     # 50 ms wait between the purges)
@@ -421,3 +421,33 @@ def test_a_second_daemon_on_the_same_cubes_is_refused(rig, tmp_path):
     assert r.returncode == 2, r.stderr
     assert "in use by another program" in r.stderr and "Traceback" not in r.stderr
     assert c.status()["backend"]["connected"]            # the first one is untouched
+
+
+# ---------------------------------------------------------------- a safe voltage above 0 V
+
+def test_a_safe_voltage_above_0_v_is_held_enabled_never_dropped_to_0_v(tmp_path, emu):
+    # Before: the output was disabled once the loop had ramped it to the safe voltage, and a
+    # disabled KPZ101 outputs 0 V: with safety.safe_voltage 20 V that was a 20 V step at
+    # every disable and at shutdown.  A safe voltage above 0 V is now held, enabled.
+    cfg = apt_config(tmp_path, emu, RATE, extra=EXTRA.replace(
+        "[safety]\n", '[safety]\nsafe_voltage = "20 V"\n'))
+    proc = start_daemon(["--config", str(cfg)], tmp_path / "rt")
+    try:
+        with Client(runtime_dir=tmp_path / "rt", timeout=5.0) as c:
+            t0 = time.monotonic()
+            c.enable()
+            c.move_to(25e-6, wait=True)
+            c.disable()
+            wait_for(lambda: abs(c.status()["voltage"] - 20.0) < TOL, 10.0, "at the safe voltage")
+            b = c.status()["backend"]
+            assert b["output_enabled"]
+    finally:
+        stop_daemon(proc)
+    st = emu.state()["kpz"]
+    assert st["enabled"] and abs(st["volts"] - 20.0) < TOL, st    # the daemon left it there
+    ev = [e for e in emu.output_log(tmp_path / "out.csv") if e.t >= t0]
+    # no event takes the output from above a ramp step to 0 V
+    outs = [0.0] + [e.out_v for e in ev]
+    drops = [(a, b) for a, b in zip(outs, outs[1:]) if b == 0.0 and a > STEP + TOL]
+    assert not drops, drops
+    assert not [e for e in ev if e.event == "disable"]

@@ -199,8 +199,10 @@ def test_a_piezod_error_is_one_line_and_status_2(monkeypatch, capsys):
     assert "daemon.rate" in err[0] and "daemon.bogus" in err[1]
 
 
-def test_safe_off_ramps_to_the_configured_safe_voltage_then_disables(tmp_path):
-    # the daemon's shutdown leaves the output at safety.safe_voltage, disabled: so does safe-off
+def test_safe_off_ramps_to_the_configured_safe_voltage_and_holds_it_there(tmp_path):
+    # the daemon's shutdown leaves the output at safety.safe_voltage, enabled when that is
+    # above 0 V (a disabled KPZ101 outputs 0 V: disabling there would step it): so does
+    # safe-off
     import time
 
     from piezod.hw.apt.connect import make_link
@@ -222,10 +224,10 @@ def test_safe_off_ramps_to_the_configured_safe_voltage_then_disables(tmp_path):
         t0 = time.monotonic()
         r = piezod("safe-off", "--config", str(cfg))
         took = time.monotonic() - t0
-        assert "output 20.000 V, disabled" in r.stdout
+        assert "output 20.000 V, enabled (the safe voltage" in r.stdout
         assert took > 60.0 / 100.0           # ramped at 100 V/s, not set at once
         kpz = kpz101()
-        assert abs(kpz.read_volts() - 20.0) < 0.01 and not kpz.status().has("enabled")
+        assert abs(kpz.read_volts() - 20.0) < 0.01 and kpz.status().has("enabled")
         kpz.link.close()
     finally:
         emu.close()

@@ -120,8 +120,9 @@ def _ramp(kpz, u: float, target: float, rate: float) -> None:
 
 def _cmd_safe_off(a: argparse.Namespace) -> int:
     """The unit's ExecStopPost= backstop: the output ramped down to the configured safe voltage
-    (never up to it: it is disabled next) and disabled, as the daemon leaves it, even after a
-    crash (the daemon is gone, so the port is free)."""
+    (never up to it) and, if that is 0 V, disabled, as the daemon leaves it, even after a
+    crash (the daemon is gone, so the port is free).  A safe voltage above 0 V is left
+    enabled: a disabled KPZ101 outputs 0 V, so disabling it there would step it."""
     from piezod.daemon.config import load_config, parse_config
 
     cfg = load_config(a.config) if a.config else parse_config("", "<defaults>")
@@ -139,12 +140,15 @@ def _cmd_safe_off(a: argparse.Namespace) -> int:
         target = min(u, safe)               # down to the safe voltage, never up to it
         _ramp(kpz, u, target, cfg.get("safety.ramp_rate"))
         kpz.link.send(kpz.set_volts_bytes(target))
-        kpz.enable(False)
+        off = target <= 1e-6 or not kpz.status().has("enabled")
+        if off:
+            kpz.enable(False)
         left = kpz.read_volts()
         kpz.link.close()
     except AptDeviceError as exc:
         raise CliError(f"safe-off: {exc}") from None
-    print(f"piezod: safe-off: KPZ101 at {spec}: output {left:.3f} V, disabled")
+    state = "disabled" if off else "enabled (the safe voltage; disabling would step it to 0 V)"
+    print(f"piezod: safe-off: KPZ101 at {spec}: output {left:.3f} V, {state}")
     return 0
 
 
@@ -180,8 +184,8 @@ def _add_check_config(sub) -> None:
 
 
 def _add_safe_off(sub) -> None:
-    so = sub.add_parser("safe-off", help="ramp the output to the configured safety.safe_voltage "
-                        "and disable it (backstop)")
+    so = sub.add_parser("safe-off", help="ramp the output down to the configured "
+                        "safety.safe_voltage, and disable it there if that is 0 V (backstop)")
     so.add_argument("--config", metavar="FILE")
     so.set_defaults(func=_cmd_safe_off)
 

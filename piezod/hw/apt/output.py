@@ -1,7 +1,9 @@
 """When the KPZ101's high-voltage output is enabled, and what it is at.
 
 The output is enabled when the loop starts running (never while faulted), and disabled when
-the loop, not running, has brought it to the safe voltage.  After every write and every
+the loop, not running, has brought it to the safe voltage, if that is 0 V: a disabled KPZ101
+outputs 0 V, so disabling it at a safe voltage above 0 would step it there.  Such a safe
+voltage is held with the output enabled (idle, fault, and after the daemon has stopped).  After every write and every
 enable or disable, `post(u)` gets the voltage the output is now at (V): the voltage written
 with the output enabled; 0 V with it disabled (a disabled KPZ101 outputs 0 V whatever voltage
 is set, as the emulator models it; docs/apt.md).  The backend posts it to the loop
@@ -79,7 +81,7 @@ class HvOutput:
             u = min(max(u, self.volts - step), self.volts + step)
             kpz.link.send(kpz.set_volts_bytes(u))
             self._at(u if self.on else 0.0)
-        if self.on and not running and self.volts <= self.safe_u + 1e-6:
+        if self.on and not running and self.volts <= min(self.safe_u, 0.0) + 1e-6:
             kpz.enable(False)
             self.on = False
             self._at(0.0)
@@ -89,8 +91,9 @@ class HvOutput:
                   sleep: Callable[[float], None] = time.sleep) -> None:
         """Without the loop (stopped, never started, or its I/O thread dead): from the
         voltage last written down to the safe voltage at `rate` (V/s), a step every `period`
-        (s), then disabled.  Blocks for as long as the ramp takes (nothing to ramp when the
-        loop has brought it there)."""
+        (s), then disabled if that is 0 V (else held there, enabled: disabling would step it
+        to 0 V).  Blocks for as long as the ramp takes (nothing to ramp when the loop has
+        brought it there)."""
         if self.on:
             u = self.volts
             step = rate * period                                          # V
@@ -99,6 +102,8 @@ class HvOutput:
                 kpz.link.send(kpz.set_volts_bytes(self.clip(u)))
                 self._at(u)
                 sleep(period)
+            if self.safe_u > 1e-6:
+                return                   # held at the safe voltage, enabled
         kpz.enable(False)
         self.on = False
         self._at(0.0)
