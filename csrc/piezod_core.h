@@ -133,6 +133,9 @@ double pz_plant_quantize(const pz_plant *pl, double u); /* what the DAC makes of
  * derivatives vs, per s) in a ring of PZ_MAX_DELAY + 2 whose newest is at head: cubic
  * Hermite between the two ticks around it; T the tick, s.  age in [0, PZ_MAX_DELAY]. */
 double pz_past_hermite(const double *xs, const double *vs, int head, double T, double age);
+/* The plant's present x, v into its ring of past ticks (pz_plant_step does it when
+ * sensor_delay > 0; the controller's predictor, for its model, always) */
+void pz_plant_remember(pz_plant *pl);
 void pz_plant_step(pz_plant *pl, double u_cmd);          /* one tick with u_cmd held */
 
 /* ---- controllers (paper 2.3) ---- */
@@ -178,7 +181,7 @@ typedef struct {
                                           delta/lambda2 (m s); divisions off the tick */
     int flags;               /* PZ_FLAG_* of the last step */
     /* the predictor: the nominal model driven by the voltages applied, run actuator_delay
-     * ahead of the ticks, and its past positions (ring, newest at model_head) */
+     * ahead of the ticks, with its past positions (model.past_x, newest at past_head) */
     pz_plant model;
     double ds_ticks, da_ticks;   /* the delays in ticks, from p */
     int model_ready;             /* the model is built (predict, with a delay in p) */
@@ -328,8 +331,6 @@ typedef struct {
     long long id;
 } pz_traj;
 
-
-
 /* The oscillation guard, run on each closed-loop tick by the loop: it trips when, for
  * lim.time s in a row, the output above 5 Hz (first-order high-pass) has an RMS over lim.u_rms
  * and the error above 5 Hz (second-order high-pass: a slow tracking error is no oscillation)
@@ -348,7 +349,7 @@ typedef struct {
 
 typedef struct {
     int primed;                  /* 0 after a reset: the next step takes its inputs as the last */
-    double u_last, e_last, r_last, e1_last, r1_last;   /* V, m */
+    double u_last, e_last, r_last;   /* last tick's output (V), error and setpoint (m) */
     double hu, he1, he, hr1, hr; /* the high-passed output (V), error and setpoint (m): first
                                     stage (1) and second */
     double ms_u, ms_e, ms_r;     /* their mean squares, V^2, m^2 */
@@ -363,6 +364,9 @@ void pz_osc_reset(pz_osc *o);
  * u_hi] the output range (V): 1 when the guard trips, else 0. */
 int pz_osc_step(pz_osc *o, const pz_osc_limits *lim, double T, double u, double e, double xd,
                 double u_lo, double u_hi);
+/* The same over a recorded run of n ticks from a reset: the first tick it trips at, or -1 */
+long pz_osc_run(const pz_osc_limits *lim, double T, const double *u, const double *e,
+                const double *xd, long n, double u_lo, double u_hi);
 
 typedef struct {
     /* configuration, set before pz_loop_run */
@@ -379,7 +383,7 @@ typedef struct {
     int measured_age;            /* 1: each sample's age, from backend.sample_time, is the
                                     controller's sensor delay for its tick */
     pz_osc_limits osc_lim;       /* the oscillation guard (PZ_FAULT_OSCILLATION) in closed
-                                    loop, over the envelope's output range */
+                                    loop (pz_osc_step) */
     pz_osc osc;
     pz_backend backend;
     pz_ctrl *ctrl;

@@ -97,7 +97,7 @@ static void model_init(pz_ctrl *c, double u0, int keep)
         memcpy(past_x, m->past_x, sizeof past_x);
         memcpy(past_v, m->past_v, sizeof past_v);
     }
-    pz_plant_init(m, &mp, c->T, keep ? u : u0, 0);
+    pz_plant_init(m, &mp, c->T, keep ? u : u0, 0);   /* at rest, its past that rest */
     if (keep) {                   /* its states and its past go on: a retune is bumpless */
         m->x = x;
         m->v = v;
@@ -105,12 +105,6 @@ static void model_init(pz_ctrl *c, double u0, int keep)
         memcpy(m->past_x, past_x, sizeof past_x);
         memcpy(m->past_v, past_v, sizeof past_v);
         m->past_head = head;
-    } else {
-        for (int i = 0; i <= PZ_MAX_DELAY + 1; i++) {
-            m->past_x[i] = m->x;
-            m->past_v[i] = 0.0;
-        }
-        m->past_head = 0;
     }
 }
 
@@ -223,8 +217,9 @@ double pz_ctrl_step(pz_ctrl *c, double x, double xd, double xd1, double xd2)
         x = c->fx.z[0];   /* never feed NaN into the states; the loop owner faults on it */
     double ds = c->age >= 0.0 ? c->age : c->ds_ticks;    /* this sample's age, ticks */
     c->age = -1.0;
+    const int delayed = ds > 0.0 || c->da_ticks > 0.0 || c->ds_ticks > 0.0;
     double e_sample = 0.0;
-    if (ds > 0.0 || c->da_ticks > 0.0 || c->ds_ticks > 0.0) {
+    if (delayed) {
         /* the sample against the reference at the sample's instant (what is reported) */
         double tau = -ds * T;
         e_sample = x - (xd + tau * (xd1 + 0.5 * tau * xd2));
@@ -233,15 +228,11 @@ double pz_ctrl_step(pz_ctrl *c, double x, double xd, double xd1, double xd2)
              * now at the instant this tick's voltage takes effect (it runs actuator_delay
              * ahead); the sample plus what the model moved since the sample's instant is
              * the position predicted there */
-            pz_plant_step(&c->model, c->u);
             pz_plant *m = &c->model;
-            m->past_head = m->past_head == PZ_MAX_DELAY + 1 ? 0 : m->past_head + 1;
-            m->past_x[m->past_head] = m->x;
-            m->past_v[m->past_head] = m->v;
-            double d = ds + c->da_ticks;
-            if (d > PZ_MAX_DELAY)
-                d = PZ_MAX_DELAY;
-            x += m->x - pz_past_hermite(m->past_x, m->past_v, m->past_head, T, d);
+            pz_plant_step(m, c->u);
+            pz_plant_remember(m);
+            /* (pz_past_hermite keeps the age within its ring) */
+            x += m->x - pz_past_hermite(m->past_x, m->past_v, m->past_head, T, ds + c->da_ticks);
             /* and the reference at that instant */
             double ta = c->da_ticks * T;
             xd += ta * (xd1 + 0.5 * ta * xd2);
@@ -260,7 +251,7 @@ double pz_ctrl_step(pz_ctrl *c, double x, double xd, double xd1, double xd2)
     const double e = x - xd;          /* eq. (5), raw position: no filter lag in e */
     const double e1 = xf1 - xd1;
     /* reported: with a delay, the sample against the reference at its own instant */
-    c->e = (ds > 0.0 || c->da_ticks > 0.0 || c->ds_ticks > 0.0) ? e_sample : e;
+    c->e = delayed ? e_sample : e;
     c->e1 = e1;
     c->p_est = p->m * xf2 + p->b * xf1 + p->k * xf - p->k * c->fv.z[0];
 

@@ -371,6 +371,17 @@ int pz_osc_step(pz_osc *o, const pz_osc_limits *lim, double T, double u, double 
     return trip;
 }
 
+long pz_osc_run(const pz_osc_limits *lim, double T, const double *u, const double *e,
+                const double *xd, long n, double u_lo, double u_hi)
+{
+    pz_osc o;
+    o.primed = 0;
+    for (long i = 0; i < n; i++)
+        if (pz_osc_step(&o, lim, T, u[i], e[i], xd[i], u_lo, u_hi))
+            return i;
+    return -1;
+}
+
 /* toward the safe voltage at ramp_rate (and never faster than the envelope's slew) */
 static double ramp_to_safe(const pz_loop *L, double T)
 {

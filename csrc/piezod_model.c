@@ -366,7 +366,7 @@ static void plant_transition(pz_plant *pl)
     }
 }
 
-static void remember(pz_plant *pl)
+void pz_plant_remember(pz_plant *pl)
 {
     pl->past_head = pl->past_head == PZ_MAX_DELAY + 1 ? 0 : pl->past_head + 1;
     pl->past_x[pl->past_head] = pl->x;
@@ -381,8 +381,6 @@ double pz_past_hermite(const double *xs, const double *vs, int head, double T, d
     if (age > PZ_MAX_DELAY)
         age = PZ_MAX_DELAY;
     int n = (int)floor(age);
-    if (n > PZ_MAX_DELAY)
-        n = PZ_MAX_DELAY;
     double s = 1.0 - (age - n);          /* 0 at the older end, 1 at the newer */
     int i1 = head - n, i0 = head - n - 1;
     if (i1 < 0)
@@ -510,14 +508,20 @@ double pz_plant_measure(pz_plant *pl)
     return y;
 }
 
-/* one exact step of the linear states under the held inputs, with the force at t_mid */
-static void step_part(pz_plant *pl, const double *P, const double *G, double t_mid)
+/* the perturbation force at t (s), N */
+static double force_at(const pz_plant_params *p, double t)
 {
-    const pz_plant_params *p = &pl->p;
     double force = p->p_const;
     if (p->p_amp != 0.0)
-        force += p->p_amp * sin(6.283185307179586 * p->p_freq * t_mid);
-    double drive = pz_curve_eval(&p->curve, pl->u), h = pl->h;
+        force += p->p_amp * sin(6.283185307179586 * p->p_freq * t);
+    return force;
+}
+
+/* one exact step (P, G) of the linear states under the held inputs curve(u) (drive, m),
+ * h (m) and the force (N) */
+static void step_part(pz_plant *pl, const double *P, const double *G, double drive, double h,
+                      double force)
+{
     double x = pl->x, v = pl->v, z = pl->creep;
     pl->x = P[0] * x + P[1] * v + P[2] * z + G[0] * drive + G[1] * h + G[2] * force;
     pl->v = P[3] * x + P[4] * v + P[5] * z + G[3] * drive + G[4] * h + G[5] * force;
@@ -543,14 +547,16 @@ void pz_plant_step(pz_plant *pl, double u_cmd)
     if (f > 0.0) {
         /* the voltage before holds for f of the tick, then the delayed command for the
          * rest: two exact steps (a force is held at each part's midpoint) */
-        step_part(pl, pl->seg_phi, pl->seg_gam, pl->t + 0.5 * f * pl->T);
+        step_part(pl, pl->seg_phi, pl->seg_gam, pz_curve_eval(&p->curve, pl->u), pl->h,
+                  force_at(p, pl->t + 0.5 * f * pl->T));
         double u = pz_plant_quantize(pl, u_in);
         pl->h = pz_bw_step(&p->bw, pl->h, u - pl->u);
         pl->u = u;
-        step_part(pl, pl->seg_phi + 9, pl->seg_gam + 9, pl->t + (f + 0.5 * (1.0 - f)) * pl->T);
+        step_part(pl, pl->seg_phi + 9, pl->seg_gam + 9, pz_curve_eval(&p->curve, u), pl->h,
+                  force_at(p, pl->t + (f + 0.5 * (1.0 - f)) * pl->T));
         pl->t += pl->T;
         if (p->sensor_delay > 0.0)
-            remember(pl);
+            pz_plant_remember(pl);
         return;
     }
     double u = pz_plant_quantize(pl, u_in);
@@ -559,7 +565,7 @@ void pz_plant_step(pz_plant *pl, double u_cmd)
     pl->u = u;
     const double drive = pz_curve_eval(&p->curve, u), h = pl->h;
     const double *P = pl->phi, *G = pl->gam;
-    double x = pl->x, v = pl->v, z = pl->creep;
+    const double x = pl->x, v = pl->v;
     if (p->substeps == 1 && p->creep_gain == 0.0 && p->p_const == 0.0 && p->p_amp == 0.0) {
         /* the common plant: one substep, no creep (its column of phi is (0, 0, 1) and the
          * creep state stays put) and no force.  The terms left out are exact zeros, so
@@ -568,28 +574,15 @@ void pz_plant_step(pz_plant *pl, double u_cmd)
         pl->v = P[3] * x + P[4] * v + G[3] * drive + G[4] * h;
         pl->t += pl->T;
         if (p->sensor_delay > 0.0)
-            remember(pl);
+            pz_plant_remember(pl);
         return;
     }
-    for (int i = 0; i < p->substeps; i++) {
-        double force = p->p_const;
-        if (p->p_amp != 0.0) {  /* held at the substep's midpoint */
-            double dt = pl->T / p->substeps;
-            force += p->p_amp * sin(6.283185307179586 * p->p_freq * (pl->t + (i + 0.5) * dt));
-        }
-        double xn = P[0] * x + P[1] * v + P[2] * z + G[0] * drive + G[1] * h + G[2] * force;
-        double vn = P[3] * x + P[4] * v + P[5] * z + G[3] * drive + G[4] * h + G[5] * force;
-        double zn = P[6] * x + P[7] * v + P[8] * z + G[6] * drive + G[7] * h + G[8] * force;
-        x = xn;
-        v = vn;
-        z = zn;
-    }
-    pl->x = x;
-    pl->v = v;
-    pl->creep = z;
+    const double dt = pl->T / p->substeps;
+    for (int i = 0; i < p->substeps; i++)     /* the force held at each substep's midpoint */
+        step_part(pl, P, G, drive, h, force_at(p, pl->t + (i + 0.5) * dt));
     pl->t += pl->T;
     if (p->sensor_delay > 0.0)
-        remember(pl);
+        pz_plant_remember(pl);
 }
 
 int pz_run_open(pz_plant *pl, const double *u, long n, double *x_meas, double *x_true,

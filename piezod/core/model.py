@@ -343,15 +343,14 @@ def oscillation_trip(u: np.ndarray, e: np.ndarray, xd: np.ndarray, rate: float,
     """The tick at which the loop's oscillation guard (pz_osc_step, the same C code) trips on
     a closed-loop run's output u (V), error e and setpoint xd (m), or None: the limits as
     piezod.loop_config.LoopConfig's osc_* (V, m, s, count), [u_lo, u_hi] the output range."""
-    o = ffi.new("pz_osc *")
+    arrs = [np.ascontiguousarray(a, dtype=np.float64) for a in (u, e, xd)]
+    n = len(arrs[0])
+    if any(len(a) != n for a in arrs):
+        raise CoreError("u, e and x_d must have the same length")
     lim = ffi.new("pz_osc_limits *", {"u_rms": u_rms, "e_rms": e_rms, "time": time,
                                       "swings": swings})
-    T = 1.0 / rate
-    step = lib.pz_osc_step
-    for i, (ui, ei, ri) in enumerate(zip(u.tolist(), e.tolist(), xd.tolist())):
-        if step(o, lim, T, ui, ei, ri, u_lo, u_hi):
-            return i
-    return None
+    i = lib.pz_osc_run(lim, 1.0 / rate, *(_ptr(a) for a in arrs), n, u_lo, u_hi)
+    return None if i < 0 else int(i)
 
 
 def run_open_loop(plant: Plant, u: np.ndarray, out: np.ndarray | None = None
