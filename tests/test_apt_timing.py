@@ -11,7 +11,6 @@ The bounds are loose for this noisy 2-core VM; the figures are printed (pytest -
 
 import bisect
 import threading
-import time
 
 import numpy as np
 import pytest
@@ -208,8 +207,11 @@ def test_the_daemon_reports_its_delays_and_the_actuator_delay_matches_the_emulat
         with Client(runtime_dir=tmp_path / "rt", timeout=5.0) as c:
             c.enable()
             c.move_to(20e-6, wait=True)
-            time.sleep(2.0)            # a window of writes and samples at the hold (1 s each)
-            st = c.status()
+            # two seconds of the loop's ticks at the hold: the status's windows (1 s of writes
+            # and samples) and the emulator's last second are then all of the hold
+            t_hold = c.status()["timing"]["ticks"]
+            st = wait_for(lambda: (s := c.status())["timing"]["ticks"] >= t_hold + 2 * RATE
+                          and s, 10.0, "two seconds of ticks at the hold")
             events = emu.output_log(tmp_path / "out.csv")
     finally:
         stop_daemon(proc)

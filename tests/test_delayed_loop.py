@@ -38,6 +38,7 @@ def test_the_predictor_tracks_the_paper_references_over_the_delay_without_a_guar
             c.enable()
             for name, iae, worst in (("sine", 3e-7, 60e-9), ("ramp", 3e-7, 60e-9)):
                 r = c.run_trajectory(name)
+                print(f"{name}: IAE {r.iae:.3g} m s, max |e| {r.max_abs * 1e9:.1f} nm")
                 assert r.state == "done", (name, r.state)
                 # the recorded error: each sample against the setpoint at its own instant
                 assert r.iae < iae and r.max_abs < worst, (name, r.iae, r.max_abs)

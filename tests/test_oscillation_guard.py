@@ -35,13 +35,15 @@ def test_a_loop_destabilised_by_gains_x5_trips_it(rate, opts, link, within):
     cp = cp.with_(lambda1=5 * cp.lambda1, lambda2=5 * cp.lambda2, eta=5 * cp.eta)
     r = simulate(controller=cp, reference="sine", rate=rate, noise=2e-9, options=opts)
     t = guard_trip(r)
-    assert t is not None and t < within, t      # measured: see the test's output
+    print(f"gains x 5 at {rate:g} Hz: the guard trips at {t} s")   # pytest -s: 0.57, 0.85
+    assert t is not None and t < within, t
 
 
 def test_the_delayed_loop_without_its_predictor_trips_it_within_a_second():
     r = simulate(reference="sine", rate=390.0, noise=2e-9, options=OLD_LINK, predictor=False)
     t = guard_trip(r)
-    assert t is not None and t < 1.0, t         # measured: 0.55 s
+    print(f"the delayed loop without its predictor: the guard trips at {t} s")   # 0.55
+    assert t is not None and t < 1.0, t
 
 
 def test_rail_to_rail_swings_are_counted_and_a_slow_excursion_is_not():

@@ -53,10 +53,6 @@ def _sim(preset: Preset, plant: ModelParams, cp: ControllerParams, rate: float,
                     options=opts)
 
 
-def _run(*args: Any, **kw: Any) -> dict[str, float]:
-    return _sim(*args, **kw).metrics
-
-
 def guard_trip(r: SimResult, loop: LoopConfig | None = None) -> float | None:
     """When (s) the daemon's oscillation guard, at the loop's default limits, would fault
     this run (the loop's own C code over its output, error and setpoint), or None."""
@@ -91,11 +87,11 @@ def robustness(preset: Preset, cp: ControllerParams, rate: float, sensor_delay: 
 
     def late(extra: float) -> bool:
         o = dataclasses.replace(opts, sensor_delay=sensor_delay + extra)
-        return _run(preset, preset.plant, cp, rate, o, noise)["du_rms"] >= CHATTER_LIMIT
+        return _sim(preset, preset.plant, cp, rate, o, noise).metrics["du_rms"] >= CHATTER_LIMIT
 
     def strong(g: float) -> bool:
         pl = perturbed(preset.plant, "gain", g)
-        return _run(preset, pl, cp, rate, opts, noise)["du_rms"] >= CHATTER_LIMIT
+        return _sim(preset, pl, cp, rate, opts, noise).metrics["du_rms"] >= CHATTER_LIMIT
 
     dm, gm = _first(DELAY_GRID, late), _first(GAIN_GRID, strong)
     if not rows[0]["stable"]:
@@ -124,13 +120,13 @@ def format_robustness(r: dict[str, Any]) -> str:
     gm = r["gain_margin"]
     if not r["rows"][0]["stable"]:
         out.append("no margins: the loop is not stable on the nominal plant")
-        out.append(f"(stable: the command's RMS step per tick under {CHATTER_LIMIT:g} V)")
-        return "\n".join(out)
-    out.append("delay margin: " + (f"+{dm:g} ticks ({dm / r['rate'] * 1e3:.2f} ms) of unmodelled "
-                                   f"sensor delay" if dm is not None else
-                                   f"more than +{r['delay_grid_max']:g} ticks"))
-    out.append("gain margin:  " + (f"x {gm:g} on the plant's displacement per volt"
-                                   if gm is not None else f"more than x {r['gain_grid_max']:g}"))
+    else:
+        out.append("delay margin: " + (f"+{dm:g} ticks ({dm / r['rate'] * 1e3:.2f} ms) of "
+                                       f"unmodelled sensor delay" if dm is not None else
+                                       f"more than +{r['delay_grid_max']:g} ticks"))
+        out.append("gain margin:  " + (f"x {gm:g} on the plant's displacement per volt"
+                                       if gm is not None else
+                                       f"more than x {r['gain_grid_max']:g}"))
     out.append(f"(stable: the command's RMS step per tick under {CHATTER_LIMIT:g} V; guard: when "
                f"the daemon's oscillation guard would fault the run, '-' never)")
     return "\n".join(out)

@@ -100,10 +100,6 @@ def controller_params(cfg: Config) -> ControllerParams:
     return dataclasses.replace(base, **kw)
 
 
-APT_REPLY_MARGIN = 0.3e-3     # s: piezod.hw.apt.pipeline.MARGIN
-APT_WRITE_PICKUP = 0.2e-3     # s: from the tick to the I/O thread's write, a guess
-
-
 def link_delays(cfg: Config) -> dict[str, float]:
     """The controller's sensor and actuator delays (s): the file's, else on apt the link's
     estimates (each sample's own age replaces the sensor's at run time), else the simulated
@@ -112,13 +108,11 @@ def link_delays(cfg: Config) -> dict[str, float]:
     sensor, actuator = cfg.values["sim"]["sensor_delay"], cfg.values["sim"]["actuator_delay"]
     if d["backend"] == "apt":
         from piezod.hw.apt.link_budget import LinkBudget
+        from piezod.hw.apt.timing import expected_delays
 
-        b = LinkBudget(latency_timer=cfg.values["apt"]["latency_timer"])
-        # until the loop has a sample's own time: the reply's wire time, the latency timer
-        # it waits for and the margin it is aimed ahead of the tick by
-        sensor = b.KSG_IN * b.byte_time + b.latency_timer + APT_REPLY_MARGIN
-        # the SET_OUTPUTVOLTS on the wire after the I/O thread takes the voltage
-        actuator = b.kpz_wire + APT_WRITE_PICKUP
+        # the sensor's until the loop has each sample's own time
+        sensor, actuator = expected_delays(
+            LinkBudget(latency_timer=cfg.values["apt"]["latency_timer"]))
     return {"sensor_delay": sensor if ct["sensor_delay"] is None else ct["sensor_delay"],
             "actuator_delay": actuator if ct["actuator_delay"] is None else ct["actuator_delay"]}
 

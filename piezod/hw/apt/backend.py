@@ -58,14 +58,13 @@ from piezod.hw.apt.output import HvOutput
 from piezod.hw.apt.pipeline import RateMeter, ReadingPipeline
 from piezod.hw.apt.sample_filter import (PLAUSIBILITY_WINDOW, Plausibility, SampleFilter,
                                          Verdict)
-from piezod.hw.apt.timing import AgeMeter, DelayMeter, SampleClock, summary
+from piezod.hw.apt.timing import WRITE_OFFSET, AgeMeter, DelayMeter, SampleClock, summary
 from piezod.hw.base import Backend
 
 __all__ = ["AptBackend"]
 
 log = logging.getLogger("piezod.hw.apt")
 
-WRITE_OFFSET = 100_000       # ns after a tick: its voltage is in the mailbox by then
 STUCK = "the KSG101 reading is stuck"
 IMPLAUSIBLE = "the KSG101 readings are implausible"
 DEAD = "the apt I/O thread died"

@@ -31,15 +31,29 @@ import math
 from typing import Any
 
 from piezod.hw.apt.link_budget import LinkBudget
+from piezod.hw.apt.pipeline import MARGIN
 
 __all__ = ["SampleClock", "AgeMeter", "DelayMeter", "SAMPLE_AFTER_REQUEST", "KPZ_APPLY_GUESS",
-           "percentile", "summary"]
+           "WRITE_OFFSET", "expected_delays", "percentile", "summary"]
 
 SAMPLE_AFTER_REQUEST = 0     # ns from the request's last byte to the reading: the emulator
                              # reads its stage then; the real firmware's is undocumented
 KPZ_APPLY_GUESS = 100_000    # ns from SET_OUTPUTVOLTS's last byte to the new voltage out: a
                              # guess (parsing and the DAC; the emulator applies it at once)
 MIN_SAMPLES = 50             # before this many in the window, delays() says None
+WRITE_OFFSET = 100_000       # ns after a tick: its voltage is in the mailbox by then, and
+                             # the I/O thread writes it to the KPZ101
+
+
+def expected_delays(budget: LinkBudget) -> tuple[float, float]:
+    """The loop's two delays (s) as the links' timing sets them, before any is measured (and
+    without the host's lateness): a sample's age at its tick (the reply's wire time, the
+    latency timer it waits for, and the MARGIN its request is aimed ahead of the tick by),
+    and a tick's voltage to the output (WRITE_OFFSET, the SET_OUTPUTVOLTS wire time,
+    KPZ_APPLY_GUESS): what AgeMeter and DelayMeter measure."""
+    sensor = budget.KSG_IN * budget.byte_time + budget.latency_timer + MARGIN * 1e-9
+    actuator = (WRITE_OFFSET + KPZ_APPLY_GUESS) * 1e-9 + budget.kpz_wire
+    return sensor, actuator
 
 
 def percentile(xs: list[float] | list[int], q: float) -> float:
