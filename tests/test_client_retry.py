@@ -5,13 +5,15 @@ runs it once; an error the daemon answers is raised at once, never a DaemonTimeo
 The late answer is made without timing: the daemon is stopped (SIGSTOP) while the request
 is out, and continued (SIGCONT) from the client's own reopening of its socket, so the first
 try is certainly unanswered and the retry certainly goes out while the first one is still
-in the daemon's queue."""
+in the daemon's queue.  Whether that first try is then read is ZeroMQ's race, not ours: a
+ROUTER drops the unread messages of a connection that closes or is handed over to a new one
+with the same routing id.  So the client test asserts one execution either way, and the
+daemon's deduplication is tested on its own, with both tries on one connection."""
 
 from __future__ import annotations
 
 import os
 import signal
-import time
 
 import pytest
 
@@ -46,18 +48,6 @@ def _continue_on_reopen(c: Client, pid: int) -> list[int]:
     return reopened
 
 
-def _server_counters(c: Client, requests: int) -> dict[str, int]:
-    """The daemon's counters once it has read `requests` requests besides the status calls
-    made here to ask (each counts itself), within 10 s."""
-    deadline, asked = time.monotonic() + 10.0, 0
-    while True:
-        st = c.status()["server"]
-        asked += 1
-        if st["requests"] - asked >= requests or time.monotonic() > deadline:
-            return st
-        time.sleep(0.01)
-
-
 def test_a_retried_load_trajectory_runs_once(daemon):
     proc, rd = daemon
     with Client(runtime_dir=rd, timeout=TRY_S, retries=3) as c:
@@ -70,17 +60,56 @@ def test_a_retried_load_trajectory_runs_once(daemon):
         finally:
             os.kill(proc.pid, signal.SIGCONT)
         assert reopened, "the first try was answered in time: nothing was retried"
-        # both tries reached the daemon (the first one from the closed socket)
-        after = _server_counters(c, before["requests"] + 2)
-        assert after["requests"] - before["requests"] >= 2
+        after = c.status()["server"]
+        # one execution: the next id, and no trajectory after it
         assert info["id"] == first + 1, (first, info, before, after)
-        # one execution: the other try was a retry, answered from the cache
-        assert after["deduplicated"] - before["deduplicated"] == 1
         with pytest.raises(DaemonError) as ei:
             c.call("trajectory_status", {"id": first + 2})
         assert ei.value.code == Code.NOT_FOUND
+        # the tries that reached the daemon besides the executed one were answered from the
+        # cache (none, when ZeroMQ dropped the first with its closed connection)
+        tries = after["requests"] - before["requests"] - 1    # less the status call itself
+        assert 1 <= tries <= len(reopened) + 1, (tries, reopened)
+        assert after["deduplicated"] - before["deduplicated"] == tries - 1
         # the next upload gets the next id: nothing else was made meanwhile
         assert c.load_trajectory("sine")["id"] == first + 2
+
+
+def test_a_request_sent_twice_on_one_connection_runs_once(daemon):
+    """The daemon's side of a retry, without ZeroMQ's races: the same request id twice
+    from one routing id gets the same reply twice, and runs once."""
+    import msgpack
+    import zmq
+
+    from piezod.client.replies import new_routing_id
+    from piezod.paths import endpoints
+    from piezod.protocol import encode_request
+
+    _, rd = daemon
+    with Client(runtime_dir=rd, timeout=TRY_S, retries=0) as c:
+        first = c.load_trajectory("ramp")["id"]
+        before = c.status()["server"]
+        sock = zmq.Context.instance().socket(zmq.DEALER)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.setsockopt(zmq.ROUTING_ID, new_routing_id())
+        sock.connect(endpoints(rd)[0])
+        try:
+            req = encode_request("twice-1", "load_trajectory", {"name": "ramp"})
+            sock.send(req)
+            sock.send(req)
+            replies = []
+            for _ in range(2):
+                assert sock.poll(int(10_000 * TRY_S)), "no reply in 10 s"
+                replies.append(msgpack.unpackb(sock.recv(), raw=False))
+        finally:
+            sock.close(0)
+        after = c.status()["server"]
+        assert replies[0] == replies[1]
+        assert replies[0]["ok"] and replies[0]["id"] == "twice-1"
+        assert replies[0]["result"]["id"] == first + 1
+        assert after["requests"] - before["requests"] == 3      # both tries and this status
+        assert after["deduplicated"] - before["deduplicated"] == 1
+        assert c.load_trajectory("ramp")["id"] == first + 2
 
 
 def test_the_routing_id_is_random_not_zero_led_and_kept_across_reopens(daemon):
