@@ -150,6 +150,7 @@ typedef struct {
     double lambda2;          /* 1/s^2 (PID surface only) */
     double eta;              /* switching gain, V */
     double delta;            /* boundary layer, m/s */
+    double reach;            /* reaching rate beyond the boundary layer, 1/s (0: none) */
     double kp;               /* PI: V/m */
     double ki;               /* PI: V/(m s) */
     double filter_omega;     /* differentiator / estimator bandwidth, rad/s */

@@ -214,6 +214,7 @@ class ControllerParams:
     lambda2: float = 300.0
     eta: float = 5.0
     delta: float = 60e-6
+    reach: float = 0.0
     kp: float = 0.0
     ki: float = 0.0
     filter_hz: float = 50.0
@@ -243,6 +244,8 @@ class ControllerParams:
                 raise ParamError(f"eta must be >= 0 (got {self.eta:g} V)")
             if not self.delta > 0:
                 raise ParamError(f"delta must be positive (got {self.delta:g} m/s)")
+            if not (math.isfinite(self.reach) and self.reach >= 0):
+                raise ParamError(f"reach must be >= 0 1/s (got {self.reach:g} 1/s)")
         for key in ("kp", "ki"):
             if not getattr(self, key) >= 0:
                 raise ParamError(f"{key} must be >= 0")
@@ -343,7 +346,8 @@ def model_from_dict(d: dict[str, Any], name: str = "model", where: str = "") -> 
     return m
 
 
-_CTRL_UNITS = {"lambda1": "1/s", "lambda2": "1/s^2", "eta": "V", "delta": "m/s", "kp": "V/m",
+_CTRL_UNITS = {"lambda1": "1/s", "lambda2": "1/s^2", "eta": "V", "delta": "m/s", "reach": "1/s",
+               "kp": "V/m",
                "ki": "V/(m s)", "filter_hz": "Hz", "u_min": "V", "u_max": "V", "slew": "V/s"}
 
 

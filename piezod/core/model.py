@@ -197,7 +197,7 @@ def _ctrl_params(cp: ControllerParams, model: ModelParams):
     _fill_curve(p.curve, model.curve)
     _fill_bw(p.bw, model.hysteresis)
     p.lambda1, p.lambda2 = cp.lambda1, cp.lambda2
-    p.eta, p.delta = cp.eta, cp.delta
+    p.eta, p.delta, p.reach = cp.eta, cp.delta, cp.reach
     p.kp, p.ki = cp.kp, cp.ki
     p.filter_omega = 2.0 * np.pi * cp.filter_hz
     p.u_min, p.u_max = cp.u_min, cp.u_max

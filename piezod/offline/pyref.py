@@ -228,6 +228,8 @@ class PyController:
                 sw = (s > 0) - (s < 0)
             else:
                 sw = min(1.0, max(-1.0, s / cp.delta))
+            if cp.reach > 0:          # reaching beyond the boundary layer
+                ad -= cp.reach * (s - cp.delta * sw if cp.switching == "sat" else s)
             w = xf + mod.b / mod.k * xf1 - self.p_est / mod.k + mod.m / mod.k * ad
             u_raw = self._solve(w) - cp.eta * sw
         else:

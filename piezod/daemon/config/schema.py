@@ -25,7 +25,8 @@ class Opt:
     help: str = ""
 
 
-GAIN_UNITS = {"lambda1": "1/s", "lambda2": "1/s^2", "eta": "V", "delta": "m/s", "kp": "V/m",
+GAIN_UNITS = {"lambda1": "1/s", "lambda2": "1/s^2", "eta": "V", "delta": "m/s", "reach": "1/s",
+              "kp": "V/m",
               "ki": "V/(m s)", "filter_hz": "Hz"}
 
 _L = LoopConfig()                  # the loop's defaults are the file's
