@@ -273,9 +273,10 @@ double pz_ctrl_step(pz_ctrl *c, double x, double xd, double xd1, double xd2)
         }
         c->s = s;
         double sw = switching_term(p->switching, s, c->inv_delta);
-        /* reaching beyond the boundary layer: s' = -reach (s - delta sat(s/delta)) */
-        if (p->reach > 0.0)
-            ad -= p->reach * (p->switching == PZ_SW_SAT ? s - p->delta * sw : s);
+        /* reaching beyond the boundary layer: s' = -reach (s - delta sat(s/delta)), exactly
+         * the paper's law inside it */
+        if (p->reach > 0.0 && (p->switching == PZ_SW_SGN || fabs(s) > p->delta))
+            ad -= p->reach * (p->switching == PZ_SW_SAT ? s - copysign(p->delta, s) : s);
         /* (1/d)[(b/k) x' + x - p_est/k + (m/k) a_d] + h/d, with the curve for d; with
          * p_est written out, x and x' cancel: w = F[curve(u) - h] + (m/k)(a_d - F[x]'') */
         double w = c->fv.z[0] + c->m_k * (ad - xf2);

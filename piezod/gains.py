@@ -18,9 +18,10 @@ DEFAULT_GAINS: dict[str, ControllerParams] = {
     # lambda and eta as in Table 2; delta = 1 mm/s keeps sat(s/delta) linear (see docs)
     "smcpe": ControllerParams(kind="smcpe", lambda1=1000.0, eta=25.0, delta=1.0e-3,
                               filter_hz=50.0),
-    # lambda1, lambda2 as in Table 2; eta 0.5 -> 5 V and delta 18 -> 60 um/s (see docs)
+    # lambda1, lambda2 as in Table 2; eta 0.5 -> 5 V and delta 18 -> 60 um/s; reach 150 1/s
+    # beyond the boundary layer, so that large errors do not wait on eta (see docs, "Steps")
     "smcpe-pid": ControllerParams(kind="smcpe-pid", lambda1=450.0, lambda2=300.0, eta=5.0,
-                                  delta=60e-6, filter_hz=50.0),
+                                  delta=60e-6, reach=150.0, filter_hz=50.0),
 }
 
 

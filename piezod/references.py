@@ -27,7 +27,7 @@ import numpy as np
 from piezod.errors import PiezodError
 from piezod.params import D_LINEAR
 
-__all__ = ["Reference", "Ramp", "Sine", "SteppedSine", "NAMES", "ID_SIGNALS", "make", "build",
+__all__ = ["Reference", "Ramp", "Sine", "SteppedSine", "Step", "NAMES", "PAPER_NAMES", "ID_SIGNALS", "make", "build",
            "describe", "Field", "ReferenceError", "D_LINEAR", "MAX_DURATION", "MAX_CYCLES"]
 
 MAX_DURATION = 3600.0    # s: the longest reference
@@ -283,6 +283,52 @@ class SteppedSine(Reference):
                 -self.amplitude * w * w * np.sin(ph))
 
 
+@dataclass
+class Step(Reference):
+    """From `offset` (V) a step of `height` (V) at `at` (s), back to `offset` `hold` s later,
+    then `hold` s at rest: a step each way.  With `rise` = 0 (s) each step is ideal (x_d
+    jumps; x_d', x_d'' are 0: the step response of control texts); with `rise` > 0 it is the
+    quintic 10 s^3 - 15 s^4 + 6 s^5 over `rise` s (x_d' <= 1.875 height/rise, x_d'' <=
+    5.774 height/rise^2), which a daemon's trajectory limits may ask for."""
+
+    FIELDS: ClassVar[tuple[Field, ...]] = (
+        Field("offset", "V", -MAX_VOLTS, MAX_VOLTS), Field("height", "V", -MAX_VOLTS, MAX_VOLTS),
+        Field("at", "s", 0.0, MAX_DURATION), Field("hold", "s", 0.0, MAX_DURATION, above_min=True),
+        Field("rise", "s", 0.0, 10.0), _D)
+    offset: float = 75.0
+    height: float = 1e-6 / D_LINEAR
+    at: float = 0.05
+    hold: float = 0.4
+    rise: float = 0.0
+    d: float = D_LINEAR
+
+    def __post_init__(self) -> None:
+        self._check_fields()
+        if self.rise > self.hold:
+            raise ReferenceError(f"rise ({self.rise:g} s) must not exceed hold ({self.hold:g} s)")
+        self.duration = self.at + 2 * self.hold
+        self._check_duration()
+
+    def edges(self) -> list[tuple[float, float, float]]:
+        """(instant s, from V, to V) of each step."""
+        top = self.offset + self.height
+        return [(self.at, self.offset, top), (self.at + self.hold, top, self.offset)]
+
+    def volts(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        x = np.full_like(t, self.offset)
+        v, a = np.zeros_like(t), np.zeros_like(t)
+        for t0, lo, hi in self.edges():
+            h = hi - lo
+            if self.rise == 0.0:
+                x += np.where(t >= t0, h, 0.0)
+                continue
+            s = np.clip((t - t0) / self.rise, 0.0, 1.0)
+            x += h * s**3 * (10 - 15 * s + 6 * s * s)
+            v += h * 30 * s * s * (1 - s) ** 2 / self.rise
+            a += h * 60 * s * (1 - s) * (1 - 2 * s) / self.rise**2
+        return x, v, a
+
+
 def _paper_refs() -> dict[str, Reference]:
     return {
         # Section 3 experiment references (10-140 V)
@@ -299,7 +345,19 @@ def _paper_refs() -> dict[str, Reference]:
     }
 
 
-NAMES = tuple(_paper_refs())
+def _other_refs() -> dict[str, Reference]:
+    """Not the paper's: for the step response and saturation (docs/controller.md)."""
+    return {
+        # steps of 1 um and 10 um each way from mid-range; ideal steps
+        "step-1um": Step(height=1e-6 / D_LINEAR),
+        "step-10um": Step(height=10e-6 / D_LINEAR),
+        # -10..160 V: the stage's reach is left at both ends and come back into (saturation)
+        "sine-overrange": Sine(offset=75.0, amplitude=85.0, freq=0.1, phase=0.0, cycles=2.0),
+    }
+
+
+PAPER_NAMES = tuple(_paper_refs())
+NAMES = PAPER_NAMES + tuple(_other_refs())
 # the identification signals (docs/identification.md) by their short names: the references
 # excite plays in open loop and offline identification simulates
 ID_SIGNALS = {**{n.removeprefix("id-"): n for n in NAMES if n.startswith("id-")},
@@ -307,8 +365,8 @@ ID_SIGNALS = {**{n.removeprefix("id-"): n for n in NAMES if n.startswith("id-")}
 
 
 def make(name: str) -> Reference:
-    """A named reference of the paper."""
-    refs = _paper_refs()
+    """A named reference (NAMES: the paper's, PAPER_NAMES, and the others)."""
+    refs = {**_paper_refs(), **_other_refs()}
     if name not in refs:
         raise ValueError(f"unknown reference {name!r} (known: {', '.join(refs)})")
     return refs[name]

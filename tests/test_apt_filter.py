@@ -37,7 +37,7 @@ def ramp(x0, v, rate, n):
 
 @pytest.mark.parametrize("rate", [100.0, 250.0, 390.0])
 def test_the_paper_references_pass_untouched(rate):
-    for name in references.NAMES:
+    for name in references.PAPER_NAMES:
         _, x, _, _ = references.make(name).sample(rate)
         f = SampleFilter(stuck_samples=500, max_jump=MAX_JUMP)
         verdicts = run(f, codes(x))

@@ -30,6 +30,8 @@ def _cmd_simulate(a: argparse.Namespace) -> int:
         cp = cp.with_(switching=a.switching)
     if a.eta is not None:
         cp = cp.with_(eta=a.eta)
+    if a.reach is not None:
+        cp = cp.with_(reach=a.reach)
     opts = PlantOptions(noise_rms=a.noise, delay_ticks=a.delay, dac_lsb=a.dac_lsb,
                         sensor_lsb=a.sensor_lsb,
                         actuator_delay=ticks_at(a.actuator_delay, a.rate, "--actuator-delay"),
@@ -72,6 +74,15 @@ def _cmd_simulate(a: argparse.Namespace) -> int:
         print(f"  true IAE       {m['true_iae']:.4e} m s  (the stage against the reference at "
               f"the same instant)")
         print(f"  true max |e|   {m['true_max_abs'] * 1e6:.4f} um")
+        for r_ in m.get("returns", ()):
+            rec = ("never" if r_["recover"] is None else f"{r_['recover'] * 1e3:.0f} ms")
+            print(f"  back in reach  at {r_['t']:.3f} s ({r_['side']}): peak |e| "
+                  f"{r_['peak'] * 1e9:.0f} nm, below 20 nm for good after {rec}")
+        for st in m.get("steps", ()):
+            def ms(v: float | None) -> str:
+                return "never" if v is None else f"{v * 1e3:.1f} ms"
+            print(f"  step {st['height'] * 1e6:+.2f} um  t90 {ms(st['t90'])}, overshoot "
+                  f"{st['overshoot'] * 100:.1f} %, settled to 2 % in {ms(st['settle'])}")
     return 0
 
 
@@ -225,6 +236,8 @@ def _add_simulate(sub) -> None:
                    help="sensor quantum, m")
     s.add_argument("--switching", choices=["sat", "sgn"])
     s.add_argument("--eta", type=float, help="switching gain, V")
+    s.add_argument("--reach", type=nonneg("a rate", "1/s"),
+                   help="reaching rate beyond the boundary layer, 1/s (0: the paper's law)")
     s.add_argument("--no-hysteresis", action="store_true", help="leave h out of the law (3.1)")
     s.add_argument("--json", action="store_true")
     s.add_argument("--plot", metavar="FILE.png")

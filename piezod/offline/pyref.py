@@ -225,11 +225,12 @@ class PyController:
                 ad = xd2 - cp.lambda1 * e1 - cp.lambda2 * e
             self.s = s
             if cp.switching == "sgn":
-                sw = (s > 0) - (s < 0)
+                sw = float(s > 0) - float(s < 0)
             else:
                 sw = min(1.0, max(-1.0, s / cp.delta))
-            if cp.reach > 0:          # reaching beyond the boundary layer
-                ad -= cp.reach * (s - cp.delta * sw if cp.switching == "sat" else s)
+            if cp.reach > 0 and (cp.switching == "sgn" or abs(s) > cp.delta):
+                # reaching beyond the boundary layer
+                ad -= cp.reach * (s - math.copysign(cp.delta, s) if cp.switching == "sat" else s)
             w = xf + mod.b / mod.k * xf1 - self.p_est / mod.k + mod.m / mod.k * ad
             u_raw = self._solve(w) - cp.eta * sw
         else:

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 from piezod import core, references
 from piezod.gains import default_gains
-from piezod.metrics import metrics
+from piezod.metrics import metrics, recovery_metrics, step_metrics
 from piezod.params import ControllerParams, PlantOptions, Preset, load_preset
 
 __all__ = ["SimResult", "simulate"]
@@ -59,6 +59,12 @@ def simulate(plant: str | Preset = "pk4fyc2", controller: str | ControllerParams
     # instant (tr.e is the sample against the reference at the sample's instant)
     mt = metrics(tr.t, tr.x_true - tr.x_d, tr.u, rate, settle=settle)
     m.update(true_iae=mt["iae"], true_max_abs=mt["max_abs"], true_rms=mt["rms"])
+    rec = recovery_metrics(tr.t, tr.x_true, tr.x_d, tr.u, cp.u_min, cp.u_max)
+    if rec is not None:                        # the reference left the stage's reach
+        m.update(rec)
+    if isinstance(ref, references.Step):      # the stage's true response to each step
+        m.update(step_metrics(tr.t, tr.x_true, [(t0, lo * ref.d, hi * ref.d)
+                                                for t0, lo, hi in ref.edges()]))
     name = reference if isinstance(reference, str) else type(reference).__name__.lower()
     return SimResult(trace=tr, metrics=m, preset=preset.name, controller=cp, reference=name,
                      rate=rate, options=opts)
