@@ -168,8 +168,8 @@ def validate(x: np.ndarray, v: np.ndarray, a: np.ndarray, lim: Limits, rate: flo
         # x' and x'' are the sender's word; the positions themselves must not step faster
         jump = np.abs(np.diff(x)) * rate
         checks.append((np.concatenate([[False], jump > lim.v_max * (1 + 1e-9)]),
-                       "is further from the sample before than the velocity limit allows in "
-                       "a tick", f"{lim.v_max:g} m/s"))
+                       "is further from the sample before than a tick allows at the velocity "
+                       "limit", f"{lim.v_max:g} m/s"))
     if len(a) > 1:
         jerk = np.abs(np.diff(a)) * rate
         checks.append((np.concatenate([[False], jerk > lim.j_max * (1 + 1e-6)]),

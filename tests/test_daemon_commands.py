@@ -406,3 +406,13 @@ def test_an_excitation_the_registry_refuses_leaves_the_gains_alone(d):
         d.registry.max_bytes = room
     assert e.value.code == Code.LIMIT
     assert d.cp == before and d.excite is None and d.retune is None
+
+
+def test_an_ideal_step_faster_than_v_max_is_refused_and_one_with_a_rise_is_taken(d):
+    load = d.commands["load_trajectory"].handler
+    with pytest.raises(ProtocolError) as ei:
+        load(d, {"name": "step-10um"}, [])
+    assert ei.value.code == Code.LIMIT
+    assert "than a tick allows at the velocity limit" in ei.value.message and "sample 50" in ei.value.message
+    assert load(d, {"name": "step-10um", "params": {"rise": 0.03}}, [])["samples"] == 850
+    assert load(d, {"name": "step-1um"}, [])["samples"] == 850    # 1 um in a tick: v_max

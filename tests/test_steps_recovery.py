@@ -62,7 +62,7 @@ def test_a_trajectory_whose_positions_step_beyond_the_speed_limit_is_refused():
     x = np.full(n, 10e-6)
     x[50:] += 2 * lim.v_max / RATE                 # twice what a tick may move
     zero = np.zeros(n)
-    with pytest.raises(TrajectoryError, match=r"sample 50 .*velocity limit allows in a tick"):
+    with pytest.raises(TrajectoryError, match=r"sample 50 .*than a tick allows at the velocity limit"):
         validate(x, zero, zero, lim, RATE)
     x[50:] = 10e-6 + 0.99 * lim.v_max / RATE       # within it: taken
     validate(x, zero, zero, lim, RATE)
