@@ -73,11 +73,50 @@ typedef struct {
 int pz_svf_init(pz_svf *f, double omega, double T, double y0);
 void pz_svf_update(pz_svf *f, double input);
 
+/* ---- Prandtl-Ishlinskii hysteresis (plant only): a weighted sum of stop operators ----
+ * Each stop (elastic-plastic) operator of threshold r (V) has an output s (V) that follows
+ * the input's changes and saturates at +-r: s <- min(max(s + du, -r), r), exact for any
+ * monotonic move du however large (the operator is rate-independent), so one update per
+ * change of the held voltage.  The plant's hysteresis is
+ *   h = offset + sum_i w_i s_i   (m)
+ * and, as with Bouc-Wen, x is driven by curve(u) - h: the curve is the loop's average (h
+ * averages to 0 over the two branches of a loop away from its ends).  Since s = u - z for the
+ * play operator's state z, the drive is curve(u) - (sum w) u - offset + sum_i w_i play_i[u]:
+ * a Prandtl-Ishlinskii (play) model with a memoryless cubic, which a loop bent by a
+ * nonlinear curve needs (the pure play sum's branches are point-symmetric).  Right after a
+ * reversal every stop moves, so dh/du <= the sum of the positive weights; the loop is
+ * monotonic when the curve's slope exceeds it everywhere (checked in piezod.params).  The
+ * model has return-point memory and the wiping-out property; Bouc-Wen has neither. */
+#define PZ_PI_MAX 32          /* operators a Prandtl-Ishlinskii hysteresis may have */
+
+typedef struct {
+    int n;                   /* operators in use, 1..PZ_PI_MAX */
+    double r[PZ_PI_MAX];     /* thresholds, V, strictly ascending, >= 0 */
+    double w[PZ_PI_MAX];     /* weights, m/V */
+    double offset;           /* m */
+} pz_pi;
+
+/* the plant's hysteresis kinds (pz_plant_params.hyst_kind); 0 so that a zeroed struct is
+ * Bouc-Wen */
+#define PZ_HYST_BW 0          /* h by eq. (2) (pz_plant_params.bw) */
+#define PZ_HYST_PI 1          /* h by the stop operators (pz_plant_params.pi) */
+
+/* PZ_OK for 1..PZ_PI_MAX operators, finite thresholds strictly ascending from >= 0, finite
+ * weights and a finite offset (the loop's monotonicity needs the curve: piezod.params). */
+int pz_pi_check(const pz_pi *p);
+/* The stops' outputs s (V, p->n of them) after the input moves monotonically by du (V);
+ * returns h (m). */
+double pz_pi_update(const pz_pi *p, double *s, double du);
+/* h (m) of the stops' outputs s (V) without moving them. */
+double pz_pi_output(const pz_pi *p, const double *s);
+
 /* ---- simulated plant, eq. (1) + (2) with the cubic curve ---- */
 typedef struct {
     double m, b, k;          /* kg, N s/m, N/m */
     pz_curve curve;          /* replaces d*u in eq. (1) */
-    pz_bw bw;
+    pz_bw bw;                /* hyst_kind PZ_HYST_BW */
+    int hyst_kind;           /* PZ_HYST_*: what drives x (0, Bouc-Wen, in a zeroed struct) */
+    pz_pi pi;                /* hyst_kind PZ_HYST_PI */
     int substeps;            /* substeps per tick (exact steps, inputs held in each) */
     double noise_rms;        /* sensor noise, m (Gaussian, seeded) */
     double sensor_lsb;       /* sensor quantum, m; 0 = none */
@@ -96,7 +135,10 @@ typedef struct {
     pz_plant_params p;
     double T;                 /* tick, s */
     double t;                 /* time, s */
-    double x, v, h;           /* m, m/s, m */
+    double x, v, h;           /* m, m/s, m.  h is the hysteresis, what the quasi-static
+                                 position falls short of the curve (the loop average) by:
+                                 eq. (2)'s state, or the stops' sum (PZ_HYST_PI) */
+    double pi_s[PZ_PI_MAX];   /* the stop operators' outputs, V (PZ_HYST_PI) */
     double creep;             /* creep state, m */
     double u;                 /* voltage applied now, V */
     double line[PZ_MAX_DELAY + 1];   /* delay line of commands, V */
@@ -119,11 +161,15 @@ typedef struct {
 /* PZ_OK for positive finite m, b, k, a monotonic curve and a Bouc-Wen model with n >= 1. */
 int pz_model_check(double m, double b, double k, const pz_curve *curve, const pz_bw *bw);
 int pz_plant_check(const pz_plant_params *p);
-/* At rest at voltage u0 (h = 0, creep settled); T the tick. */
+/* At rest at voltage u0 (creep settled) in the virgin state: h = 0 with Bouc-Wen; with a
+ * PI hysteresis every stop at s = 0 (the demagnetised state, at mid-range the loop's
+ * centre), h = offset; T the tick. */
 int pz_plant_init(pz_plant *pl, const pz_plant_params *p, double T, double u0,
                   unsigned long long seed);
 /* The rest voltage that puts the virgin plant at position x; *status as for the inverse. */
 double pz_plant_rest_voltage(const pz_plant_params *p, double x, int *status);
+/* The position (m) of the virgin plant at rest at voltage u (V, clamped to the drive range). */
+double pz_plant_rest_position(const pz_plant_params *p, double u);
 /* Position with noise and quantisation, m.  The seeded noise stream is drawn PZ_NOISE_BLOCK
  * samples at a time (the same stream in the same order), so that in a batch run its
  * generator runs apart from the closed loop's chain of dependent steps. */

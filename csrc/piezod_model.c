@@ -173,6 +173,40 @@ double pz_bw_tick(const pz_bw *p, double h, double du)
     return pz_bw_step(p, h, du);
 }
 
+/* ---------------------------------------------------------------- Prandtl-Ishlinskii */
+
+int pz_pi_check(const pz_pi *p)
+{
+    if (p->n < 1 || p->n > PZ_PI_MAX || !isfinite(p->offset))
+        return PZ_EINVAL;
+    for (int i = 0; i < p->n; i++) {
+        if (!(isfinite(p->r[i]) && p->r[i] >= 0.0 && isfinite(p->w[i])))
+            return PZ_EINVAL;
+        if (i > 0 && !(p->r[i] > p->r[i - 1]))
+            return PZ_EINVAL;
+    }
+    return PZ_OK;
+}
+
+double pz_pi_output(const pz_pi *p, const double *s)
+{
+    double h = p->offset;
+    for (int i = 0; i < p->n; i++)
+        h += p->w[i] * s[i];
+    return h;
+}
+
+double pz_pi_update(const pz_pi *p, double *s, double du)
+{
+    /* the stop operator: s follows the input until it saturates at +-r; a monotonic move
+     * however large gives the same as any path of small steps along it */
+    for (int i = 0; i < p->n; i++) {
+        double si = s[i] + du, r = p->r[i];
+        s[i] = si > r ? r : (si < -r ? -r : si);
+    }
+    return pz_pi_output(p, s);
+}
+
 /* ---------------------------------------------------------------- filter */
 
 /* E = expm(M) for an n x n M (n <= 6, row-major) by scaling and squaring with a Taylor
@@ -283,8 +317,16 @@ int pz_model_check(double m, double b, double k, const pz_curve *curve, const pz
 
 int pz_plant_check(const pz_plant_params *p)
 {
-    if (pz_model_check(p->m, p->b, p->k, &p->curve, &p->bw) != PZ_OK)
+    if (p->hyst_kind == PZ_HYST_PI) {
+        /* the Bouc-Wen fields are unused: m, b, k, the curve (drive range, loop average)
+         * and the operators */
+        if (!(pos_finite(p->m) && pos_finite(p->b) && pos_finite(p->k)) ||
+            pz_curve_check(&p->curve) != PZ_OK || pz_pi_check(&p->pi) != PZ_OK)
+            return PZ_EINVAL;
+    } else if (p->hyst_kind != PZ_HYST_BW ||
+               pz_model_check(p->m, p->b, p->k, &p->curve, &p->bw) != PZ_OK) {
         return PZ_EINVAL;
+    }
     if (p->substeps < 1 || p->substeps > 10000)
         return PZ_EINVAL;
     if (!(nonneg_finite(p->noise_rms) && nonneg_finite(p->sensor_lsb) &&
@@ -302,6 +344,11 @@ int pz_plant_check(const pz_plant_params *p)
 
 double pz_plant_rest_voltage(const pz_plant_params *p, double x, int *status)
 {
+    if (p->hyst_kind == PZ_HYST_PI) {
+        /* virgin, every stop at 0: k x = k (curve(u) (1 + creep_gain) - offset) + p_const */
+        double target = (x - p->p_const / p->k + p->pi.offset) / (1.0 + p->creep_gain);
+        return pz_curve_inverse(&p->curve, target, status);
+    }
     /* at rest with h = 0: k x = k curve(u) (1 + creep_gain) + p_const */
     double target = (x - p->p_const / p->k) / (1.0 + p->creep_gain);
     return pz_curve_inverse(&p->curve, target, status);
@@ -310,6 +357,13 @@ double pz_plant_rest_voltage(const pz_plant_params *p, double x, int *status)
 static double clampd(double v, double lo, double hi)
 {
     return v < lo ? lo : (v > hi ? hi : v);
+}
+
+double pz_plant_rest_position(const pz_plant_params *p, double u)
+{
+    u = clampd(u, p->curve.u_min, p->curve.u_max);
+    double h = p->hyst_kind == PZ_HYST_PI ? p->pi.offset : 0.0;   /* virgin */
+    return pz_curve_eval(&p->curve, u) * (1.0 + p->creep_gain) - h + p->p_const / p->k;
 }
 
 double pz_plant_quantize(const pz_plant *pl, double u)
@@ -408,6 +462,13 @@ int pz_plant_init(pz_plant *pl, const pz_plant_params *p, double T, double u0,
     pl->h = 0.0;
     pl->creep = xc;
     pl->x = xc * (1.0 + p->creep_gain) + p->p_const / p->k;
+    for (int i = 0; i < PZ_PI_MAX; i++)
+        pl->pi_s[i] = 0.0;
+    if (p->hyst_kind == PZ_HYST_PI) {
+        /* virgin: every stop at 0, h = offset */
+        pl->h = pz_pi_output(&p->pi, pl->pi_s);
+        pl->x -= pl->h;
+    }
     pl->v = 0.0;
     for (int i = 0; i <= PZ_MAX_DELAY; i++)
         pl->line[i] = pl->u;
@@ -508,6 +569,16 @@ double pz_plant_measure(pz_plant *pl)
     return y;
 }
 
+/* The plant's h (m) after the held voltage jumps from pl->u to u (V): eq. (2) integrated
+ * over the jump, or the stop operators moved by it */
+static inline double hyst_to(pz_plant *pl, double u)
+{
+    const pz_plant_params *p = &pl->p;
+    if (p->hyst_kind == PZ_HYST_PI)
+        return pz_pi_update(&p->pi, pl->pi_s, u - pl->u);
+    return pz_bw_step(&p->bw, pl->h, u - pl->u);
+}
+
 /* the perturbation force at t (s), N */
 static double force_at(const pz_plant_params *p, double t)
 {
@@ -550,7 +621,7 @@ void pz_plant_step(pz_plant *pl, double u_cmd)
         step_part(pl, pl->seg_phi, pl->seg_gam, pz_curve_eval(&p->curve, pl->u), pl->h,
                   force_at(p, pl->t + 0.5 * f * pl->T));
         double u = pz_plant_quantize(pl, u_in);
-        pl->h = pz_bw_step(&p->bw, pl->h, u - pl->u);
+        pl->h = hyst_to(pl, u);
         pl->u = u;
         step_part(pl, pl->seg_phi + 9, pl->seg_gam + 9, pz_curve_eval(&p->curve, u), pl->h,
                   force_at(p, pl->t + (f + 0.5 * (1.0 - f)) * pl->T));
@@ -560,8 +631,8 @@ void pz_plant_step(pz_plant *pl, double u_cmd)
         return;
     }
     double u = pz_plant_quantize(pl, u_in);
-    /* the held voltage jumps at the tick's start: eq. (2) integrated over the jump */
-    pl->h = pz_bw_step(&p->bw, pl->h, u - pl->u);
+    /* the held voltage jumps at the tick's start: the hysteresis taken over the jump */
+    pl->h = hyst_to(pl, u);
     pl->u = u;
     const double drive = pz_curve_eval(&p->curve, u), h = pl->h;
     const double *P = pl->phi, *G = pl->gam;

@@ -11,7 +11,7 @@ import tomllib
 from dataclasses import asdict, dataclass, field, replace
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from piezod.units import UnitError, parse_quantity
 from piezod.errors import PiezodError
@@ -20,6 +20,9 @@ __all__ = [
     "ParamError",
     "Curve",
     "Hysteresis",
+    "PrandtlIshlinskii",
+    "HYSTERESIS_KINDS",
+    "MAX_PI_OPERATORS",
     "ModelParams",
     "PlantOptions",
     "ControllerParams",
@@ -37,6 +40,7 @@ __all__ = [
 
 D_LINEAR = 38.5e-6 / 150.0   # m/V: the paper's d, 38.5 um over 150 V
 MAX_DELAY_TICKS = 64         # the longest transport delay the plant models, ticks (PZ_MAX_DELAY)
+MAX_PI_OPERATORS = 32        # play operators a Prandtl-Ishlinskii plant may have (PZ_PI_MAX)
 # The C core refuses a filter at or above the loop's Nyquist frequency (filter_omega T >= pi,
 # half the rate); the Python layer keeps this margin below it.
 FILTER_MAX_FRACTION = 0.45   # of the loop rate
@@ -63,6 +67,12 @@ class Curve:
     def __call__(self, u: float) -> float:
         """x (m) at u (V); u may be a numpy array."""
         return ((self.p1 * u + self.p2) * u + self.p3) * u + self.p4
+
+    def flattest(self) -> float:
+        """The voltage (V) of the least slope on the drive range (an end, or the vertex)."""
+        c = self
+        return min((c.u_min, c.u_max) + ((-c.p2 / (3 * c.p1),) if c.p1 else ()),
+                   key=lambda u: c.slope(u) if c.u_min <= u <= c.u_max else math.inf)
 
     def validate(self, where: str = "curve") -> None:
         if not self.u_min < self.u_max:
@@ -99,22 +109,90 @@ class Hysteresis:
         if not self.beta + self.gamma > 0.0:
             raise ParamError(f"{where}: beta + gamma must be positive (the loop would not close)")
 
+    kind: ClassVar[str] = "bouc-wen"
+
     def bound(self) -> float:
         """|h| never exceeds this (m) from h = 0, for n = 1 and a passive model."""
         return self.alpha * self.d / (self.beta + self.gamma)
 
+    def scaled(self, factor: float) -> "Hysteresis":
+        """The hysteresis of a plant whose displacement per volt is `factor` times this
+        one's: d times factor (h scales with d for n = 1)."""
+        return replace(self, d=self.d * factor)
+
+
+@dataclass(frozen=True)
+class PrandtlIshlinskii:
+    """A plant-only hysteresis class, Prandtl-Ishlinskii: h = offset + sum_i weights[i] *
+    stop_{thresholds[i]}[u] (m), u in V, and x is driven by curve(u) - h as with Bouc-Wen.
+
+    The stop operator of threshold r (V) follows the input's changes and saturates at +-r:
+    s <- min(max(s + du, -r), r); it is u - play_r[u], so the drive is a play-operator
+    Prandtl-Ishlinskii model plus a memoryless cubic (the curve less (sum w) u), which a loop
+    bent by a nonlinear curve needs.  thresholds are V, strictly ascending, >= 0; weights
+    m/V; offset m.  Virgin (at rest, the start) every stop is at 0, h = offset.  The curve is
+    the loop's average (h averages to 0 over the two branches away from the loop's ends).
+    The model has return-point memory and the wiping-out property (a small dither leaves the
+    loop as it is); the controller's nominal model is always Bouc-Wen, so this class is
+    refused there."""
+
+    thresholds: tuple[float, ...]
+    weights: tuple[float, ...]
+    offset: float = 0.0
+
+    kind: ClassVar[str] = "prandtl-ishlinskii"
+
+    def validate(self, where: str = "hysteresis") -> None:
+        r, w = self.thresholds, self.weights
+        if not 1 <= len(r) <= MAX_PI_OPERATORS:
+            raise ParamError(f"{where}.thresholds: 1 to {MAX_PI_OPERATORS} operators "
+                             f"(got {len(r)})")
+        if len(w) != len(r):
+            raise ParamError(f"{where}.weights: one per threshold ({len(r)}), got {len(w)}")
+        for i, v in enumerate(r):
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ParamError(f"{where}.thresholds[{i}] must be finite and >= 0 (got {v:g} V)")
+            if i and not v > r[i - 1]:
+                raise ParamError(f"{where}.thresholds must be strictly ascending "
+                                 f"([{i - 1}] {r[i - 1]:g} V, [{i}] {v:g} V)")
+        for i, v in enumerate(w):
+            if not math.isfinite(v):
+                raise ParamError(f"{where}.weights[{i}] is not finite")
+        if not math.isfinite(self.offset):
+            raise ParamError(f"{where}.offset is not finite")
+
+    def steepest(self) -> float:
+        """The most h can rise per volt (m/V): right after a reversal every stop moves, so
+        the sum of the positive weights."""
+        return sum(w for w in self.weights if w > 0.0)
+
+    def scaled(self, factor: float) -> "PrandtlIshlinskii":
+        """The same loop with `factor` times the displacement per volt (weights, offset)."""
+        return replace(self, weights=tuple(w * factor for w in self.weights),
+                       offset=self.offset * factor)
+
+
+HYSTERESIS_KINDS = {"bouc-wen": Hysteresis, "prandtl-ishlinskii": PrandtlIshlinskii}
+
 
 @dataclass(frozen=True)
 class ModelParams:
-    """Eq. (1) + (2): m (kg), b (N s/m), k (N/m), the curve and the hysteresis."""
+    """Eq. (1) + (2): m (kg), b (N s/m), k (N/m), the curve and the hysteresis: Bouc-Wen
+    (Hysteresis), or for a simulated plant only Prandtl-Ishlinskii (PrandtlIshlinskii, whose
+    output replaces curve(u) - h; the curve is then its loop average and the drive range)."""
 
     name: str
     m: float
     b: float
     k: float
     curve: Curve
-    hysteresis: Hysteresis
+    hysteresis: Hysteresis | PrandtlIshlinskii
     description: str = ""
+
+    @property
+    def bouc_wen(self) -> bool:
+        """True for a Bouc-Wen hysteresis (the only kind a controller's model may have)."""
+        return isinstance(self.hysteresis, Hysteresis)
 
     def validate(self) -> None:
         for key in ("m", "b", "k"):
@@ -124,12 +202,21 @@ class ModelParams:
         self.curve.validate()
         self.hysteresis.validate()
         hy, c = self.hysteresis, self.curve
+        if isinstance(hy, PrandtlIshlinskii):
+            # x = curve(u) - h must rise with u on every branch: h rises by up to the sum of
+            # the positive weights per volt (right after a reversal); the curve must beat it
+            umin = c.flattest()
+            if not c.slope(umin) > hy.steepest():
+                raise ParamError(
+                    f"hysteresis.weights: the loop is not monotonic (after a reversal h rises "
+                    f"by up to {hy.steepest():.4g} m/V, the sum of the positive weights, not "
+                    f"below the curve's slope {c.slope(umin):.4g} m/V at {umin:.4g} V)")
+            return
         if hy.n == 1.0:
             # x = curve(u) - h must rise with u on every branch: right after a reversal
             # dh/du reaches alpha d max(1, 2 beta/(beta + gamma)); the curve must beat it
             worst = hy.alpha * hy.d * max(1.0, 2 * hy.beta / (hy.beta + hy.gamma))
-            umin = min((c.u_min, c.u_max) + ((-c.p2 / (3 * c.p1),) if c.p1 else ()),
-                       key=lambda u: c.slope(u) if c.u_min <= u <= c.u_max else math.inf)
+            umin = c.flattest()
             if not c.slope(umin) > worst:
                 raise ParamError(
                     f"hysteresis: the loop is not monotonic (after a reversal dh/du reaches "
@@ -284,6 +371,7 @@ class ControllerParams:
 _MODEL_KEYS = {"m": "kg", "b": "N s/m", "k": "N/m"}
 _CURVE_KEYS = {"p1": "m/V^3", "p2": "m/V^2", "p3": "m/V", "p4": "m", "u_min": "V", "u_max": "V"}
 _HYST_KEYS = {"alpha": "1", "beta": "1/V", "gamma": "1/V", "n": "1", "d": "m/V"}
+_PI_KEYS = {"thresholds": "V", "weights": "m/V"}
 
 
 def _unknown(where: str, got: dict[str, Any], allowed: set[str]) -> None:
@@ -324,16 +412,16 @@ def model_from_dict(d: dict[str, Any], name: str = "model", where: str = "") -> 
             raise ParamError(f"missing table {where}{sub}")
     cd, hd = d["curve"], d["hysteresis"]
     _unknown(where + "curve.", cd, set(_CURVE_KEYS))
-    _unknown(where + "hysteresis.", hd, set(_HYST_KEYS))
     curve = Curve(**_quantities(where + "curve.", cd, _CURVE_KEYS))
-    hkeys = dict(_HYST_KEYS)
-    n = parse_quantity_or_error(where + "hysteresis.n", hd.get("n", 1), "1")
-    if not n >= 1.0:
-        raise ParamError(f"{where}hysteresis.n must be >= 1 (got {n:g})")
-    if n != 1:
-        # beta and gamma carry 1/(V m^(n-1)) for n != 1: given as plain SI numbers then
-        hkeys["beta"] = hkeys["gamma"] = "1"
-    hyst = Hysteresis(**_quantities(where + "hysteresis.", hd, hkeys))
+    kind = hd.get("kind", "bouc-wen")
+    if not isinstance(kind, str) or kind not in HYSTERESIS_KINDS:
+        raise ParamError(f"{where}hysteresis.kind must be one of "
+                         f"{', '.join(map(repr, HYSTERESIS_KINDS))} (got {kind!r})")
+    hyst: Hysteresis | PrandtlIshlinskii
+    if kind == "prandtl-ishlinskii":
+        hyst = _pi_from_dict(hd, where + "hysteresis.")
+    else:
+        hyst = _bw_from_dict(hd, where)
     m = ModelParams(name=str(d.get("name", name)), curve=curve, hysteresis=hyst,
                     description=str(d.get("description", "")), **base)
     try:
@@ -341,6 +429,39 @@ def model_from_dict(d: dict[str, Any], name: str = "model", where: str = "") -> 
     except ParamError as exc:
         raise ParamError(f"{where}{exc}") from None
     return m
+
+
+def _quantity_list(key: str, value: Any, kind: str) -> tuple[float, ...]:
+    if not isinstance(value, list):
+        raise ParamError(f"{key} must be an array of quantities like [\"1 {kind}\", ...]")
+    return tuple(parse_quantity_or_error(f"{key}[{i}]", v, kind) for i, v in enumerate(value))
+
+
+def _pi_from_dict(hd: dict[str, Any], where: str) -> PrandtlIshlinskii:
+    """[hysteresis] with kind = "prandtl-ishlinskii": thresholds (V) and weights (m/V),
+    arrays of one quantity per play operator, and offset (m, default 0 m)."""
+    _unknown(where, hd, {"kind", "offset", *_PI_KEYS})
+    lists = {}
+    for key, unit in _PI_KEYS.items():
+        if key not in hd:
+            raise ParamError(f"missing key {where}{key} (an array, {unit})")
+        lists[key] = _quantity_list(where + key, hd[key], unit)
+    offset = parse_quantity_or_error(where + "offset", hd.get("offset", "0 m"), "m")
+    return PrandtlIshlinskii(offset=offset, **lists)     # validated with its model
+
+
+def _bw_from_dict(hd: dict[str, Any], where: str) -> Hysteresis:
+    """[hysteresis] of the Bouc-Wen kind (kind = "bouc-wen", or no kind)."""
+    hd = {k: v for k, v in hd.items() if k != "kind"}
+    _unknown(where + "hysteresis.", hd, set(_HYST_KEYS))
+    hkeys = dict(_HYST_KEYS)
+    n = parse_quantity_or_error(where + "hysteresis.n", hd.get("n", 1), "1")
+    if not n >= 1.0:
+        raise ParamError(f"{where}hysteresis.n must be >= 1 (got {n:g})")
+    if n != 1:
+        # beta and gamma carry 1/(V m^(n-1)) for n != 1: given as plain SI numbers then
+        hkeys["beta"] = hkeys["gamma"] = "1"
+    return Hysteresis(**_quantities(where + "hysteresis.", hd, hkeys))
 
 
 _CTRL_UNITS = {"lambda1": "1/s", "lambda2": "1/s^2", "eta": "V", "delta": "m/s", "kp": "V/m",
@@ -391,6 +512,13 @@ def _preset_from_toml(name: str, data: dict[str, Any]) -> Preset:
     plant = model_from_dict(data["plant"], name=f"{name}-plant", where="plant.")
     model = (model_from_dict(data["model"], name=f"{name}-model", where="model.")
              if isinstance(data.get("model"), dict) else plant)
+    if not model.bouc_wen:
+        # the controller's law and predictor are written for Bouc-Wen only
+        raise ParamError(
+            "model.hysteresis.kind: the controller's nominal model must be Bouc-Wen "
+            "(Prandtl-Ishlinskii is a plant class only)" if model is not plant else
+            f"plant.hysteresis.kind is {plant.hysteresis.kind!r}: the preset needs a [model] "
+            f"table with a Bouc-Wen hysteresis for the controller")
     gains: dict[str, ControllerParams] = {}
     for kind, table in (data.get("gains") or {}).items():
         if kind not in CONTROLLER_KINDS:

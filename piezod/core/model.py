@@ -12,8 +12,9 @@ from enum import IntEnum
 import numpy as np
 
 from piezod._core import ffi, lib
-from piezod.params import (CONTROLLER_KINDS, MAX_DELAY_TICKS, ControllerParams, Curve, Hysteresis,
-                           ModelParams, PlantOptions)
+from piezod.params import (CONTROLLER_KINDS, MAX_DELAY_TICKS, MAX_PI_OPERATORS, ControllerParams,
+                           Curve, Hysteresis, ModelParams, ParamError, PlantOptions,
+                           PrandtlIshlinskii)
 from piezod.errors import PiezodError
 
 __all__ = [
@@ -26,6 +27,8 @@ __all__ = [
     "curve_inverse",
     "bw_advance",
     "bw_tick",
+    "pi_update",
+    "rest_position",
     "run_isa",
     "TRACE_SIGNALS",
     "switching",
@@ -67,6 +70,8 @@ if tuple(KIND_NAMES) != CONTROLLER_KINDS:
     raise ImportError(f"piezod.params.CONTROLLER_KINDS {CONTROLLER_KINDS} != the core's {tuple(KIND_NAMES)}")
 if lib.PZ_MAX_DELAY != MAX_DELAY_TICKS:
     raise ImportError(f"piezod.params.MAX_DELAY_TICKS {MAX_DELAY_TICKS} != PZ_MAX_DELAY {lib.PZ_MAX_DELAY}")
+if lib.PZ_PI_MAX != MAX_PI_OPERATORS:
+    raise ImportError(f"piezod.params.MAX_PI_OPERATORS {MAX_PI_OPERATORS} != PZ_PI_MAX {lib.PZ_PI_MAX}")
 
 
 def _check(status: int, what: str) -> None:
@@ -129,11 +134,49 @@ def bw_tick(hy: Hysteresis, h: float, du: float) -> float:
     return lib.pz_bw_tick(s, h, du)
 
 
+def _fill_pi(dst, hy: PrandtlIshlinskii) -> None:
+    dst.n = len(hy.thresholds)
+    for i, (r, w) in enumerate(zip(hy.thresholds, hy.weights)):
+        dst.r[i], dst.w[i] = r, w
+    dst.offset = hy.offset
+
+
+def _bouc_wen_only(model: ModelParams) -> None:
+    """The controller's nominal model (its law, its predictor) is Bouc-Wen only."""
+    if not model.bouc_wen:
+        raise ParamError(f"model {model.name!r}: the controller's nominal model must be Bouc-Wen, "
+                         f"not {model.hysteresis.kind!r} (a plant class only: give the "
+                         f"controller the preset's [model])")
+
+
+def pi_update(hy: PrandtlIshlinskii, s: np.ndarray, du: float) -> float:
+    """The stop operators' outputs s (V, updated in place, a float64 array of one per
+    threshold) after the input moves monotonically by du (V); returns h (m)."""
+    if not (isinstance(s, np.ndarray) and s.dtype == np.float64 and s.flags.c_contiguous
+            and s.shape == (len(hy.thresholds),)):
+        raise CoreError(f"s must be a C-contiguous float64 array of {len(hy.thresholds)} states")
+    st = ffi.new("pz_pi *")
+    _fill_pi(st, hy)
+    return lib.pz_pi_update(st, _ptr(s), du)
+
+
+def rest_position(model: ModelParams, u: float, opts: PlantOptions | None = None) -> float:
+    """Where the virgin plant rests at voltage u (V), m: curve(u) (1 + creep_gain) - h0 +
+    p_const / k, h0 = 0 with Bouc-Wen and the offset with a PI hysteresis."""
+    o = opts or PlantOptions()
+    return lib.pz_plant_rest_position(_plant_params(model, o, 1.0), u)
+
+
 def _plant_params(model: ModelParams, opts: PlantOptions, rate: float):
     p = ffi.new("pz_plant_params *")
     p.m, p.b, p.k = model.m, model.b, model.k
     _fill_curve(p.curve, model.curve)
-    _fill_bw(p.bw, model.hysteresis)
+    if isinstance(model.hysteresis, PrandtlIshlinskii):
+        p.hyst_kind = lib.PZ_HYST_PI
+        _fill_pi(p.pi, model.hysteresis)
+    else:
+        p.hyst_kind = lib.PZ_HYST_BW
+        _fill_bw(p.bw, model.hysteresis)
     p.substeps = opts.substeps_for(model, rate)
     p.noise_rms = opts.noise_rms
     p.sensor_lsb = opts.sensor_lsb
@@ -149,17 +192,22 @@ def _plant_params(model: ModelParams, opts: PlantOptions, rate: float):
 
 
 class Plant:
-    """Simulated actuator, eq. (1) + (2) with the cubic curve, advanced one tick at a time."""
+    """Simulated actuator, eq. (1) + (2) with the cubic curve (or its Prandtl-Ishlinskii
+    hysteresis in place of curve(u) - h), advanced one tick at a time.  It starts at rest in
+    its virgin state at position x0 (m), or at voltage u0 (V) when that is given instead."""
 
-    def __init__(self, model: ModelParams, opts: PlantOptions, rate: float, x0: float,
-                 seed: int = 0) -> None:
+    def __init__(self, model: ModelParams, opts: PlantOptions, rate: float,
+                 x0: float | None = None, seed: int = 0, *, u0: float | None = None) -> None:
         self.model, self.opts, self.rate = model, opts, float(rate)
         self._params = _plant_params(model, opts, rate)
         _check(lib.pz_plant_check(self._params), "plant parameters")
-        st = ffi.new("int *")
-        u0 = lib.pz_plant_rest_voltage(self._params, x0, st)
-        if st[0] != lib.PZ_OK:
-            raise CoreError(f"start position {x0:.6g} m cannot be held at rest on this plant")
+        if (x0 is None) == (u0 is None):
+            raise CoreError("Plant: give the start position x0 (m) or the rest voltage u0 (V)")
+        if u0 is None:
+            st = ffi.new("int *")
+            u0 = lib.pz_plant_rest_voltage(self._params, x0, st)
+            if st[0] != lib.PZ_OK:
+                raise CoreError(f"start position {x0:.6g} m cannot be held at rest on this plant")
         self.struct = ffi.new("pz_plant *")
         _check(lib.pz_plant_init(self.struct, self._params, 1.0 / rate, u0, seed & (2**64 - 1)),
                "plant init")
@@ -173,6 +221,12 @@ class Plant:
     @property
     def x(self) -> float:
         return self.struct.x
+
+    @property
+    def h(self) -> float:
+        """The plant's hysteresis, m: Bouc-Wen's h, or the stops' sum for a PI plant; the
+        quasi-static position is curve(u) - h (no creep or force)."""
+        return self.struct.h
 
     @property
     def t(self) -> float:
@@ -189,6 +243,7 @@ class Plant:
 
 
 def _ctrl_params(cp: ControllerParams, model: ModelParams):
+    _bouc_wen_only(model)
     p = ffi.new("pz_ctrl_params *")
     p.kind = int(KIND_NAMES[cp.kind])
     p.switching = int(Switching.SGN if cp.switching == "sgn" else Switching.SAT)

@@ -12,10 +12,10 @@ import math
 import numpy as np
 
 from piezod.params import (MAX_DELAY_TICKS, ControllerParams, Hysteresis, ModelParams,
-                           PlantOptions)
+                           PlantOptions, PrandtlIshlinskii)
 
 __all__ = ["bw_advance", "curve_inverse", "past_hermite", "Svf", "PyController", "PyPlant",
-           "run"]
+           "run", "play", "stop", "pi_h", "play_states"]
 
 _MASK = (1 << 64) - 1
 _RING = MAX_DELAY_TICKS + 2      # past ticks' states kept (PZ_MAX_DELAY + 2)
@@ -72,6 +72,49 @@ def bw_advance(hy: Hysteresis, h: float, du: float) -> float:
                 continue
         return hn
     return h
+
+
+# ---------------------------------------------------------------- Prandtl-Ishlinskii
+
+def play(z: float, u: float, r: float) -> float:
+    """The play (backlash) operator of threshold r (V): its state z (V) after the input
+    moves monotonically to u (V).  z stays put while |u - z| <= r, else trails u by r."""
+    if u - r > z:
+        return u - r
+    if u + r < z:
+        return u + r
+    return z
+
+
+def stop(s: float, du: float, r: float) -> float:
+    """The stop (elastic-plastic) operator of threshold r (V): its output s (V) after a
+    monotonic input change du (V); s follows the input until it saturates at +-r.  With
+    the matching start (s0 = u0 - z0) it is u - play[u]."""
+    return min(max(s + du, -r), r)
+
+
+def pi_h(hy: PrandtlIshlinskii, u: float, z) -> float:
+    """The hysteresis h = offset + sum w_i (u - z_i) (m) of play states z (V) at input u
+    (V): each u - z_i is the stop operator's output (written here from the play operator,
+    while the C core steps stops, so that comparing the two checks the identity too)."""
+    h = hy.offset
+    for w, zi in zip(hy.weights, z):
+        h += w * (u - zi)
+    return h
+
+
+def play_states(thresholds, u: np.ndarray, z0=None) -> np.ndarray:
+    """The play operators' states (V), shape (len(u), len(thresholds)), over the input
+    sequence u (V), each sample a monotonic move from the last; z0 the states before u[0]
+    (default every operator at u[0], the virgin state).  Vectorised over the operators: the
+    regressors of a fit."""
+    r = np.asarray(thresholds, dtype=float)
+    z = np.full(r.shape, float(u[0])) if z0 is None else np.array(z0, dtype=float)
+    out = np.empty((len(u), len(r)))
+    for i, ui in enumerate(np.asarray(u, dtype=float)):
+        z = np.minimum(np.maximum(z, ui - r), ui + r)
+        out[i] = z
+    return out
 
 
 def curve_inverse(c, x: float) -> float:
@@ -256,7 +299,8 @@ class PyController:
 class PyPlant:
     """The plant of csrc/piezod_model.c: exact substeps with held inputs, the same seeded
     noise generator, the actuator delay (a fraction of a tick splits it in two exact steps)
-    and the sensor delay (Hermite between past ticks).  Needs scipy (tests only)."""
+    and the sensor delay (Hermite between past ticks).  A Prandtl-Ishlinskii hysteresis
+    gives h from play operators (virgin at u0: h = offset).  Needs scipy (tests only)."""
 
     def __init__(self, model: ModelParams, opts: PlantOptions, rate: float, u0: float,
                  seed: int = 0) -> None:
@@ -266,6 +310,11 @@ class PyPlant:
         xc = model.curve(self.u)
         self.h, self.creep = 0.0, xc
         self.x = xc * (1 + opts.creep_gain) + opts.p_const / model.k
+        self.pi = model.hysteresis if isinstance(model.hysteresis, PrandtlIshlinskii) else None
+        if self.pi is not None:
+            self.z = [self.u] * len(self.pi.thresholds)     # virgin: every play at u0
+            self.h = pi_h(self.pi, self.u, self.z)
+            self.x -= self.h
         self.v, self.t = 0.0, 0.0
         self.delay = opts.total_actuator_delay          # ticks
         self.line = [self.u] * int(math.floor(self.delay))
@@ -379,6 +428,13 @@ class PyPlant:
             P[i][0] * x + P[i][1] * v + P[i][2] * z + G[i][0] * drive + G[i][1] * h +
             G[i][2] * force for i in range(3))
 
+    def _hyst_to(self, u: float) -> float:
+        """h (m) after the held voltage jumps from self.u to u (V)."""
+        if self.pi is None:
+            return bw_advance(self.mod.hysteresis, self.h, u - self.u)
+        self.z = [play(z, u, r) for z, r in zip(self.z, self.pi.thresholds)]
+        return pi_h(self.pi, u, self.z)
+
     def step(self, u_cmd: float) -> None:
         o, m = self.o, self.mod
         self.line.append(u_cmd if math.isfinite(u_cmd) else self.u)
@@ -388,7 +444,7 @@ class PyPlant:
             (P1, G1), (P2, G2) = self.seg
             self._part(P1, G1, self.t + 0.5 * self.f * self.T)
             u = self.quantize(u_in)
-            self.h = bw_advance(m.hysteresis, self.h, u - self.u)
+            self.h = self._hyst_to(u)
             self.u = u
             self._part(P2, G2, self.t + (self.f + 0.5 * (1.0 - self.f)) * self.T)
             self.t += self.T
@@ -396,7 +452,7 @@ class PyPlant:
                 self.remember()
             return
         u = self.quantize(u_in)
-        self.h = bw_advance(m.hysteresis, self.h, u - self.u)
+        self.h = self._hyst_to(u)
         self.u = u
         drive = m.curve(u)
         dt = self.T / self.n
