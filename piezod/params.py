@@ -543,7 +543,7 @@ def load_model_file(path: str | Path) -> Preset:
         raise ParamError(f"{path}: {exc}") from None
 
 
-PRESETS = ("paper", "pk4fyc2")
+PRESETS = ("paper", "pk4fyc2", "pk4fyc2-pi")
 
 
 def load_preset(name_or_path: str) -> Preset:
