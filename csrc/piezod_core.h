@@ -209,7 +209,19 @@ typedef struct {
      * nominal model) against the reference at that instant.  All 0: the undelayed law. */
     double sensor_delay, actuator_delay;
     int predict;
+    /* how the law takes the model's h when hyst_comp = 1 (docs/controller.md, "Hysteresis
+     * compensation"): PZ_HCOMP_LAW, the implicit solve curve(u) - h(u) = w with h along the
+     * applied voltage; PZ_HCOMP_REFERENCE, h along the model's inverse of the reference
+     * (x_d + (b/k) x_d' + (m/k) x_d''), a known signal added to the inverse and to the
+     * estimator's input, so the feedback's inverse gain stays 1/curve'(u) */
+    int hyst_mode;
+    /* bandwidth of a second position filter whose x'' the law uses in place of F's, rad/s
+     * (0: F's own, filter_omega); the estimator's F is unchanged */
+    double accel_omega;
 } pz_ctrl_params;
+
+#define PZ_HCOMP_LAW 0
+#define PZ_HCOMP_REFERENCE 1
 
 typedef struct {
     pz_ctrl_params p;
@@ -234,6 +246,9 @@ typedef struct {
     int model_ready;             /* the model is built (predict, with a delay in p) */
     double age;              /* the next sample's age, ticks (pz_ctrl_set_age), < 0: ds_ticks */
     double x_pred;           /* the position the law used last, m */
+    /* PZ_HCOMP_REFERENCE: the model's inverse of the reference, V, and its h there, m */
+    double u_ref, h_ref;
+    pz_svf fa;               /* accel_omega > 0: the second position filter (its x'') */
 } pz_ctrl;
 
 /* The switching function of eq. (8) (PZ_SW_SGN) or (9) (PZ_SW_SAT, layer delta, m/s). */

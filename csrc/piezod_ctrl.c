@@ -73,6 +73,10 @@ int pz_ctrl_check(const pz_ctrl_params *p, double T)
         return PZ_EINVAL;
     if (p->predict != 0 && p->predict != 1)
         return PZ_EINVAL;
+    if (p->hyst_mode != PZ_HCOMP_LAW && p->hyst_mode != PZ_HCOMP_REFERENCE)
+        return PZ_EINVAL;
+    if (!(p->accel_omega == 0.0 || (pos_finite(p->accel_omega) && p->accel_omega * T < PZ_PI)))
+        return PZ_EINVAL;
     return PZ_OK;
 }
 
@@ -138,7 +142,10 @@ int pz_ctrl_init(pz_ctrl *c, const pz_ctrl_params *p, double T, double x0, doubl
     c->h = 0.0;
     c->u_prev = c->u;
     c->h_prev = 0.0;
+    c->u_ref = c->u;
+    c->h_ref = 0.0;
     pz_svf_init(&c->fx, p->filter_omega, T, x0);
+    pz_svf_init(&c->fa, p->accel_omega > 0.0 ? p->accel_omega : p->filter_omega, T, x0);
     pz_svf_init(&c->fv, p->filter_omega, T, pz_curve_eval(&p->curve, c->u));
     c->integ = (p->kind == PZ_CTRL_PI) ? c->u : 0.0;
     c->e = c->e1 = c->s = c->p_est = 0.0;
@@ -201,12 +208,37 @@ static double solve_with_h(pz_ctrl *c, double w)
 {
     const pz_ctrl_params *p = &c->p;
     double inv_slope;
+    if (p->hyst_comp && p->hyst_mode == PZ_HCOMP_REFERENCE) {
+        /* h is the reference's, a signal of time: no correction, the inverse's gain is
+         * the curve's alone */
+        double u0 = inverse_step(&p->curve, w + c->h_ref, c->u_sol, &inv_slope);
+        c->u_sol = clampd(u0, p->curve.u_min, p->curve.u_max);
+        return u0;
+    }
     double u0 = inverse_step(&p->curve, w + (p->hyst_comp ? c->h : 0.0), c->u_sol, &inv_slope);
     double u0c = clampd(u0, p->curve.u_min, p->curve.u_max);
     c->u_sol = u0c;
     if (!p->hyst_comp)
         return u0;
     return u0 + pz_bw_change(&p->bw, c->h, u0c - c->u) * inv_slope;
+}
+
+/* PZ_HCOMP_REFERENCE: the model's inverse of the reference moves on by one tick, the
+ * voltage u_ref with curve(u_ref) - h(u_ref) = x_d + (b/k) x_d' + (m/k) x_d'' (what the
+ * nominal model needs to follow x_d), h_ref the model's h along it.  The same first-order
+ * solve as the law's (here the move is the reference's own, with no switching term in it) */
+static void reference_h(pz_ctrl *c, double xd, double xd1, double xd2)
+{
+    const pz_ctrl_params *p = &c->p;
+    const pz_curve *cv = &p->curve;
+    double inv_slope;
+    double v = xd + (p->b / p->k) * xd1 + c->m_k * xd2;
+    double u0 = inverse_step(cv, v + c->h_ref, c->u_ref, &inv_slope);
+    double u0c = clampd(u0, cv->u_min, cv->u_max);
+    double u1 = clampd(u0 + pz_bw_change(&p->bw, c->h_ref, u0c - c->u_ref) * inv_slope,
+                       cv->u_min, cv->u_max);
+    c->h_ref = pz_bw_step(&p->bw, c->h_ref, u1 - c->u_ref);
+    c->u_ref = u1;
 }
 
 double pz_ctrl_step(pz_ctrl *c, double x, double xd, double xd1, double xd2)
@@ -243,11 +275,22 @@ double pz_ctrl_step(pz_ctrl *c, double x, double xd, double xd1, double xd2)
     /* eq. (3) with the filter F standing in for the delay T.  Both filters advance over the
      * tick that just ended: the input side held the voltage applied then, the position is
      * taken as the mean of the samples at its ends, so neither path leads the other. */
-    pz_svf_update(&c->fx, 0.5 * (x + c->x_last));
+    double xm = 0.5 * (x + c->x_last);
+    pz_svf_update(&c->fx, xm);
     c->x_last = x;
+    /* the h that went with the voltage of the tick that ended (in the reference mode, the
+     * reference's h that tick's solve used) */
     double hin = p->hyst_comp ? c->h : 0.0;
     pz_svf_update(&c->fv, pz_curve_eval(&p->curve, c->u) - hin);
     const double xf = c->fx.z[0], xf1 = c->fx.z[1], xf2 = c->fx.z[2];
+    /* the law's x'': F's, or the second (slower) filter's */
+    double xa2 = xf2;
+    if (p->accel_omega > 0.0) {
+        pz_svf_update(&c->fa, xm);
+        xa2 = c->fa.z[2];
+    }
+    if (p->hyst_comp && p->hyst_mode == PZ_HCOMP_REFERENCE)
+        reference_h(c, xd, xd1, xd2);
     const double e = x - xd;          /* eq. (5), raw position: no filter lag in e */
     const double e1 = xf1 - xd1;
     /* reported: with a delay, the sample against the reference at its own instant */
@@ -278,7 +321,7 @@ double pz_ctrl_step(pz_ctrl *c, double x, double xd, double xd1, double xd2)
             ad -= p->reach * (p->switching == PZ_SW_SAT ? s - p->delta * sw : s);
         /* (1/d)[(b/k) x' + x - p_est/k + (m/k) a_d] + h/d, with the curve for d; with
          * p_est written out, x and x' cancel: w = F[curve(u) - h] + (m/k)(a_d - F[x]'') */
-        double w = c->fv.z[0] + c->m_k * (ad - xf2);
+        double w = c->fv.z[0] + c->m_k * (ad - xa2);
         u_raw = solve_with_h(c, w) - p->eta * sw;
         break;
     }
@@ -326,7 +369,9 @@ double pz_ctrl_step(pz_ctrl *c, double x, double xd, double xd1, double xd2)
     /* the model h follows the voltage actually applied */
     c->u_prev = c->u;
     c->h_prev = c->h;
-    if (p->hyst_comp)
+    if (p->hyst_comp && p->hyst_mode == PZ_HCOMP_REFERENCE)
+        c->h = c->h_ref;          /* what this tick's solve took, whatever was applied */
+    else if (p->hyst_comp)
         c->h = pz_bw_step(&p->bw, c->h, u - c->u);
     c->u = u;
     return u;
@@ -345,7 +390,7 @@ void pz_ctrl_set_applied(pz_ctrl *c, double u)
     if (!isfinite(u))
         return;
     u = clampd(u, c->p.curve.u_min, c->p.curve.u_max);
-    if (c->p.hyst_comp)
+    if (c->p.hyst_comp && c->p.hyst_mode == PZ_HCOMP_LAW)
         c->h = pz_bw_step(&c->p.bw, c->h_prev, u - c->u_prev);
     c->u = u;
 }
@@ -357,7 +402,25 @@ int pz_ctrl_retune(pz_ctrl *c, const pz_ctrl_params *p, double x, double xd)
     int old_kind = c->p.kind;
     int was_ready = c->model_ready;
     double omega_old = c->p.filter_omega;
+    double accel_old = c->p.accel_omega;
+    int ref_old = c->p.hyst_comp && c->p.hyst_mode == PZ_HCOMP_REFERENCE;
     set_params(c, p);
+    if (p->accel_omega != accel_old && p->accel_omega > 0.0) {
+        /* the second filter takes its states from where it was, or from F's if it was
+         * not running: its x'' continues from the one the law used */
+        double za[3] = {c->fa.z[0], c->fa.z[1], c->fa.z[2]};
+        if (accel_old == 0.0)
+            for (int i = 0; i < 3; i++)
+                za[i] = c->fx.z[i];
+        pz_svf_init(&c->fa, p->accel_omega, c->T, 0.0);
+        for (int i = 0; i < 3; i++)
+            c->fa.z[i] = za[i];
+    }
+    if (p->hyst_comp && p->hyst_mode == PZ_HCOMP_REFERENCE && !ref_old) {
+        /* the reference's inverse starts where the loop is, with the h the law had */
+        c->u_ref = c->u;
+        c->h_ref = c->h;
+    }
     if (p->filter_omega != omega_old) {
         /* new coefficients, same states: the estimates stay continuous */
         double zx[3] = {c->fx.z[0], c->fx.z[1], c->fx.z[2]};

@@ -33,6 +33,7 @@ __all__ = [
     "model_from_dict",
     "controller_from_dict",
     "CONTROLLER_KINDS",
+    "HYSTERESIS_MODES",
     "D_LINEAR",
     "MAX_DELAY_TICKS",
     "FILTER_MAX_FRACTION",
@@ -281,6 +282,8 @@ class PlantOptions:
 
 
 CONTROLLER_KINDS = ("open", "pi", "smcpe", "smcpe-pid")
+# how hysteresis_compensation takes the model's h (docs/controller.md)
+HYSTERESIS_MODES = ("law", "reference")
 
 
 @dataclass(frozen=True)
@@ -292,6 +295,10 @@ class ControllerParams:
     kp (V/m), ki (V/(m s)) the PI baseline; filter_hz (Hz) the bandwidth of the
     state-variable filter that gives x' and x'' and stands for the delay T of eq. (3);
     u_min, u_max (V) the output clamp; slew (V/s) the slew limit.
+    hysteresis_mode: how hysteresis_compensation takes the model's h: "law" (the paper's
+    implicit solve along the applied voltage) or "reference" (h along the model's inverse
+    of the reference, a known signal; docs/controller.md).  accel_filter_hz (Hz): a second
+    position filter whose x'' the law takes in place of filter_hz's (0: filter_hz's own).
     """
 
     kind: str = "smcpe-pid"
@@ -314,6 +321,8 @@ class ControllerParams:
     sensor_delay: float = 0.0
     actuator_delay: float = 0.0
     predictor: bool = True
+    hysteresis_mode: str = "law"
+    accel_filter_hz: float = 0.0
 
     def validate(self) -> None:
         if self.kind not in CONTROLLER_KINDS:
@@ -338,6 +347,12 @@ class ControllerParams:
                 raise ParamError(f"{key} must be >= 0")
         if not self.filter_hz > 0:
             raise ParamError(f"filter_hz must be positive (got {self.filter_hz:g} Hz)")
+        if self.hysteresis_mode not in HYSTERESIS_MODES:
+            raise ParamError(f"hysteresis_mode must be one of {', '.join(HYSTERESIS_MODES)} "
+                             f"(got {self.hysteresis_mode!r})")
+        if not (math.isfinite(self.accel_filter_hz) and self.accel_filter_hz >= 0):
+            raise ParamError(f"accel_filter_hz must be >= 0 Hz (0: filter_hz's x'') "
+                             f"(got {self.accel_filter_hz:g} Hz)")
         if not self.u_min < self.u_max:
             raise ParamError("u_min must be below u_max")
         if not self.slew > 0:
@@ -355,6 +370,11 @@ class ControllerParams:
             raise ParamError(
                 f"filter_hz ({self.filter_hz:g} Hz) must be below {FILTER_MAX_FRACTION:g} x the "
                 f"loop rate ({FILTER_MAX_FRACTION * rate:g} Hz at {rate:g} Hz)")
+        if not self.accel_filter_hz < FILTER_MAX_FRACTION * rate:
+            raise ParamError(
+                f"accel_filter_hz ({self.accel_filter_hz:g} Hz) must be below "
+                f"{FILTER_MAX_FRACTION:g} x the loop rate ({FILTER_MAX_FRACTION * rate:g} Hz "
+                f"at {rate:g} Hz)")
         ticks = (self.sensor_delay + self.actuator_delay) * rate
         if not ticks <= MAX_DELAY_TICKS:
             raise ParamError(
@@ -469,19 +489,21 @@ def _bw_from_dict(hd: dict[str, Any], where: str) -> Hysteresis:
 
 _CTRL_UNITS = {"lambda1": "1/s", "lambda2": "1/s^2", "eta": "V", "delta": "m/s", "reach": "1/s",
                "kp": "V/m",
-               "ki": "V/(m s)", "filter_hz": "Hz", "u_min": "V", "u_max": "V", "slew": "V/s"}
+               "ki": "V/(m s)", "filter_hz": "Hz", "u_min": "V", "u_max": "V", "slew": "V/s",
+               "accel_filter_hz": "Hz"}
 
 
 def controller_from_dict(d: dict[str, Any], base: ControllerParams | None = None,
                          where: str = "") -> ControllerParams:
     """ControllerParams from a TOML table; keys not given keep the values of `base`."""
     base = base or ControllerParams()
-    _unknown(where, d, set(_CTRL_UNITS) | {"kind", "switching", "hysteresis_compensation"})
+    _unknown(where, d, set(_CTRL_UNITS) | {"kind", "switching", "hysteresis_compensation",
+                                           "hysteresis_mode"})
     kw: dict[str, Any] = {}
     for key, kind in _CTRL_UNITS.items():
         if key in d:
             kw[key] = parse_quantity_or_error(where + key, d[key], kind)
-    for key in ("kind", "switching"):
+    for key in ("kind", "switching", "hysteresis_mode"):
         if key in d:
             if not isinstance(d[key], str):
                 raise ParamError(f"{where}{key} must be a string")

@@ -37,6 +37,27 @@ def test_closed_loop_trajectory_matches_python(pk4, kind, ref, delay, isa):
     assert pl.measure() == pytest.approx(ppl.measure(), abs=1e-12)
 
 
+@pytest.mark.parametrize("kind", ["open", "smcpe", "smcpe-pid"])
+@pytest.mark.parametrize("variant", ["reference", "accel", "both"])
+def test_hysteresis_mode_and_accel_filter_match_python(pk4, kind, variant):
+    """hysteresis_mode = "reference" (h along the model's inverse of the reference) and
+    accel_filter_hz (the law's x'' from a second filter), each and together, in C and pyref."""
+    rate = 2000.0
+    t, xd, xd1, xd2 = references.make("ramp").sample(rate)
+    xd, xd1, xd2 = xd[:3000], xd1[:3000], xd2[:3000]
+    opts = PlantOptions(noise_rms=2e-9)
+    kw = {"reference": {"hysteresis_mode": "reference"}, "accel": {"accel_filter_hz": 20.0},
+          "both": {"hysteresis_mode": "reference", "accel_filter_hz": 20.0}}[variant]
+    cp = default_gains(kind).with_(**kw)
+    pl = core.Plant(pk4.plant, opts, rate, x0=xd[0], seed=7)
+    ct = core.Controller(cp, pk4.model, rate, xd[0], pl.u0)
+    tr = core.run_closed_loop(pl, ct, xd, xd1, xd2)
+    ppl = pyref.PyPlant(pk4.plant, opts, rate, u0=pl.u0, seed=7)
+    pct = pyref.PyController(cp, pk4.model, rate, xd[0], ppl.u)
+    out = pyref.run(ppl, pct, xd, xd1, xd2)
+    _assert_traces_agree(tr, out)
+
+
 # the plant's delays, ticks: (delay_ticks, actuator_delay, sensor_delay)
 DELAYS = {
     "int2": (2, 0.0, 0.0),

@@ -30,6 +30,10 @@ def _cmd_simulate(a: argparse.Namespace) -> int:
         cp = cp.with_(switching=a.switching)
     if a.eta is not None:
         cp = cp.with_(eta=a.eta)
+    if a.hysteresis_mode:
+        cp = cp.with_(hysteresis_mode=a.hysteresis_mode)
+    if a.accel_filter is not None:
+        cp = cp.with_(accel_filter_hz=a.accel_filter)
     opts = PlantOptions(noise_rms=a.noise, delay_ticks=a.delay, dac_lsb=a.dac_lsb,
                         sensor_lsb=a.sensor_lsb,
                         actuator_delay=ticks_at(a.actuator_delay, a.rate, "--actuator-delay"),
@@ -226,6 +230,10 @@ def _add_simulate(sub) -> None:
     s.add_argument("--switching", choices=["sat", "sgn"])
     s.add_argument("--eta", type=float, help="switching gain, V")
     s.add_argument("--no-hysteresis", action="store_true", help="leave h out of the law (3.1)")
+    s.add_argument("--hysteresis-mode", choices=["law", "reference"],
+                   help="how the law takes the model's h (docs/controller.md)")
+    s.add_argument("--accel-filter", type=nonneg("Hz", "Hz"), metavar="HZ",
+                   help="accel_filter_hz: the law's x'' from a second filter (0: filter_hz's)")
     s.add_argument("--json", action="store_true")
     s.add_argument("--plot", metavar="FILE.png")
     s.add_argument("--out", metavar="FILE.npz")

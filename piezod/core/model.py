@@ -259,6 +259,9 @@ def _ctrl_params(cp: ControllerParams, model: ModelParams):
     p.slew = cp.slew
     p.sensor_delay, p.actuator_delay = cp.sensor_delay, cp.actuator_delay
     p.predict = 1 if cp.predictor else 0
+    p.hyst_mode = int(lib.PZ_HCOMP_REFERENCE if cp.hysteresis_mode == "reference"
+                      else lib.PZ_HCOMP_LAW)
+    p.accel_omega = 2.0 * np.pi * cp.accel_filter_hz
     return p
 
 

@@ -179,6 +179,11 @@ class PyController:
         om = 2 * math.pi * cp.filter_hz
         self.fx = Svf(om, self.T, x0)
         self.fv = Svf(om, self.T, model.curve(self.u))
+        # the law's x'' from a second, slower position filter (accel_filter_hz > 0)
+        self.fa = Svf(2 * math.pi * cp.accel_filter_hz, self.T, x0) if cp.accel_filter_hz else None
+        # hysteresis_mode "reference": the model's inverse of the reference and its h
+        self.ref_mode = cp.hysteresis_compensation and cp.hysteresis_mode == "reference"
+        self.u_ref, self.h_ref = self.u, 0.0
         self.integ = self.u if cp.kind == "pi" else 0.0
         self.e = self.s = self.p_est = 0.0
         # the loop's delays in ticks; the next sample's age (set_age), < 0: ds_ticks
@@ -210,6 +215,8 @@ class PyController:
         c, hy = self.mod.curve, self.mod.hysteresis
         if not self.cp.hysteresis_compensation:
             return _inverse_ext(c, w)
+        if self.ref_mode:             # the reference's h, a signal: no correction
+            return _inverse_ext(c, w + self.h_ref)
         u0 = _inverse_ext(c, w + self.h)
         u0c = min(max(u0, c.u_min), c.u_max)
         # one Newton correction for how h moves on the way to u0
@@ -219,9 +226,22 @@ class PyController:
         """What was really applied (V): the model h is re-advanced from the last tick."""
         c = self.mod.curve
         u = min(max(u, c.u_min), c.u_max)
-        if self.cp.hysteresis_compensation:
+        if self.cp.hysteresis_compensation and not self.ref_mode:
             self.h = bw_advance(self.mod.hysteresis, self.h_prev, u - self.u_prev)
         self.u = u
+
+    def _reference_h(self, xd: float, xd1: float, xd2: float) -> None:
+        """The model's inverse of the reference one tick on: curve(u) - h(u) = x_d + (b/k)
+        x_d' + (m/k) x_d'', with the law's one correction for h's move, h along it."""
+        mod = self.mod
+        c, hy = mod.curve, mod.hysteresis
+        v = xd + mod.b / mod.k * xd1 + mod.m / mod.k * xd2
+        u0 = _inverse_ext(c, v + self.h_ref)
+        u0c = min(max(u0, c.u_min), c.u_max)
+        u1 = u0 + (bw_advance(hy, self.h_ref, u0c - self.u_ref) - self.h_ref) / c.slope(u0c)
+        u1 = min(max(u1, c.u_min), c.u_max)
+        self.h_ref = bw_advance(hy, self.h_ref, u1 - self.u_ref)
+        self.u_ref = u1
 
     def step(self, x: float, xd: float, xd1: float, xd2: float) -> float:
         cp, mod, T = self.cp, self.mod, self.T
@@ -248,11 +268,17 @@ class PyController:
                 xd += ta * (xd1 + 0.5 * ta * xd2)
                 xd1 += ta * xd2
         self.x_pred = x
-        self.fx.update(0.5 * (x + self.x_last))
+        xm = 0.5 * (x + self.x_last)
+        self.fx.update(xm)
         self.x_last = x
         hin = self.h if cp.hysteresis_compensation else 0.0
         self.fv.update(mod.curve(self.u) - hin)
         xf, xf1, xf2 = self.fx.z
+        if self.fa is not None:
+            self.fa.update(xm)
+        xa2 = self.fa.z[2] if self.fa is not None else xf2
+        if self.ref_mode:
+            self._reference_h(xd, xd1, xd2)
         e, e1 = x - xd, xf1 - xd1
         self.e = e_sample if delayed else e
         self.p_est = mod.m * xf2 + mod.b * xf1 + mod.k * xf - mod.k * self.fv.z[0]
@@ -273,7 +299,7 @@ class PyController:
                 sw = min(1.0, max(-1.0, s / cp.delta))
             if cp.reach > 0:          # reaching beyond the boundary layer
                 ad -= cp.reach * (s - cp.delta * sw if cp.switching == "sat" else s)
-            w = xf + mod.b / mod.k * xf1 - self.p_est / mod.k + mod.m / mod.k * ad
+            w = xf + mod.b / mod.k * xf1 - self.p_est / mod.k + mod.m / mod.k * (ad + xf2 - xa2)
             u_raw = self._solve(w) - cp.eta * sw
         else:
             self.s = 0.0
@@ -292,7 +318,9 @@ class PyController:
             lim = cp.delta / cp.lambda2     # no windup past the boundary layer
             self.integ = min(max(self.integ, -lim), lim)
         self.u_prev, self.h_prev = self.u, self.h
-        if cp.hysteresis_compensation:
+        if self.ref_mode:
+            self.h = self.h_ref
+        elif cp.hysteresis_compensation:
             self.h = bw_advance(mod.hysteresis, self.h, u - self.u)
         self.u = u
         return u

@@ -20,7 +20,7 @@ from piezod import references
 from piezod.daemon.commands import (admin, controller, excite, info, motion, output,
                                     trajectories)
 from piezod.daemon.commands.params import Param
-from piezod.params import CONTROLLER_KINDS
+from piezod.params import CONTROLLER_KINDS, HYSTERESIS_MODES
 
 if TYPE_CHECKING:
     from piezod.daemon.server import Daemon
@@ -53,6 +53,7 @@ _GAINS = (
     Param("kind", "string", choices=tuple(CONTROLLER_KINDS)),
     Param("switching", "string", choices=("sat", "sgn")),
     Param("hysteresis_compensation", "bool"),
+    Param("hysteresis_mode", "string", choices=HYSTERESIS_MODES),
     Param("lambda1", "number", "1/s", 0.0, 1e6),
     Param("lambda2", "number", "1/s^2", 0.0, 1e12),
     Param("eta", "number", "V", 0.0, 1e4),
@@ -62,6 +63,8 @@ _GAINS = (
     Param("ki", "number", "V/(m s)", 0.0, 1e15),
     Param("filter_hz", "number", "Hz", 0.0, 1e6, above_min=True,
           note="below the controller's fraction of the loop rate"),
+    Param("accel_filter_hz", "number", "Hz", 0.0, 1e6,
+          note="0: filter_hz's x''; else below the controller's fraction of the loop rate"),
     # the configured envelope bounds these three (LIMIT): set_controller checks it
     Param("u_min", "number", "V", note="within the configured voltage limits (LIMIT)"),
     Param("u_max", "number", "V", note="within the configured voltage limits (LIMIT)"),

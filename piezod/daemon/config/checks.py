@@ -93,7 +93,8 @@ def controller_params(cfg: Config) -> ControllerParams:
     if base is None:
         from piezod.gains import default_gains
         base = default_gains(kind, link=cfg.values["daemon"]["backend"] == "apt")
-    kw = {k: ct[k] for k in ("switching", "hysteresis_compensation") if k in cfg.given["controller"]}
+    kw = {k: ct[k] for k in ("switching", "hysteresis_compensation", "hysteresis_mode")
+          if k in cfg.given["controller"]}
     kw.update({k: ct[k] for k in GAIN_UNITS if ct[k] is not None})
     kw.update(u_min=lim["u_min"], u_max=lim["u_max"], slew=lim["slew"])
     kw.update(predictor=ct["predictor"], **link_delays(cfg))

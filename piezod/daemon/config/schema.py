@@ -7,7 +7,7 @@ from typing import Any
 
 from piezod.hw.apt.codec import SERIAL_PREFIX, VOLTAGE_LIMITS
 from piezod.loop_config import Envelope, LoopConfig
-from piezod.params import CONTROLLER_KINDS
+from piezod.params import CONTROLLER_KINDS, HYSTERESIS_MODES
 from piezod.trajectory import Limits
 
 __all__ = ["Opt", "SCHEMA", "GAIN_UNITS", "TABLE_HELP", "REMOVED"]
@@ -27,7 +27,7 @@ class Opt:
 
 GAIN_UNITS = {"lambda1": "1/s", "lambda2": "1/s^2", "eta": "V", "delta": "m/s", "reach": "1/s",
               "kp": "V/m",
-              "ki": "V/(m s)", "filter_hz": "Hz"}
+              "ki": "V/(m s)", "filter_hz": "Hz", "accel_filter_hz": "Hz"}
 
 _L = LoopConfig()                  # the loop's defaults are the file's
 _E = Envelope()                    # and the envelope's, [limits]' voltage ones
@@ -72,6 +72,10 @@ SCHEMA: dict[str, dict[str, Opt]] = {
         "kind": Opt("choice", "smcpe-pid", choices=CONTROLLER_KINDS),
         "switching": Opt("choice", "sat", choices=("sat", "sgn")),
         "hysteresis_compensation": Opt("bool", True),
+        "hysteresis_mode": Opt("choice", "law", choices=HYSTERESIS_MODES,
+                               help="law: the paper's solve along the applied voltage; "
+                                    "reference: h along the model's inverse of the reference "
+                                    "(docs/controller.md)"),
         **{k: Opt(u, None, 0.0) for k, u in GAIN_UNITS.items()},
         "predictor": Opt("bool", True, help="act on the position predicted at the instant the "
                                             "voltage takes effect (a Smith predictor over the "
