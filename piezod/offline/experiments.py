@@ -18,13 +18,21 @@ PAPER_IAE = {
 }
 
 
+# Section 3.1's variants: h left out; the paper's law (h along the applied voltage, in the
+# solve); h along the model's inverse of the reference (docs/controller.md)
+HYSTERESIS_VARIANTS = {"without h": {"hysteresis_compensation": False},
+                       "with h": {},
+                       "with h (ref)": {"hysteresis_mode": "reference"}}
+
+
 def _cases() -> list[tuple[str, str, str, Any, str]]:
     smc = default_gains("smcpe")
-    cases: list[tuple[str, str, str, Any, str]] = [
-        ("hysteresis", "smcpe", "with h", smc, "ramp"),
-        ("hysteresis", "smcpe", "without h", smc.with_(hysteresis_compensation=False), "ramp"),
-        ("switching", "smcpe", "sat", smc, "ramp"),
-    ]
+    cases: list[tuple[str, str, str, Any, str]] = []
+    # 3.1 is SMCPE on the ramp; SMCPE-PID on the sine beside it
+    for kind, ref in (("smcpe", "ramp"), ("smcpe-pid", "sine")):
+        for variant, kw in HYSTERESIS_VARIANTS.items():
+            cases.append(("hysteresis", kind, variant, default_gains(kind).with_(**kw), ref))
+    cases.append(("switching", "smcpe", "sat", smc, "ramp"))
     for eta in (25.0, 3.0, 0.2):
         cases.append(("switching", "smcpe", f"sgn eta={eta:g} V",
                       smc.with_(switching="sgn", eta=eta), "ramp"))
@@ -63,6 +71,33 @@ def _reduction(a: float, b: float) -> str:
     return f"{100 * (1 - a / b):5.1f} %"
 
 
+def format_hysteresis(rows: list[dict[str, Any]]) -> str:
+    """Section 3.1 side by side: IAE and du RMS without h, with the law's h, with the
+    reference's h, and each compensation's IAE against none."""
+    hy = [r for r in rows if r["experiment"] == "hysteresis"]
+    names = list(HYSTERESIS_VARIANTS)
+    head = "".join(f" {n + ' IAE':>17s}" for n in names)
+    lines = [f"Section 3.1, hysteresis compensation (IAE m s; du RMS V per tick):",
+             f"  {'controller':10s} {'ref':5s}{head}   law/none  ref/none"]
+    for kind in dict.fromkeys(r["controller"] for r in hy):
+        got = {r["variant"]: r for r in hy if r["controller"] == kind}
+        cells = "".join(f" {got[n]['iae']:10.4e} {got[n]['du_rms']:6.3f}" for n in names)
+        none = got["without h"]["iae"]
+        lines.append(f"  {kind:10s} {got[names[0]]['reference']:5s}{cells}   "
+                     f"{got['with h']['iae'] / none:8.3f}  {got['with h (ref)']['iae'] / none:8.3f}")
+    worse = [f"{r['controller']} {r['variant']} ({100 * (r['iae'] / none_of[r['controller']] - 1):+.1f} %)"
+             for r in hy for none_of in [{q["controller"]: q["iae"] for q in hy
+                                          if q["variant"] == "without h"}]
+             if r["variant"] != "without h" and r["iae"] > none_of[r["controller"]]]
+    lines.append("  compensation worse than none here: " + ", ".join(worse) if worse else
+                 "  every compensation here is at least as good as none")
+    lines.append("  (why: docs/controller.md, \"Hysteresis compensation\": the law's h counts the "
+                 "last tick's switching term as a move of h and raises the inverse's gain; the "
+                 "reference's h does neither but cannot follow a Bouc-Wen plant whose loop the "
+                 "command's noise erodes)")
+    return "\n".join(lines)
+
+
 def format_table(rows: list[dict[str, Any]]) -> str:
     lines = [f"{'experiment':11s} {'controller':10s} {'variant':16s} {'IAE (m s)':>11s} "
              f"{'paper':>11s} {'max|e| (um)':>11s} {'du rms (V)':>10s}"]
@@ -70,6 +105,8 @@ def format_table(rows: list[dict[str, Any]]) -> str:
         paper = f"{r['paper_iae']:.4e}" if r["paper_iae"] else "-"
         lines.append(f"{r['experiment']:11s} {r['controller']:10s} {r['variant']:16s} "
                      f"{r['iae']:11.4e} {paper:>11s} {r['max_abs'] * 1e6:11.4f} {r['du_rms']:10.4f}")
+    lines.append("")
+    lines.append(format_hysteresis(rows))
     lines.append("")
     lines.append("IAE reductions (this run | paper):")
     for exp in ("ramp", "sine"):
