@@ -12,10 +12,10 @@ import math
 import numpy as np
 
 from piezod.params import (MAX_DELAY_TICKS, ControllerParams, Hysteresis, ModelParams,
-                           PlantOptions)
+                           PlantOptions, PrandtlIshlinskii)
 
 __all__ = ["bw_advance", "curve_inverse", "past_hermite", "Svf", "PyController", "PyPlant",
-           "run"]
+           "run", "play", "stop", "pi_h", "play_states"]
 
 _MASK = (1 << 64) - 1
 _RING = MAX_DELAY_TICKS + 2      # past ticks' states kept (PZ_MAX_DELAY + 2)
@@ -72,6 +72,49 @@ def bw_advance(hy: Hysteresis, h: float, du: float) -> float:
                 continue
         return hn
     return h
+
+
+# ---------------------------------------------------------------- Prandtl-Ishlinskii
+
+def play(z: float, u: float, r: float) -> float:
+    """The play (backlash) operator of threshold r (V): its state z (V) after the input
+    moves monotonically to u (V).  z stays put while |u - z| <= r, else trails u by r."""
+    if u - r > z:
+        return u - r
+    if u + r < z:
+        return u + r
+    return z
+
+
+def stop(s: float, du: float, r: float) -> float:
+    """The stop (elastic-plastic) operator of threshold r (V): its output s (V) after a
+    monotonic input change du (V); s follows the input until it saturates at +-r.  With
+    the matching start (s0 = u0 - z0) it is u - play[u]."""
+    return min(max(s + du, -r), r)
+
+
+def pi_h(hy: PrandtlIshlinskii, u: float, z) -> float:
+    """The hysteresis h = offset + sum w_i (u - z_i) (m) of play states z (V) at input u
+    (V): each u - z_i is the stop operator's output (written here from the play operator,
+    while the C core steps stops, so that comparing the two checks the identity too)."""
+    h = hy.offset
+    for w, zi in zip(hy.weights, z):
+        h += w * (u - zi)
+    return h
+
+
+def play_states(thresholds, u: np.ndarray, z0=None) -> np.ndarray:
+    """The play operators' states (V), shape (len(u), len(thresholds)), over the input
+    sequence u (V), each sample a monotonic move from the last; z0 the states before u[0]
+    (default every operator at u[0], the virgin state).  Vectorised over the operators: the
+    regressors of a fit."""
+    r = np.asarray(thresholds, dtype=float)
+    z = np.full(r.shape, float(u[0])) if z0 is None else np.array(z0, dtype=float)
+    out = np.empty((len(u), len(r)))
+    for i, ui in enumerate(np.asarray(u, dtype=float)):
+        z = np.minimum(np.maximum(z, ui - r), ui + r)
+        out[i] = z
+    return out
 
 
 def curve_inverse(c, x: float) -> float:
@@ -136,6 +179,11 @@ class PyController:
         om = 2 * math.pi * cp.filter_hz
         self.fx = Svf(om, self.T, x0)
         self.fv = Svf(om, self.T, model.curve(self.u))
+        # the law's x'' from a second, slower position filter (accel_filter_hz > 0)
+        self.fa = Svf(2 * math.pi * cp.accel_filter_hz, self.T, x0) if cp.accel_filter_hz else None
+        # hysteresis_mode "reference": the model's inverse of the reference and its h
+        self.ref_mode = cp.hysteresis_compensation and cp.hysteresis_mode == "reference"
+        self.u_ref, self.h_ref = self.u, 0.0
         self.integ = self.u if cp.kind == "pi" else 0.0
         self.e = self.s = self.p_est = 0.0
         # the loop's delays in ticks; the next sample's age (set_age), < 0: ds_ticks
@@ -167,6 +215,8 @@ class PyController:
         c, hy = self.mod.curve, self.mod.hysteresis
         if not self.cp.hysteresis_compensation:
             return _inverse_ext(c, w)
+        if self.ref_mode:             # the reference's h, a signal: no correction
+            return _inverse_ext(c, w + self.h_ref)
         u0 = _inverse_ext(c, w + self.h)
         u0c = min(max(u0, c.u_min), c.u_max)
         # one Newton correction for how h moves on the way to u0
@@ -176,9 +226,22 @@ class PyController:
         """What was really applied (V): the model h is re-advanced from the last tick."""
         c = self.mod.curve
         u = min(max(u, c.u_min), c.u_max)
-        if self.cp.hysteresis_compensation:
+        if self.cp.hysteresis_compensation and not self.ref_mode:
             self.h = bw_advance(self.mod.hysteresis, self.h_prev, u - self.u_prev)
         self.u = u
+
+    def _reference_h(self, xd: float, xd1: float, xd2: float) -> None:
+        """The model's inverse of the reference one tick on: curve(u) - h(u) = x_d + (b/k)
+        x_d' + (m/k) x_d'', with the law's one correction for h's move, h along it."""
+        mod = self.mod
+        c, hy = mod.curve, mod.hysteresis
+        v = xd + mod.b / mod.k * xd1 + mod.m / mod.k * xd2
+        u0 = _inverse_ext(c, v + self.h_ref)
+        u0c = min(max(u0, c.u_min), c.u_max)
+        u1 = u0 + (bw_advance(hy, self.h_ref, u0c - self.u_ref) - self.h_ref) / c.slope(u0c)
+        u1 = min(max(u1, c.u_min), c.u_max)
+        self.h_ref = bw_advance(hy, self.h_ref, u1 - self.u_ref)
+        self.u_ref = u1
 
     def step(self, x: float, xd: float, xd1: float, xd2: float) -> float:
         cp, mod, T = self.cp, self.mod, self.T
@@ -205,11 +268,17 @@ class PyController:
                 xd += ta * (xd1 + 0.5 * ta * xd2)
                 xd1 += ta * xd2
         self.x_pred = x
-        self.fx.update(0.5 * (x + self.x_last))
+        xm = 0.5 * (x + self.x_last)
+        self.fx.update(xm)
         self.x_last = x
         hin = self.h if cp.hysteresis_compensation else 0.0
         self.fv.update(mod.curve(self.u) - hin)
         xf, xf1, xf2 = self.fx.z
+        if self.fa is not None:
+            self.fa.update(xm)
+        xa2 = self.fa.z[2] if self.fa is not None else xf2
+        if self.ref_mode:
+            self._reference_h(xd, xd1, xd2)
         e, e1 = x - xd, xf1 - xd1
         self.e = e_sample if delayed else e
         self.p_est = mod.m * xf2 + mod.b * xf1 + mod.k * xf - mod.k * self.fv.z[0]
@@ -231,7 +300,7 @@ class PyController:
             if cp.reach > 0 and (cp.switching == "sgn" or abs(s) > cp.delta):
                 # reaching beyond the boundary layer
                 ad -= cp.reach * (s - math.copysign(cp.delta, s) if cp.switching == "sat" else s)
-            w = xf + mod.b / mod.k * xf1 - self.p_est / mod.k + mod.m / mod.k * ad
+            w = xf + mod.b / mod.k * xf1 - self.p_est / mod.k + mod.m / mod.k * (ad + xf2 - xa2)
             u_raw = self._solve(w) - cp.eta * sw
         else:
             self.s = 0.0
@@ -250,7 +319,9 @@ class PyController:
             lim = cp.delta / cp.lambda2     # no windup past the boundary layer
             self.integ = min(max(self.integ, -lim), lim)
         self.u_prev, self.h_prev = self.u, self.h
-        if cp.hysteresis_compensation:
+        if self.ref_mode:
+            self.h = self.h_ref
+        elif cp.hysteresis_compensation:
             self.h = bw_advance(mod.hysteresis, self.h, u - self.u)
         self.u = u
         return u
@@ -259,7 +330,8 @@ class PyController:
 class PyPlant:
     """The plant of csrc/piezod_model.c: exact substeps with held inputs, the same seeded
     noise generator, the actuator delay (a fraction of a tick splits it in two exact steps)
-    and the sensor delay (Hermite between past ticks).  Needs scipy (tests only)."""
+    and the sensor delay (Hermite between past ticks).  A Prandtl-Ishlinskii hysteresis
+    gives h from play operators (virgin at u0: h = offset).  Needs scipy (tests only)."""
 
     def __init__(self, model: ModelParams, opts: PlantOptions, rate: float, u0: float,
                  seed: int = 0) -> None:
@@ -269,6 +341,11 @@ class PyPlant:
         xc = model.curve(self.u)
         self.h, self.creep = 0.0, xc
         self.x = xc * (1 + opts.creep_gain) + opts.p_const / model.k
+        self.pi = model.hysteresis if isinstance(model.hysteresis, PrandtlIshlinskii) else None
+        if self.pi is not None:
+            self.z = [self.u] * len(self.pi.thresholds)     # virgin: every play at u0
+            self.h = pi_h(self.pi, self.u, self.z)
+            self.x -= self.h
         self.v, self.t = 0.0, 0.0
         self.delay = opts.total_actuator_delay          # ticks
         self.line = [self.u] * int(math.floor(self.delay))
@@ -382,6 +459,13 @@ class PyPlant:
             P[i][0] * x + P[i][1] * v + P[i][2] * z + G[i][0] * drive + G[i][1] * h +
             G[i][2] * force for i in range(3))
 
+    def _hyst_to(self, u: float) -> float:
+        """h (m) after the held voltage jumps from self.u to u (V)."""
+        if self.pi is None:
+            return bw_advance(self.mod.hysteresis, self.h, u - self.u)
+        self.z = [play(z, u, r) for z, r in zip(self.z, self.pi.thresholds)]
+        return pi_h(self.pi, u, self.z)
+
     def step(self, u_cmd: float) -> None:
         o, m = self.o, self.mod
         self.line.append(u_cmd if math.isfinite(u_cmd) else self.u)
@@ -391,7 +475,7 @@ class PyPlant:
             (P1, G1), (P2, G2) = self.seg
             self._part(P1, G1, self.t + 0.5 * self.f * self.T)
             u = self.quantize(u_in)
-            self.h = bw_advance(m.hysteresis, self.h, u - self.u)
+            self.h = self._hyst_to(u)
             self.u = u
             self._part(P2, G2, self.t + (self.f + 0.5 * (1.0 - self.f)) * self.T)
             self.t += self.T
@@ -399,7 +483,7 @@ class PyPlant:
                 self.remember()
             return
         u = self.quantize(u_in)
-        self.h = bw_advance(m.hysteresis, self.h, u - self.u)
+        self.h = self._hyst_to(u)
         self.u = u
         drive = m.curve(u)
         dt = self.T / self.n
