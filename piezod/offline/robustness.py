@@ -6,8 +6,8 @@ cycle of the delayed loop drives it to 3-20 V a tick, a loop that holds keeps it
 (2 nm of sensor noise through the law).  Margins are found on a grid: the delay margin is the
 extra unmodelled sensor delay (ticks, beyond what the controller is told) at which the loop
 first is not stable, the gain margin the factor on the plant's displacement per volt (curve and
-Bouc-Wen d) at which it first is not.  Every figure is the true error: the stage against the
-reference at the same instant.
+Bouc-Wen d, or a Prandtl-Ishlinskii plant's weights) at which it first is not.  Every figure is
+the true error: the stage against the reference at the same instant.
 """
 
 from __future__ import annotations
@@ -42,8 +42,8 @@ def perturbed(plant: ModelParams, what: str | None, factor: float) -> ModelParam
         c = plant.curve
         curve = dataclasses.replace(c, p1=c.p1 * factor, p2=c.p2 * factor, p3=c.p3 * factor,
                                     p4=c.p4 * factor)
-        hy = dataclasses.replace(plant.hysteresis, d=plant.hysteresis.d * factor)
-        return dataclasses.replace(plant, curve=curve, hysteresis=hy)
+        # Bouc-Wen's d, or a Prandtl-Ishlinskii plant's weights and offset
+        return dataclasses.replace(plant, curve=curve, hysteresis=plant.hysteresis.scaled(factor))
     return dataclasses.replace(plant, **{what: getattr(plant, what) * factor})
 
 
