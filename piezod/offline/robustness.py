@@ -8,8 +8,8 @@ noise through the law); at 10 kHz the same limit cycle moves the command less in
 the guard (output and error swinging together) is what sees it.  Margins are found on a grid: the delay margin is the
 extra unmodelled sensor delay (ticks, beyond what the controller is told) at which the loop
 first is not stable, the gain margin the factor on the plant's displacement per volt (curve and
-Bouc-Wen d) at which it first is not.  Every figure is the true error: the stage against the
-reference at the same instant.
+Bouc-Wen d, or a Prandtl-Ishlinskii plant's weights) at which it first is not.  Every figure is
+the true error: the stage against the reference at the same instant.
 """
 
 from __future__ import annotations
@@ -45,8 +45,8 @@ def perturbed(plant: ModelParams, what: str | None, factor: float) -> ModelParam
         c = plant.curve
         curve = dataclasses.replace(c, p1=c.p1 * factor, p2=c.p2 * factor, p3=c.p3 * factor,
                                     p4=c.p4 * factor)
-        hy = dataclasses.replace(plant.hysteresis, d=plant.hysteresis.d * factor)
-        return dataclasses.replace(plant, curve=curve, hysteresis=hy)
+        # Bouc-Wen's d, or a Prandtl-Ishlinskii plant's weights and offset
+        return dataclasses.replace(plant, curve=curve, hysteresis=plant.hysteresis.scaled(factor))
     return dataclasses.replace(plant, **{what: getattr(plant, what) * factor})
 
 
