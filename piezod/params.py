@@ -295,9 +295,9 @@ class ControllerParams:
     kp (V/m), ki (V/(m s)) the PI baseline; filter_hz (Hz) the bandwidth of the
     state-variable filter that gives x' and x'' and stands for the delay T of eq. (3);
     u_min, u_max (V) the output clamp; slew (V/s) the slew limit.
-    hysteresis_mode: how hysteresis_compensation takes the model's h: "law" (the paper's
-    implicit solve along the applied voltage) or "reference" (h along the model's inverse
-    of the reference, a known signal; docs/controller.md).  accel_filter_hz (Hz): a second
+    hysteresis_mode: how hysteresis_compensation takes the model's h: "reference" (the
+    default: h along the model's inverse of the reference, a known signal) or "law" (the
+    paper's implicit solve along the applied voltage; docs/controller.md).  accel_filter_hz (Hz): a second
     position filter whose x'' the law takes in place of filter_hz's (0: filter_hz's own).
     """
 
@@ -321,7 +321,7 @@ class ControllerParams:
     sensor_delay: float = 0.0
     actuator_delay: float = 0.0
     predictor: bool = True
-    hysteresis_mode: str = "law"
+    hysteresis_mode: str = "reference"
     accel_filter_hz: float = 0.0
 
     def validate(self) -> None:

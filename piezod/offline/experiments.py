@@ -19,9 +19,9 @@ PAPER_IAE = {
 
 
 # Section 3.1's variants: h left out; the paper's law (h along the applied voltage, in the
-# solve); h along the model's inverse of the reference (docs/controller.md)
+# solve); h along the model's inverse of the reference (the default; docs/controller.md)
 HYSTERESIS_VARIANTS = {"without h": {"hysteresis_compensation": False},
-                       "with h": {},
+                       "with h (law)": {"hysteresis_mode": "law"},
                        "with h (ref)": {"hysteresis_mode": "reference"}}
 
 
@@ -84,7 +84,7 @@ def format_hysteresis(rows: list[dict[str, Any]]) -> str:
         cells = "".join(f" {got[n]['iae']:10.4e} {got[n]['du_rms']:6.3f}" for n in names)
         none = got["without h"]["iae"]
         lines.append(f"  {kind:10s} {got[names[0]]['reference']:5s}{cells}   "
-                     f"{got['with h']['iae'] / none:8.3f}  {got['with h (ref)']['iae'] / none:8.3f}")
+                     f"{got['with h (law)']['iae'] / none:8.3f}  {got['with h (ref)']['iae'] / none:8.3f}")
     worse = [f"{r['controller']} {r['variant']} ({100 * (r['iae'] / none_of[r['controller']] - 1):+.1f} %)"
              for r in hy for none_of in [{q["controller"]: q["iae"] for q in hy
                                           if q["variant"] == "without h"}]

@@ -72,9 +72,9 @@ SCHEMA: dict[str, dict[str, Opt]] = {
         "kind": Opt("choice", "smcpe-pid", choices=CONTROLLER_KINDS),
         "switching": Opt("choice", "sat", choices=("sat", "sgn")),
         "hysteresis_compensation": Opt("bool", True),
-        "hysteresis_mode": Opt("choice", "law", choices=HYSTERESIS_MODES,
-                               help="law: the paper's solve along the applied voltage; "
-                                    "reference: h along the model's inverse of the reference "
+        "hysteresis_mode": Opt("choice", "reference", choices=HYSTERESIS_MODES,
+                               help="reference: h along the model's inverse of the reference; "
+                                    "law: the paper's solve along the applied voltage "
                                     "(docs/controller.md)"),
         **{k: Opt(u, None, 0.0) for k, u in GAIN_UNITS.items()},
         "predictor": Opt("bool", True, help="act on the position predicted at the instant the "
