@@ -170,8 +170,7 @@ def test_the_loop_recovers_from_saturation_bumplessly(rate):
     assert [r["side"] for r in m["returns"]] == ["high", "low", "high", "low"]
     assert m["recovery_peak"] <= 100e-9
     assert paper["recovery_peak"] > 3 * m["recovery_peak"]
-    if rate == 1000.0:
-        assert m["recovery_time"] is not None and m["recovery_time"] <= 0.050
+    assert m["recovery_time"] is not None and m["recovery_time"] <= 0.050
 
 
 # (not smcpe with sgn: its s crosses 0 at full slew, where a last-bit difference in the
