@@ -18,8 +18,10 @@ from piezod.daemon.config import parse_config
 from piezod.daemon.registry import Registry, TrajState
 from piezod.daemon.server import Daemon, DaemonConfig
 from piezod.protocol import Code, ProtocolError, decode_reply, encode_request
+from piezod.records import FIELD_NAMES
 
 RATE = 1000.0                         # Hz
+TRAJ = FIELD_NAMES.index("traj")      # the record column of the trajectory id
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -182,7 +184,7 @@ def test_a_trajectory_asked_for_while_the_mailbox_is_full_waits_in_python(d):
     assert finished(d, b["id"]) and call(d, "trajectory_status", id=b["id"])["state"] == "done"
     assert d.loop.withdrawn_id == a["id"]
     until(lambda: d.loop.tick > round(a["start_time"] * RATE) + 10, d=d, what="a's start passed")
-    assert a["id"] not in d.loop.records(seq0, d.loop.seq)[:, -1]      # it never played
+    assert a["id"] not in d.loop.records(seq0, d.loop.seq)[:, TRAJ]     # it never played
     assert d.registry.waiting is None
     assert d.loop.setpoint_state(d.loop.tick)[0] == pytest.approx(x0 + 1e-6, abs=1e-12)
 
