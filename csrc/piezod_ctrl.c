@@ -405,6 +405,7 @@ int pz_ctrl_retune(pz_ctrl *c, const pz_ctrl_params *p, double x, double xd)
     double omega_old = c->p.filter_omega;
     double accel_old = c->p.accel_omega;
     int ref_old = c->p.hyst_comp && c->p.hyst_mode == PZ_HCOMP_REFERENCE;
+    int hc_old = c->p.hyst_comp;
     set_params(c, p);
     if (p->accel_omega != accel_old && p->accel_omega > 0.0) {
         /* the second filter takes its states from where it was, or from F's if it was
@@ -433,8 +434,14 @@ int pz_ctrl_retune(pz_ctrl *c, const pz_ctrl_params *p, double x, double xd)
             c->fv.z[i] = zv[i];
         }
     }
-    if (!p->hyst_comp)
+    if (!p->hyst_comp) {
+        /* h leaves the law bumplessly: the input filter's output takes it in (as if its
+         * input had been curve(u) all along with h held), so w + h, and the inverse, are
+         * what they were; F then forgets it at its own bandwidth */
+        if (hc_old)
+            c->fv.z[0] += c->h;
         c->h = 0.0;
+    }
     /* the predictor's model takes the new parameters from its present state; turned on,
      * it starts at rest where the controller is */
     if (p->predict && (c->ds_ticks > 0.0 || c->da_ticks > 0.0)) {

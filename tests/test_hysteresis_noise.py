@@ -96,3 +96,28 @@ def test_accel_filter_trades_hold_noise_for_tracking():
     assert lev["sine_iae"] <= 1.15 * base["sine_iae"]
     b10, l10 = hold_noise(20e-9, 10000.0), hold_noise(20e-9, 10000.0, 10.0)
     assert abs(l10["du_rms"] / b10["du_rms"] - 1) < 0.05
+
+
+@pytest.mark.parametrize("change", [{"hysteresis_mode": "law"}, {"hysteresis_mode": "reference"},
+                                    {"accel_filter_hz": 10.0}, {"hysteresis_compensation": False}])
+def test_switching_the_mode_or_the_accel_filter_mid_run_is_bumpless(change):
+    """A retune in the middle of the sine (the daemon's set_controller) moves the output by no
+    more than the law's own per-tick steps, and the run goes on tracking."""
+    from piezod import core, references
+    from piezod.params import PlantOptions, load_preset
+
+    pre, rate = load_preset("pk4fyc2"), 1000.0
+    t, xd, xd1, xd2 = references.make("sine").sample(rate)
+    start = default_gains("smcpe-pid").with_(hysteresis_mode="reference" if change.get(
+        "hysteresis_mode") == "law" else "law")
+    pl = core.Plant(pre.plant, PlantOptions(noise_rms=2e-9), rate, x0=xd[0], seed=1)
+    ct = core.Controller(start, pre.model, rate, xd[0], pl.u0)
+    half = len(t) // 2
+    a = core.run_closed_loop(pl, ct, xd[:half], xd1[:half], xd2[:half])
+    ct.retune(start.with_(**change), float(a.x[-1]), float(xd[half - 1]))
+    b = core.run_closed_loop(pl, ct, xd[half:], xd1[half:], xd2[half:])
+    du_before = np.abs(np.diff(a.u[-200:])).max()
+    jump = abs(b.u[0] - a.u[-1])
+    assert jump <= 2 * du_before + 0.05, (jump, du_before)
+    e = b.x_true - xd[half:]
+    assert np.abs(e[200:]).max() < 60e-9            # still tracking, within the sine's own
