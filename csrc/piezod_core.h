@@ -248,6 +248,7 @@ typedef struct {
     double x_pred;           /* the position the law used last, m */
     /* PZ_HCOMP_REFERENCE: the model's inverse of the reference, V, and its h there, m */
     double u_ref, h_ref;
+    int ref_seed;            /* 1: the next step seeds u_ref where the reference is, h_ref held */
     pz_svf fa;               /* accel_omega > 0: the second position filter (its x'') */
 } pz_ctrl;
 

@@ -63,6 +63,9 @@ int pz_ctrl_check(const pz_ctrl_params *p, double T)
      * FILTER_MAX_FRACTION of the rate, a margin under it) */
     if (!pos_finite(p->filter_omega) || p->filter_omega * T >= PZ_PI)
         return PZ_EINVAL;
+    /* reaching no faster than the estimator's bandwidth (piezod.params says why) */
+    if (!(nonneg_finite(p->reach) && p->reach <= p->filter_omega))
+        return PZ_EINVAL;
     if (!(isfinite(p->u_min) && isfinite(p->u_max) && p->u_min < p->u_max &&
           p->u_min >= p->curve.u_min && p->u_max <= p->curve.u_max))
         return PZ_EINVAL;
@@ -144,6 +147,7 @@ int pz_ctrl_init(pz_ctrl *c, const pz_ctrl_params *p, double T, double x0, doubl
     c->h_prev = 0.0;
     c->u_ref = c->u;
     c->h_ref = 0.0;
+    c->ref_seed = 1;
     pz_svf_init(&c->fx, p->filter_omega, T, x0);
     pz_svf_init(&c->fa, p->accel_omega > 0.0 ? p->accel_omega : p->filter_omega, T, x0);
     pz_svf_init(&c->fv, p->filter_omega, T, pz_curve_eval(&p->curve, c->u));
@@ -233,10 +237,18 @@ static void reference_h(pz_ctrl *c, double xd, double xd1, double xd2)
     const pz_curve *cv = &p->curve;
     double inv_slope;
     double v = xd + (p->b / p->k) * xd1 + c->m_k * xd2;
+    /* within the output's range: the model's h sees no voltage the plant cannot get */
+    const double lo = p->u_min, hi = p->u_max;
+    if (c->ref_seed) {
+        /* at enable and when the mode is switched on: the inverse starts where the
+         * reference is, h_ref as it is (no move of h for the gap to the applied voltage) */
+        c->u_ref = clampd(inverse_ext(cv, v + c->h_ref, c->u_ref), lo, hi);
+        c->ref_seed = 0;
+        return;
+    }
     double u0 = inverse_step(cv, v + c->h_ref, c->u_ref, &inv_slope);
-    double u0c = clampd(u0, cv->u_min, cv->u_max);
-    double u1 = clampd(u0 + pz_bw_change(&p->bw, c->h_ref, u0c - c->u_ref) * inv_slope,
-                       cv->u_min, cv->u_max);
+    double u0c = clampd(u0, lo, hi);
+    double u1 = clampd(u0 + pz_bw_change(&p->bw, c->h_ref, u0c - c->u_ref) * inv_slope, lo, hi);
     c->h_ref = pz_bw_step(&p->bw, c->h_ref, u1 - c->u_ref);
     c->u_ref = u1;
 }
@@ -422,6 +434,7 @@ int pz_ctrl_retune(pz_ctrl *c, const pz_ctrl_params *p, double x, double xd)
         /* the reference's inverse starts where the loop is, with the h the law had */
         c->u_ref = c->u;
         c->h_ref = c->h;
+        c->ref_seed = 1;
     }
     if (p->filter_omega != omega_old) {
         /* new coefficients, same states: the estimates stay continuous */

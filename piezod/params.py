@@ -340,13 +340,17 @@ class ControllerParams:
                 raise ParamError(f"eta must be >= 0 (got {self.eta:g} V)")
             if not self.delta > 0:
                 raise ParamError(f"delta must be positive (got {self.delta:g} m/s)")
-            if not (math.isfinite(self.reach) and self.reach >= 0):
-                raise ParamError(f"reach must be >= 0 1/s (got {self.reach:g} 1/s)")
         for key in ("kp", "ki"):
             if not getattr(self, key) >= 0:
                 raise ParamError(f"{key} must be >= 0")
         if not self.filter_hz > 0:
             raise ParamError(f"filter_hz must be positive (got {self.filter_hz:g} Hz)")
+        # reaching faster than the estimator sees is a limit cycle (reach >= 500 1/s with
+        # the 50 Hz filter at 1 kHz never settles a 1 um step): at most its bandwidth
+        w = 2 * math.pi * self.filter_hz
+        if not (math.isfinite(self.reach) and 0 <= self.reach <= w):
+            raise ParamError(f"reach must be >= 0 and at most 2 pi filter_hz ({w:.4g} 1/s at "
+                             f"{self.filter_hz:g} Hz) (got {self.reach:g} 1/s)")
         if self.hysteresis_mode not in HYSTERESIS_MODES:
             raise ParamError(f"hysteresis_mode must be one of {', '.join(HYSTERESIS_MODES)} "
                              f"(got {self.hysteresis_mode!r})")
@@ -545,11 +549,14 @@ def _preset_from_toml(name: str, data: dict[str, Any]) -> Preset:
             "(Prandtl-Ishlinskii is a plant class only)" if model is not plant else
             f"plant.hysteresis.kind is {plant.hysteresis.kind!r}: the preset needs a [model] "
             f"table with a Bouc-Wen hysteresis for the controller")
+    from piezod.gains import DEFAULT_GAINS     # (it imports this module)
+
     gains: dict[str, ControllerParams] = {}
     for kind, table in (data.get("gains") or {}).items():
         if kind not in CONTROLLER_KINDS:
             raise ParamError(f"unknown key gains.{kind} (expected one of {', '.join(CONTROLLER_KINDS)})")
-        gains[kind] = controller_from_dict(table, ControllerParams(kind=kind), where=f"gains.{kind}.")
+        # keys not given keep the kind's defaults (smcpe-pid's reach among them)
+        gains[kind] = controller_from_dict(table, DEFAULT_GAINS[kind], where=f"gains.{kind}.")
     return Preset(name=name, plant=plant, model=model,
                   description=str(data.get("description", "")), gains=gains)
 

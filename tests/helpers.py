@@ -92,6 +92,28 @@ def start_config_daemon(cfg: str | Path, runtime_dir: str | Path) -> subprocess.
 
 
 @contextmanager
+def in_process_daemon(runtime_dir: str | Path, config: str = "", rate: float = RATE,
+                      test_hooks: bool = False, **overrides: Any) -> Iterator[Any]:
+    """A Daemon with its real-time loop running in this process (no sockets served): the
+    configuration text `config` with the runtime directory, the rate (Hz) and `overrides`
+    ({"limits.x_min": -2.6e-6, ...}) over it; with test_hooks, the test commands too."""
+    from piezod.daemon.commands import command_table
+    from piezod.daemon.config import parse_config
+    from piezod.daemon.server import Daemon, DaemonConfig
+
+    cfg = parse_config(config).override(**{"daemon.runtime_dir": str(runtime_dir),
+                                           "daemon.rate": rate, **overrides})
+    d = Daemon(DaemonConfig.from_config(cfg))
+    if test_hooks:
+        d.commands = command_table(test_hooks=True)
+    d.start_loop()
+    try:
+        yield d
+    finally:
+        d.stop_loop()
+
+
+@contextmanager
 def raw_socket(runtime_dir: str | Path, kind: int = zmq.DEALER) -> Iterator[zmq.Socket]:
     """A bare ZeroMQ socket (DEALER, or REQ) on the daemon's command endpoint, no client
     library in between; closed after the block."""

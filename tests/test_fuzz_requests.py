@@ -17,13 +17,12 @@ import numpy as np
 import pytest
 import zmq
 
-from piezod.daemon.commands import command_table
-from piezod.daemon.config import parse_config
 from piezod.daemon.dispatch import ReplyCache
 from piezod.daemon.registry import Registry, TrajState
-from piezod.daemon.server import Daemon, DaemonConfig
+from piezod.daemon.server import Daemon
 from piezod.protocol import PROTOCOL_VERSION, Code, ProtocolError, decode_reply, encode_request
 from piezod.testing.fuzz import Fuzzer
+from helpers import in_process_daemon
 
 RATE = 1000.0                         # Hz
 FUZZ_REQUESTS = 3000                  # at least 2000, over the states below
@@ -95,13 +94,8 @@ def until(pred, d: Daemon, timeout: float = 10.0, what: str = ""):
 
 @pytest.fixture(scope="module")
 def d(tmp_path_factory):
-    cfg = parse_config("").override(**{"daemon.runtime_dir": str(tmp_path_factory.mktemp("rt")),
-                                       "daemon.rate": RATE})
-    daemon = Daemon(DaemonConfig.from_config(cfg))
-    daemon.commands = command_table(test_hooks=True)
-    daemon.start_loop()
-    yield daemon
-    daemon.stop_loop()
+    with in_process_daemon(tmp_path_factory.mktemp("rt"), rate=RATE, test_hooks=True) as daemon:
+        yield daemon
 
 
 @pytest.fixture(scope="module")

@@ -98,26 +98,60 @@ def test_accel_filter_trades_hold_noise_for_tracking():
     assert abs(l10["du_rms"] / b10["du_rms"] - 1) < 0.05
 
 
-@pytest.mark.parametrize("change", [{"hysteresis_mode": "law"}, {"hysteresis_mode": "reference"},
-                                    {"accel_filter_hz": 10.0}, {"hysteresis_compensation": False}])
-def test_switching_the_mode_or_the_accel_filter_mid_run_is_bumpless(change):
-    """A retune in the middle of the sine (the daemon's set_controller) moves the output by no
-    more than the law's own per-tick steps, and the run goes on tracking."""
+# (start, change): every way in and out of the model's h, and the accel filter switched on
+RETUNES = [({"hysteresis_mode": "reference"}, {"hysteresis_mode": "law"}),
+           ({"hysteresis_mode": "law"}, {"hysteresis_mode": "reference"}),
+           ({"hysteresis_mode": "law"}, {"hysteresis_compensation": False}),
+           ({"hysteresis_mode": "reference"}, {"hysteresis_compensation": False}),
+           ({"hysteresis_compensation": False}, {"hysteresis_compensation": True}),
+           ({"hysteresis_compensation": False},
+            {"hysteresis_compensation": True, "hysteresis_mode": "law"}),
+           ({}, {"accel_filter_hz": 10.0})]
+
+
+@pytest.mark.parametrize("start,change", RETUNES)
+def test_switching_the_mode_or_the_accel_filter_mid_run_is_bumpless(start, change):
+    """A retune in the middle of the sine (the daemon's set_controller), noise-free, moves
+    the output by no more than 3x the law's own largest per-tick step before it, and the run
+    goes on tracking."""
     from piezod import core, references
     from piezod.params import PlantOptions, load_preset
 
     pre, rate = load_preset("pk4fyc2"), 1000.0
     t, xd, xd1, xd2 = references.make("sine").sample(rate)
-    start = default_gains("smcpe-pid").with_(hysteresis_mode="reference" if change.get(
-        "hysteresis_mode") == "law" else "law")
-    pl = core.Plant(pre.plant, PlantOptions(noise_rms=2e-9), rate, x0=xd[0], seed=1)
-    ct = core.Controller(start, pre.model, rate, xd[0], pl.u0)
+    cp = default_gains("smcpe-pid").with_(**start)
+    pl = core.Plant(pre.plant, PlantOptions(), rate, x0=xd[0], seed=1)
+    ct = core.Controller(cp, pre.model, rate, xd[0], pl.u0)
     half = len(t) // 2
     a = core.run_closed_loop(pl, ct, xd[:half], xd1[:half], xd2[:half])
-    ct.retune(start.with_(**change), float(a.x[-1]), float(xd[half - 1]))
+    ct.retune(cp.with_(**change), float(a.x[-1]), float(xd[half - 1]))
     b = core.run_closed_loop(pl, ct, xd[half:], xd1[half:], xd2[half:])
     du_before = np.abs(np.diff(a.u[-200:])).max()
-    jump = abs(b.u[0] - a.u[-1])
-    assert jump <= 2 * du_before + 0.05, (jump, du_before)
+    jump = np.abs(np.diff(np.concatenate([a.u[-1:], b.u[:5]]))).max()
+    assert jump <= 3 * du_before + 0.01, (jump, du_before)
     e = b.x_true - xd[half:]
-    assert np.abs(e[200:]).max() < 60e-9            # still tracking, within the sine's own
+    assert np.abs(e[:50]).max() < 30e-9 and np.abs(e[200:]).max() < 60e-9
+
+
+@pytest.mark.parametrize("mode", ["reference", "law"])
+@pytest.mark.parametrize("came_from", [150.0, 0.0])
+def test_enabling_on_a_stage_with_a_history_is_bumpless(mode, came_from):
+    """The loop enables on a stage at rest at 75 V that came from a rail (its hysteresis
+    far from virgin): the controller starts from the measured position and the applied
+    voltage, and holding there moves the output by well under a volt and the stage by
+    under 3 nm."""
+    from piezod import core
+    from piezod.params import PlantOptions, load_preset
+
+    pre, rate = load_preset("pk4fyc2"), 1000.0
+    pl = core.Plant(pre.plant, PlantOptions(), rate, u0=75.0)
+    for u in np.concatenate([np.linspace(75.0, came_from, 500), np.linspace(came_from, 75.0, 500),
+                             np.full(3000, 75.0)]):
+        pl.step(float(u))
+    x0 = pl.x
+    ct = core.Controller(default_gains("smcpe-pid").with_(hysteresis_mode=mode), pre.model, rate,
+                         x0, 75.0)
+    n = 300
+    tr = core.run_closed_loop(pl, ct, np.full(n, x0), np.zeros(n), np.zeros(n))
+    assert np.abs(np.diff(np.concatenate([[75.0], tr.u[:20]]))).max() < 0.3
+    assert np.abs(tr.x_true - x0).max() < 3e-9

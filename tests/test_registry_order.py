@@ -9,10 +9,8 @@ import time
 import numpy as np
 import pytest
 
-from helpers import wait_for
-from piezod.daemon.config import parse_config
+from helpers import in_process_daemon, wait_for
 from piezod.daemon.registry import TrajState
-from piezod.daemon.server import Daemon, DaemonConfig
 from piezod.protocol import Code, ProtocolError, array_frame
 from piezod.trajectory import quintic
 
@@ -26,11 +24,8 @@ def until(pred, d, timeout=10.0, what=""):
 
 @pytest.fixture
 def d(tmp_path):
-    cfg = parse_config("").override(**{"daemon.runtime_dir": str(tmp_path), "daemon.rate": RATE})
-    daemon = Daemon(DaemonConfig.from_config(cfg))
-    daemon.start_loop()
-    yield daemon
-    daemon.stop_loop()
+    with in_process_daemon(tmp_path, rate=RATE) as daemon:
+        yield daemon
 
 
 def call(d, command, frames=(), **params):

@@ -18,12 +18,10 @@ import zmq
 
 from piezod.client import Client
 from piezod.client.replies import new_routing_id
-from piezod.daemon.config import parse_config
 from piezod.daemon.dispatch import UNIQUE_ID
-from piezod.daemon.server import Daemon, DaemonConfig
 from piezod.paths import endpoints
 from piezod.protocol import encode_request
-from helpers import start_sim_daemon, stop_daemon
+from helpers import in_process_daemon, start_sim_daemon, stop_daemon
 from test_fuzz_requests import Link, until
 
 RATE = 1000.0                         # Hz
@@ -33,12 +31,8 @@ RATE = 1000.0                         # Hz
 
 @pytest.fixture(scope="module")
 def d(tmp_path_factory):
-    cfg = parse_config("").override(**{"daemon.runtime_dir": str(tmp_path_factory.mktemp("rt")),
-                                       "daemon.rate": RATE})
-    daemon = Daemon(DaemonConfig.from_config(cfg))
-    daemon.start_loop()
-    yield daemon
-    daemon.stop_loop()
+    with in_process_daemon(tmp_path_factory.mktemp("rt"), rate=RATE) as daemon:
+        yield daemon
 
 
 @pytest.fixture(scope="module")

@@ -22,12 +22,10 @@ import numpy as np
 import pytest
 import zmq
 
-from piezod.daemon.config import parse_config
-from piezod.daemon.server import Daemon, DaemonConfig
 from piezod.paths import endpoints
 from piezod.protocol import Code, encode_request
 from piezod.records import FIELD_NAMES
-from helpers import start_sim_daemon, stop_daemon, wait_for
+from helpers import in_process_daemon, start_sim_daemon, stop_daemon, wait_for
 from test_daemon_commands import call, enabled, finished, taken, until
 
 RATE = 1000.0                  # Hz
@@ -156,12 +154,8 @@ def test_in_fault_the_output_commands_answer_at_once_and_do_not_stall_the_server
 
 @pytest.fixture(scope="module")
 def d(tmp_path_factory):
-    cfg = parse_config("").override(**{"daemon.runtime_dir": str(tmp_path_factory.mktemp("rt")),
-                                       "daemon.rate": RATE})
-    daemon = Daemon(DaemonConfig.from_config(cfg))
-    daemon.start_loop()
-    yield daemon
-    daemon.stop_loop()
+    with in_process_daemon(tmp_path_factory.mktemp("rt"), rate=RATE) as daemon:
+        yield daemon
 
 
 def _on_time_again(d) -> None:

@@ -193,3 +193,33 @@ def test_the_reaching_term_matches_python(kind, switching):
     # the drive range, where C's series and Newton and pyref's root differ in the last bits)
     np.testing.assert_allclose(tr.u, out["u"], rtol=0, atol=1e-5)
     np.testing.assert_allclose(tr.x_true, out["x_true"], rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("kind", ["open", "pi", "smcpe", "smcpe-pid"])
+@pytest.mark.parametrize("reach", [math.nan, math.inf, -1.0, 400.0, 1e6])
+def test_a_reach_that_is_not_finite_negative_or_beyond_the_estimator_is_refused(kind, reach):
+    """reach >= 500 1/s with the 50 Hz filter never settles a 1 um step (it limit-cycles
+    rail to rail): at most 2 pi filter_hz, for every kind, in Python and in C."""
+    from piezod.params import ParamError
+
+    cp = default_gains(kind).with_(reach=reach)
+    with pytest.raises(ParamError, match="reach must be >= 0 and at most 2 pi filter_hz"):
+        cp.validate()
+    pk4 = load_preset("pk4fyc2")
+    ok = default_gains(kind).with_(reach=2 * math.pi * 50.0)
+    core.Controller(ok, pk4.model, RATE, 19e-6, 75.0)        # the bound itself is taken
+
+
+def test_a_model_files_gains_keep_the_kinds_defaults_for_keys_not_given(tmp_path):
+    """A [gains.smcpe-pid] table that sets only lambda1 keeps smcpe-pid's reach (and every
+    other default), so the file's steps are the defaults' steps."""
+    from piezod.params import load_model_file
+
+    from importlib import resources
+
+    text = resources.files("piezod").joinpath("presets/pk4fyc2.toml").read_text()
+    f = tmp_path / "stage.toml"
+    f.write_text(text + '\n[gains.smcpe-pid]\nlambda1 = "450 1/s"\n')
+    cp = load_model_file(f).gains["smcpe-pid"]
+    assert cp == default_gains("smcpe-pid")
+

@@ -183,7 +183,7 @@ class PyController:
         self.fa = Svf(2 * math.pi * cp.accel_filter_hz, self.T, x0) if cp.accel_filter_hz else None
         # hysteresis_mode "reference": the model's inverse of the reference and its h
         self.ref_mode = cp.hysteresis_compensation and cp.hysteresis_mode == "reference"
-        self.u_ref, self.h_ref = self.u, 0.0
+        self.u_ref, self.h_ref, self.ref_seed = self.u, 0.0, True
         self.integ = self.u if cp.kind == "pi" else 0.0
         self.e = self.s = self.p_est = 0.0
         # the loop's delays in ticks; the next sample's age (set_age), < 0: ds_ticks
@@ -236,10 +236,15 @@ class PyController:
         mod = self.mod
         c, hy = mod.curve, mod.hysteresis
         v = xd + mod.b / mod.k * xd1 + mod.m / mod.k * xd2
+        lo, hi = self.cp.u_min, self.cp.u_max          # the output's range
+        if self.ref_seed:             # the inverse starts where the reference is, h held
+            self.u_ref = min(max(_inverse_ext(c, v + self.h_ref), lo), hi)
+            self.ref_seed = False
+            return
         u0 = _inverse_ext(c, v + self.h_ref)
-        u0c = min(max(u0, c.u_min), c.u_max)
+        u0c = min(max(u0, lo), hi)
         u1 = u0 + (bw_advance(hy, self.h_ref, u0c - self.u_ref) - self.h_ref) / c.slope(u0c)
-        u1 = min(max(u1, c.u_min), c.u_max)
+        u1 = min(max(u1, lo), hi)
         self.h_ref = bw_advance(hy, self.h_ref, u1 - self.u_ref)
         self.u_ref = u1
 

@@ -58,7 +58,7 @@ _GAINS = (
     Param("lambda2", "number", "1/s^2", 0.0, 1e12),
     Param("eta", "number", "V", 0.0, 1e4),
     Param("delta", "number", "m/s", 0.0, 1.0, above_min=True),
-    Param("reach", "number", "1/s", 0.0, 1e6),
+    Param("reach", "number", "1/s", 0.0, 1e6, note="at most 2 pi filter_hz"),
     Param("kp", "number", "V/m", 0.0, 1e12),
     Param("ki", "number", "V/(m s)", 0.0, 1e15),
     Param("filter_hz", "number", "Hz", 0.0, 1e6, above_min=True,
