@@ -5,7 +5,7 @@ through the law: mostly through x_f'' (the state-variable filter's second deriva
 whose noise gain grows as filter_hz^2.5), times m/k over the curve's slope.  hold_noise
 runs the paper's ramp-hold (10 -> 140 V, then 7.5 s at 140 V, where the curve is flattest
 and the inverse's gain highest) and measures the last `window` s of the hold; the sine's
-IAE beside it is what the lever costs in tracking.  `pytest -s tests/test_noise_lever.py`
+IAE beside it is what the lever costs in tracking.  `pytest -s tests/test_hysteresis_noise.py`
 prints the table docs/controller.md quotes."""
 
 from __future__ import annotations
