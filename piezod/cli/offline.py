@@ -79,14 +79,16 @@ def _cmd_simulate(a: argparse.Namespace) -> int:
               f"the same instant)")
         print(f"  true max |e|   {m['true_max_abs'] * 1e6:.4f} um")
         for r_ in m.get("returns", ()):
-            rec = ("never" if r_["recover"] is None else f"{r_['recover'] * 1e3:.0f} ms")
+            rec = ("never below 20 nm for good in 0.5 s" if r_["recover"] is None else
+                   f"below 20 nm for good after {r_['recover'] * 1e3:.0f} ms")
             print(f"  back in reach  at {r_['t']:.3f} s ({r_['side']}): peak |e| "
-                  f"{r_['peak'] * 1e9:.0f} nm, below 20 nm for good after {rec}")
+                  f"{r_['peak'] * 1e9:.0f} nm, {rec}")
         for st in m.get("steps", ()):
-            def ms(v: float | None) -> str:
-                return "never" if v is None else f"{v * 1e3:.1f} ms"
-            print(f"  step {st['height'] * 1e6:+.2f} um  t90 {ms(st['t90'])}, overshoot "
-                  f"{st['overshoot'] * 100:.1f} %, settled to 2 % in {ms(st['settle'])}")
+            def ms(v: float | None, what: str) -> str:
+                return f"never {what}" if v is None else f"{what} in {v * 1e3:.1f} ms"
+            t90 = ("never at 90 %" if st["t90"] is None else f"t90 {st['t90'] * 1e3:.1f} ms")
+            print(f"  step {st['height'] * 1e6:+.2f} um  {t90}, overshoot "
+                  f"{st['overshoot'] * 100:.1f} %, {ms(st['settle'], 'settled to 2 %')}")
     return 0
 
 
@@ -230,7 +232,10 @@ def _add_simulate(sub) -> None:
     s.add_argument("--plant", default="pk4fyc2",
                    help=f"preset ({', '.join(PRESETS)}) or a model TOML file")
     s.add_argument("--controller", default="smcpe-pid", choices=CONTROLLER_KINDS)
-    s.add_argument("--reference", default="sine", choices=references.NAMES)
+    s.add_argument("--reference", default="sine", choices=references.NAMES,
+                   help="the paper's references, or step-1um / step-10um (ideal steps up and "
+                        "back: t90, overshoot, settling) and sine-overrange (-10..160 V: the "
+                        "recovery after each return into reach); default sine")
     s.add_argument("--rate", type=positive(float, "--rate"), default=10000.0, help="loop rate, Hz")
     s.add_argument("--noise", type=nonneg("metres", "m"), default=0.0, help="sensor noise, m RMS")
     s.add_argument("--seed", type=int, default=0)
@@ -241,10 +246,12 @@ def _add_simulate(sub) -> None:
     s.add_argument("--switching", choices=["sat", "sgn"])
     s.add_argument("--eta", type=float, help="switching gain, V")
     s.add_argument("--reach", type=nonneg("a rate", "1/s"),
-                   help="reaching rate beyond the boundary layer, 1/s (0: the paper's law)")
+                   help="reaching rate beyond the boundary layer, 1/s, at most 2 pi filter_hz "
+                        "(default: the kind's, 150 for smcpe-pid; 0: the paper's law)")
     s.add_argument("--no-hysteresis", action="store_true", help="leave h out of the law (3.1)")
     s.add_argument("--hysteresis-mode", choices=["law", "reference"],
-                   help="how the law takes the model's h (docs/controller.md)")
+                   help="how the law takes the model's h (default reference; law: the "
+                        "paper's form; docs/controller.md)")
     s.add_argument("--accel-filter", type=nonneg("Hz", "Hz"), metavar="HZ",
                    help="accel_filter_hz: the law's x'' from a second filter (0: filter_hz's)")
     s.add_argument("--json", action="store_true")
