@@ -22,7 +22,7 @@ from piezod.daemon.dispatch import UNIQUE_ID
 from piezod.paths import endpoints
 from piezod.protocol import encode_request
 from helpers import in_process_daemon, start_sim_daemon, stop_daemon
-from test_fuzz_requests import Link, until
+from test_fuzz_requests import Link, link, until  # noqa: F401  (link: the fuzz tests' fixture)
 
 RATE = 1000.0                         # Hz
 
@@ -35,11 +35,6 @@ def d(tmp_path_factory):
         yield daemon
 
 
-@pytest.fixture(scope="module")
-def link(d):
-    lk = Link(d)
-    yield lk
-    lk.close()
 
 
 def _twice(link: Link, rid: str, cmd: str, params: dict | None = None, between=None):
