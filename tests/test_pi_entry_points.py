@@ -18,7 +18,7 @@ from piezod.daemon.config import ConfigError, parse_config
 from piezod.daemon.server import Daemon, DaemonConfig
 from piezod.hw.apt.emulator.devices import Stage
 from piezod.offline import fit_pi
-from piezod.offline.experiments import run_experiments
+from piezod.offline.experiments import _cases, run_experiments
 from piezod.offline.identify import excite_offline, identify
 from piezod.offline.robustness import perturbed
 from piezod.offline.simulate import simulate
@@ -48,7 +48,11 @@ def test_cli_simulate_and_experiments_take_the_preset():
     out = json.loads(r.stdout)
     assert out["plant"] == PLANT and 0 < out["iae"] < 2e-7
     r = piezod_cli("experiments", "--plant", PLANT, "--rate", "1000", "--json", check=True)
-    assert len(json.loads(r.stdout)) == 15
+    rows = json.loads(r.stdout)
+    # every case the module runs (the paper's Sections 3.1-3.3), each on this plant
+    want = [(exp, kind, variant) for exp, kind, variant, *_ in _cases()]
+    assert [(r["experiment"], r["controller"], r["variant"]) for r in rows] == want
+    assert {"without h", "with h (law)", "with h (ref)"} <= {r["variant"] for r in rows}
     r = piezod_cli("simulate", "--help", check=True)
     assert PLANT in r.stdout
 
