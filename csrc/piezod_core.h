@@ -223,6 +223,10 @@ typedef struct {
 #define PZ_HCOMP_LAW 0
 #define PZ_HCOMP_REFERENCE 1
 
+/* V/s: the rate at which the open kind's offset (the voltage it started from less its
+ * feedforward) goes to 0, so that it arrives at its feedforward without a step */
+#define PZ_OPEN_OFFSET_RATE 10
+
 typedef struct {
     pz_ctrl_params p;
     double T;
@@ -230,7 +234,9 @@ typedef struct {
     pz_svf fv;               /* the same filter on curve(u) - h: the "delayed input" of eq. (3) */
     double u;                /* last applied voltage, V */
     double h;                /* model hysteresis at u, m */
-    double integ;            /* integral of e, m s (PID surface), or PI integrator, V */
+    double integ;            /* integral of e, m s (PID surface), PI integrator, V, or the
+                                open kind's offset to its feedforward, V (to 0 at
+                                PZ_OPEN_OFFSET_RATE) */
     double e, e1, s, p_est;  /* m, m/s, m/s, N (last step) */
     double u_raw;            /* law output before the clamps, V */
     double u_prev, h_prev;   /* applied voltage and model h one tick before, V, m */
@@ -249,6 +255,9 @@ typedef struct {
     /* PZ_HCOMP_REFERENCE: the model's inverse of the reference, V, and its h there, m */
     double u_ref, h_ref;
     int ref_seed;            /* 1: the next step seeds u_ref where the reference is, h_ref held */
+    /* 1: the open kind's next step takes its offset (integ), so that it starts from the
+     * voltage applied (at enable and at every retune); the offset then goes to 0 */
+    int open_seed;
     pz_svf fa;               /* accel_omega > 0: the second position filter (its x'') */
 } pz_ctrl;
 

@@ -148,6 +148,7 @@ int pz_ctrl_init(pz_ctrl *c, const pz_ctrl_params *p, double T, double x0, doubl
     c->u_ref = c->u;
     c->h_ref = 0.0;
     c->ref_seed = 1;
+    c->open_seed = 1;
     pz_svf_init(&c->fx, p->filter_omega, T, x0);
     pz_svf_init(&c->fa, p->accel_omega > 0.0 ? p->accel_omega : p->filter_omega, T, x0);
     pz_svf_init(&c->fv, p->filter_omega, T, pz_curve_eval(&p->curve, c->u));
@@ -338,10 +339,23 @@ double pz_ctrl_step(pz_ctrl *c, double x, double xd, double xd1, double xd2)
         u_raw = solve_with_h(c, w) - p->eta * sw;
         break;
     }
-    default:                                     /* open loop: inverse curve feedforward */
+    default: {                                   /* open loop: inverse curve feedforward */
         c->s = 0.0;
-        u_raw = solve_with_h(c, xd);
+        double uff = solve_with_h(c, xd);
+        /* from the voltage applied: the offset to the feedforward found at enable or at a
+         * retune (a closed loop's voltage differs from the model's inverse by what the
+         * feedback corrected; without it the switch stepped the output by that), then to
+         * 0 at PZ_OPEN_OFFSET_RATE: the feedforward is reached without a step */
+        if (c->open_seed) {
+            c->integ = c->u - uff;
+            c->open_seed = 0;
+        } else {
+            const double r = PZ_OPEN_OFFSET_RATE * T;
+            c->integ -= clampd(c->integ, -r, r);
+        }
+        u_raw = uff + c->integ;
         break;
+    }
     }
     if (!isfinite(u_raw))
         u_raw = c->u;
@@ -465,11 +479,19 @@ int pz_ctrl_retune(pz_ctrl *c, const pz_ctrl_params *p, double x, double xd)
     }
     /* the series inverse starts from a voltage where the (new) curve is increasing */
     c->u_sol = clampd(c->u_sol, p->curve.u_min, p->curve.u_max);
-    /* bumpless: the PI integrator takes the present voltage; the PID surface restarts */
+    /* bumpless: the PI integrator takes the present voltage; the PID surface, entered
+     * from another kind, restarts on the surface (s = 0 for the error and the stage's
+     * speed now, within the integral's bound: set_controller is taken at rest), so its
+     * switching term does not jump by eta sat((e' + lambda1 e) / delta) */
     if (p->kind == PZ_CTRL_PI)
         c->integ = c->u + p->kp * (x - xd);
+    else if (p->kind == PZ_CTRL_SMCPE_PID && old_kind != PZ_CTRL_SMCPE_PID && p->lambda2 > 0.0)
+        c->integ = clampd(-(c->fx.z[1] + p->lambda1 * (x - xd)) / p->lambda2, -c->integ_lim,
+                          c->integ_lim);
     else if (p->kind != old_kind)
         c->integ = 0.0;
+    if (p->kind == PZ_CTRL_OPEN)
+        c->open_seed = 1;
     return PZ_OK;
 }
 

@@ -36,12 +36,16 @@ __all__ = [
     "HYSTERESIS_MODES",
     "D_LINEAR",
     "MAX_DELAY_TICKS",
+    "OPEN_OFFSET_RATE",
     "FILTER_MAX_FRACTION",
 ]
 
 D_LINEAR = 38.5e-6 / 150.0   # m/V: the paper's d, 38.5 um over 150 V
 MAX_DELAY_TICKS = 64         # the longest transport delay the plant models, ticks (PZ_MAX_DELAY)
 MAX_PI_OPERATORS = 32        # play operators a Prandtl-Ishlinskii plant may have (PZ_PI_MAX)
+# V/s: the open kind starts from the voltage applied and its offset to the feedforward
+# goes to 0 at this rate (PZ_OPEN_OFFSET_RATE; docs/controller.md, "Laws")
+OPEN_OFFSET_RATE = 10.0
 # The C core refuses a filter at or above the loop's Nyquist frequency (filter_omega T >= pi,
 # half the rate); the Python layer keeps this margin below it.
 FILTER_MAX_FRACTION = 0.45   # of the loop rate

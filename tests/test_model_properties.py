@@ -153,6 +153,9 @@ def test_the_laws_inverse_is_the_curves_inverse(pk4, u0, steps):
     cp = dataclasses.replace(default_gains("open"), hysteresis_compensation=False, slew=1e9)
     x0 = c(u0)
     ct = core.Controller(cp, pk4.model, 1000.0, x0, u0)
+    # the open kind's first step takes its offset from the voltage it starts at: here the
+    # inverse of its own position, so the offset is 0 to rounding
+    assert ct.step(x0, x0, 0.0, 0.0) == pytest.approx(u0, abs=1e-9)
     u = u0
     for du in steps:
         u = min(max(u + du, -20.0), 170.0)   # targets a little beyond the range as well

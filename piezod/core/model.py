@@ -12,7 +12,8 @@ from enum import IntEnum
 import numpy as np
 
 from piezod._core import ffi, lib
-from piezod.params import (CONTROLLER_KINDS, MAX_DELAY_TICKS, MAX_PI_OPERATORS, ControllerParams,
+from piezod.params import (CONTROLLER_KINDS, MAX_DELAY_TICKS, MAX_PI_OPERATORS,
+                           OPEN_OFFSET_RATE, ControllerParams,
                            Curve, Hysteresis, ModelParams, ParamError, PlantOptions,
                            PrandtlIshlinskii)
 from piezod.errors import PiezodError
@@ -72,6 +73,9 @@ if lib.PZ_MAX_DELAY != MAX_DELAY_TICKS:
     raise ImportError(f"piezod.params.MAX_DELAY_TICKS {MAX_DELAY_TICKS} != PZ_MAX_DELAY {lib.PZ_MAX_DELAY}")
 if lib.PZ_PI_MAX != MAX_PI_OPERATORS:
     raise ImportError(f"piezod.params.MAX_PI_OPERATORS {MAX_PI_OPERATORS} != PZ_PI_MAX {lib.PZ_PI_MAX}")
+if lib.PZ_OPEN_OFFSET_RATE != OPEN_OFFSET_RATE:
+    raise ImportError(f"piezod.params.OPEN_OFFSET_RATE {OPEN_OFFSET_RATE} != "
+                      f"PZ_OPEN_OFFSET_RATE {lib.PZ_OPEN_OFFSET_RATE}")
 
 
 def _check(status: int, what: str) -> None:

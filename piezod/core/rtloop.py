@@ -323,6 +323,11 @@ class RtLoop:
 
     # -- reading
     @property
+    def voltage(self) -> float:
+        """The output the loop wrote last, V."""
+        return float(self.L.u)
+
+    @property
     def seq(self) -> int:
         return lib.pz_loop_seq(self.L)
 

@@ -11,8 +11,8 @@ import math
 
 import numpy as np
 
-from piezod.params import (MAX_DELAY_TICKS, ControllerParams, Hysteresis, ModelParams,
-                           PlantOptions, PrandtlIshlinskii)
+from piezod.params import (MAX_DELAY_TICKS, OPEN_OFFSET_RATE, ControllerParams, Hysteresis,
+                           ModelParams, PlantOptions, PrandtlIshlinskii)
 
 __all__ = ["bw_advance", "curve_inverse", "past_hermite", "Svf", "PyController", "PyPlant",
            "run", "play", "stop", "pi_h", "play_states"]
@@ -185,6 +185,7 @@ class PyController:
         self.ref_mode = cp.hysteresis_compensation and cp.hysteresis_mode == "reference"
         self.u_ref, self.h_ref, self.ref_seed = self.u, 0.0, True
         self.integ = self.u if cp.kind == "pi" else 0.0
+        self.open_seed = True         # the open kind's first step takes its offset
         self.e = self.s = self.p_est = 0.0
         # the loop's delays in ticks; the next sample's age (set_age), < 0: ds_ticks
         self.ds_ticks = cp.sensor_delay / self.T
@@ -309,7 +310,13 @@ class PyController:
             u_raw = self._solve(w) - cp.eta * sw
         else:
             self.s = 0.0
-            u_raw = self._solve(xd)
+            uff = self._solve(xd)
+            if self.open_seed:         # from the voltage applied, the offset to 0 after
+                self.integ, self.open_seed = self.u - uff, False
+            else:
+                r = OPEN_OFFSET_RATE * T
+                self.integ -= min(max(self.integ, -r), r)
+            u_raw = uff + self.integ
         du = cp.slew * T
         u = min(max(u_raw, self.u - du), self.u + du)
         u = min(max(u, cp.u_min), cp.u_max)

@@ -19,7 +19,7 @@ from piezod.daemon.commands.common import (Frames, Params, Start, need_running, 
                                            queue, setpoint_at, start_tick)
 from piezod.daemon.commands.controller import apply_gains
 from piezod.daemon.registry import FINISHED, Trajectory
-from piezod.params import ControllerParams
+from piezod.params import OPEN_OFFSET_RATE, ControllerParams
 from piezod.protocol import Code, ProtocolError
 
 if TYPE_CHECKING:
@@ -30,6 +30,7 @@ __all__ = ["excite", "ExciteRun", "restore_after_excite", "SIGNALS"]
 # the paper's identification ("id-...", named without the prefix) and verification signals,
 SIGNALS = references.ID_SIGNALS
 APPROACH_RATE = 50.0     # V/s from the held voltage to the signal's first
+OFFSET_MARGIN = 1.0      # V: the loop's drift between the request and the switch, at most
 MAX_SETTLE = 10.0        # s
 
 
@@ -56,12 +57,20 @@ def restore_after_excite(d: Daemon) -> None:
 
 def _volts(d: Daemon, sig: str, settle: float, start: Start) -> tuple[np.ndarray, int]:
     """The voltages a tick (V) from `start`: a ramp from the held voltage, `settle` s
-    there, the signal; and the length of that prefix."""
+    there, the signal; and the length of that prefix.
+
+    The open kind starts from the voltage applied and takes its offset to the model inverse
+    of the held setpoint to 0 at OPEN_OFFSET_RATE: the rest is at least as long as that
+    takes (from the offset now, plus a margin for the loop's drift until the switch), so
+    the signal is applied exactly."""
     cp = d.cp
     ref = references.make(SIGNALS[sig])
     n = ref.samples(d.rate)
-    # the longest prefix: a ramp over the whole voltage range, then `settle` (closed form)
-    most = n + int((cp.u_max - cp.u_min) / APPROACH_RATE * d.rate) + 1 + int(settle * d.rate)
+    # the longest prefix: a ramp over the whole voltage range, then `settle` or the offset's
+    # way to 0 from the whole range (closed form)
+    span = cp.u_max - cp.u_min
+    rest = max(int(settle * d.rate), int((span + OFFSET_MARGIN) / OPEN_OFFSET_RATE * d.rate) + 1)
+    most = n + int(span / APPROACH_RATE * d.rate) + 1 + rest
     if most > d.cfg.limits.max_samples:
         raise ProtocolError(Code.LIMIT, f"{sig} with its approach and settle would be up to "
                                         f"{most} samples: over the cap of "
@@ -71,12 +80,14 @@ def _volts(d: Daemon, sig: str, settle: float, start: Start) -> tuple[np.ndarray
         raise ProtocolError(Code.LIMIT, f"{sig} spans {u.min():g}-{u.max():g} V, outside the "
                                         f"voltage limits {cp.u_min:g}-{cp.u_max:g} V")
     u = np.clip(u, cp.u_min, cp.u_max)      # the signals' ends round to 1e-17 V
-    # from the voltage the open law will hold (the model inverse of the held setpoint)
+    # from the voltage the open law's feedforward holds (the model inverse of the held
+    # setpoint); the offset the open kind starts with goes to 0 meanwhile
     s0 = setpoint_at(d, start)
     u_hold = core.curve_inverse(d.ctrl.model.curve, float(s0[0]), strict=False)
+    offset = min(abs(d.loop.voltage - u_hold), span) + OFFSET_MARGIN
     n_ramp = max(1, int(min(abs(u[0] - u_hold), cp.u_max - cp.u_min) / APPROACH_RATE * d.rate))
-    pre = np.concatenate([np.linspace(u_hold, u[0], n_ramp),
-                          np.full(int(settle * d.rate), u[0])])
+    n_rest = max(int(settle * d.rate), int(offset / OPEN_OFFSET_RATE * d.rate) + 1 - n_ramp)
+    pre = np.concatenate([np.linspace(u_hold, u[0], n_ramp), np.full(n_rest, u[0])])
     return np.concatenate([pre, u]), len(pre)
 
 
