@@ -29,6 +29,8 @@
 #define PZ_FLAG_SAT_LOW 2
 #define PZ_FLAG_SLEW 4
 #define PZ_FLAG_ENVELOPE 8      /* the loop's envelope cut the setpoint or the output (loop only) */
+#define PZ_FLAG_ON_TARGET 16    /* on target (loop only): closed loop, no trajectory playing, and
+                                 * |e| within the tolerance for the settle ticks in a row */
 
 /* ---- voltage -> displacement curve (paper 2.2.1): x = p1 u^3 + p2 u^2 + p3 u + p4 ---- */
 typedef struct {
@@ -401,6 +403,8 @@ typedef struct {
     long n;
     long long start_tick;        /* the tick it takes over at (the present one plays on) */
     long long id;
+    double tol;                  /* on target after it: |e| within tol (m) for settle ticks */
+    long long settle;            /* in a row; tol <= 0 or settle <= 0: the loop's own */
 } pz_traj;
 
 /* The oscillation guard, run on each closed-loop tick by the loop: it trips when, for
@@ -454,6 +458,9 @@ typedef struct {
     long long stall_ns;          /* test hook: how long PZ_REQ_STALL stalls the loop */
     int measured_age;            /* 1: each sample's age, from backend.sample_time, is the
                                     controller's sensor delay for its tick */
+    double ont_tol;              /* on target (PZ_FLAG_ON_TARGET): |e| within this, m, */
+    long long ont_settle;        /* for this many ticks in a row (>= 1); a trajectory's own
+                                    tol and settle replace them from its start */
     pz_osc_limits osc_lim;       /* the oscillation guard (PZ_FAULT_OSCILLATION) in closed
                                     loop (pz_osc_step) */
     pz_osc osc;
@@ -473,6 +480,10 @@ typedef struct {
     long long traj_cut_id;           /* last trajectory stopped before its end (hold, enable,
                                       * fault, shutdown): done, but cut short */
     double x_hold, u;
+    int on_target;               /* PZ_FLAG_ON_TARGET of the last tick */
+    long long ont_count;         /* ticks in a row within the tolerance (up to the settle) */
+    double ont_tol_now;          /* the tolerance (m) and settle (ticks) in force: the last */
+    long long ont_settle_now;    /* trajectory's, else the loop's (and after an enable) */
     double xd_last;              /* the last setpoint, as the envelope let it through, m */
     long long setpoint_cuts, output_cuts;   /* ticks the envelope changed either */
     int enable_status;           /* PZ_OK, or pz_ctrl_init's refusal of the last enable */

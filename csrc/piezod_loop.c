@@ -13,7 +13,8 @@
 #include "piezod_core.h"
 
 _Static_assert(PZ_REC_AGE + 1 == PZ_REC_FIELDS, "PZ_REC_* name every column of a record");
-_Static_assert((PZ_FLAG_SAT_HIGH | PZ_FLAG_SAT_LOW | PZ_FLAG_SLEW | PZ_FLAG_ENVELOPE)
+_Static_assert((PZ_FLAG_SAT_HIGH | PZ_FLAG_SAT_LOW | PZ_FLAG_SLEW | PZ_FLAG_ENVELOPE |
+                PZ_FLAG_ON_TARGET)
                    <= PZ_REC_FLAG_MASK &&
                PZ_REC_FLAG_MASK < (1 << PZ_REC_STATE_SHIFT) &&
                PZ_STATE_DONE <= PZ_REC_STATE_MASK &&
@@ -193,7 +194,7 @@ int pz_loop_init(pz_loop *L)
         !L->backend.write || L->overrun_limit < 1 || !(L->ramp_rate > 0.0) ||
         L->spin_ns < 0 || L->spin_ns >= L->period_ns || pz_envelope_check(&L->env) != PZ_OK ||
         !(L->safe_u >= L->env.u_min && L->safe_u <= L->env.u_max) || !isfinite(L->ctrl->u) ||
-        !isfinite(L->ctrl->fx.z[0]))
+        !isfinite(L->ctrl->fx.z[0]) || !(L->ont_tol > 0.0) || L->ont_settle < 1)
         return PZ_EINVAL;
     L->seq = L->tick = 0;
     L->state = PZ_STATE_IDLE;
@@ -211,6 +212,10 @@ int pz_loop_init(pz_loop *L)
     L->u = L->ctrl->u;
     L->x_hold = L->xd_last = L->ctrl->fx.z[0];
     L->setpoint_cuts = L->output_cuts = 0;
+    L->on_target = 0;
+    L->ont_count = 0;
+    L->ont_tol_now = L->ont_tol;
+    L->ont_settle_now = L->ont_settle;
     return PZ_OK;
 }
 
@@ -227,7 +232,7 @@ void pz_loop_request(pz_loop *L, int bits)
 
 int pz_loop_set_traj(pz_loop *L, const pz_traj *t)
 {
-    if (t->n < 1 || !t->x || !t->x1 || !t->x2)
+    if (t->n < 1 || !t->x || !t->x1 || !t->x2 || !isfinite(t->tol) || t->settle < 0)
         return PZ_EINVAL;
     if (__atomic_load_n(&L->applied_seq, __ATOMIC_ACQUIRE) != L->pending_seq)
         return PZ_EINVAL;
@@ -420,6 +425,8 @@ static void take_requests(pz_loop *L, double x)
             cut_active(L);
             L->x_hold = x;
             withdraw_pending(L);
+            L->ont_tol_now = L->ont_tol;        /* on target by the loop's own measure */
+            L->ont_settle_now = L->ont_settle;
             L->state = PZ_STATE_RUNNING;
         }
     }
@@ -451,6 +458,9 @@ static void take_requests(pz_loop *L, double x)
         L->active_start = L->active.start_tick;
         L->traj_index = late < L->active.n ? late : L->active.n - 1;
         L->traj_id = L->active.id;
+        int own = L->active.tol > 0.0 && L->active.settle > 0;
+        L->ont_tol_now = own ? L->active.tol : L->ont_tol;
+        L->ont_settle_now = own ? L->active.settle : L->ont_settle;
         __atomic_store_n(&L->applied_seq, L->applied_seq + 1, __ATOMIC_RELEASE);
     }
 }
@@ -578,7 +588,18 @@ long long pz_loop_run(pz_loop *L)
         r[PZ_REC_P_EST] = L->ctrl->p_est;
         r[PZ_REC_LATE] = late * 1e-9;
         r[PZ_REC_COMPUTE] = (done - wake) * 1e-9;
+        /* on target: closed loop holding (no trajectory this tick) with |e| within the
+         * tolerance for the settle ticks in a row */
+        if (L->state == PZ_STATE_RUNNING && tid == 0 && L->active.n == 0 &&
+            fabs(r[PZ_REC_E]) <= L->ont_tol_now) {
+            if (L->ont_count < L->ont_settle_now)
+                L->ont_count++;
+        } else {
+            L->ont_count = 0;
+        }
+        L->on_target = L->ont_count >= L->ont_settle_now;
         r[PZ_REC_FLAGS] = (double)(L->ctrl->flags | ((cut_x | cut_u) ? PZ_FLAG_ENVELOPE : 0)
+                                   | (L->on_target ? PZ_FLAG_ON_TARGET : 0)
                                    | (L->state << PZ_REC_STATE_SHIFT)
                                    | (L->fault << PZ_REC_FAULT_SHIFT));
         r[PZ_REC_TRAJ] = (double)tid;

@@ -66,4 +66,8 @@ class LoopConfig:
     osc_e_rms: float = 0.1e-6       # m
     osc_time: float = 0.2           # s
     osc_swings: int = 4
+    # on target (status, telemetry flag 16): holding, |e| within the tolerance for the
+    # settle time; a move or trajectory may bring its own
+    on_target_tolerance: float = 20e-9   # m
+    on_target_settle: float = 0.01       # s
     envelope: Envelope = field(default_factory=Envelope)   # hard bounds (m, m/s, V, V/s)

@@ -168,6 +168,9 @@ def test_a_trajectory_asked_for_while_the_mailbox_is_full_waits_in_python(d):
     # asked for now is not put off until a trajectory queued for later has played
     enabled(d)
     taken(d)
+    # from mid-range: held where the loop was enabled, at 0 V, the setpoint is at x_min
+    # give or take the sensor's noise, and a hold there may be outside the limits
+    finished(d, call(d, "move_to", x=20e-6)["id"])
     x0 = d.loop.setpoint_state(d.loop.tick)[0]
     hold = call(d, "load_trajectory", frames=[np.full(200, x0).tobytes()],
                 x={"frame": 1, "dtype": "<f8", "shape": [200]})

@@ -483,8 +483,10 @@ def test_the_registry_has_a_byte_budget_and_never_evicts_an_active_trajectory():
 def test_hello_lists_every_command_s_parameters(link):
     h = link.ok("hello")
     assert set(h["params"]) == set(h["commands"])
-    (x,) = h["params"]["move_to"]
+    x, tol, settle = h["params"]["move_to"]
     assert x["name"] == "x" and x["type"] == "number" and x["unit"] == "m"
+    assert (tol["name"], tol["unit"], tol["above_min"]) == ("tolerance", "m", True)
+    assert (settle["name"], settle["unit"], settle["max"]) == ("settle", "s", 10.0)
     assert x["required"] and x["limit"] and x["min"] == h["limits"]["x_min"]
     st = {p["name"]: p for p in h["params"]["start_trajectory"]}
     assert st["approach"]["type"] == "bool" and st["id"]["type"] == "integer"

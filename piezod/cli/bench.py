@@ -152,6 +152,26 @@ def _show_soak(r: dict) -> None:
     print(f"  real-time settings: {r['rt']}")
 
 
+def _show_events(r: dict) -> None:
+    for k, what in (("async_on_target_latency", "AsyncClient.move_to(on_target=True), on events"),
+                    ("poll_on_target_latency", "Client.move_to(on_target=True), polling")):
+        v = r[k]
+        print(f"{what}: returns {v['p50_ms']:.1f} ms (median; {v['min_ms']:.1f}-"
+              f"{v['max_ms']:.1f}) after the on-target tick, over {r['moves']} moves at "
+              f"{r['rate_hz']:g} Hz (a telemetry batch: {r['telemetry_batch_ms']:g} ms)")
+    g = r["group_spread_ms"]
+    print(f"Group of 2 daemons: first ticks {g['p50_ms']:.3f} ms apart (median; max "
+          f"{g['max_ms']:.3f}); within one period ({1e3 / r['rate_hz']:g} ms) in "
+          f"{r['group_within_one_period']} of {r['group_tries']} tries")
+    print(f"  real-time settings: {r['rt']}")
+
+
+def _run_events(a: argparse.Namespace) -> dict:
+    from piezod.bench.events import bench_events
+
+    return bench_events(rate=a.rate or 1000.0)
+
+
 def _run_core(a: argparse.Namespace) -> dict:
     from piezod.bench import bench_core
 
@@ -213,7 +233,7 @@ _BENCHES = {"core": (_run_core, _show_core), "loop": (_run_loop, _show_loop),
             "loop-load": (_run_loop_load, _show_loop_load), "apt": (_run_apt, _show_apt),
             "identify": (_run_identify, _show_identify),
             "telemetry": (_run_telemetry, _show_telemetry), "fuzz": (_run_fuzz, _show_fuzz),
-            "soak": (_run_soak, _show_soak)}
+            "soak": (_run_soak, _show_soak), "events": (_run_events, _show_events)}
 
 
 def _cmd_bench(a: argparse.Namespace) -> int:
@@ -236,10 +256,10 @@ def _cmd_bench(a: argparse.Namespace) -> int:
 def _add_bench(sub) -> None:
     b = sub.add_parser("bench", help="benchmarks that print figures")
     b.add_argument("what", choices=["core", "loop", "apt", "identify", "telemetry", "fuzz",
-                                          "soak"])
+                                          "soak", "events"])
     b.add_argument("--rate", type=positive(float, "--rate"),
                    help="loop: Hz (default 1000); telemetry: Hz (default 10000); "
-                        "fuzz, soak: Hz (default 1000); apt: only this rate (default: "
+                        "fuzz, soak, events: Hz (default 1000); apt: only this rate (default: "
                         "60-100 %% of the bound)")
     b.add_argument("--requests", type=positive(int, "--requests"), default=100_000,
                    help="fuzz: requests to send (default 100000)")

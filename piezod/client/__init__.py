@@ -12,6 +12,7 @@ from __future__ import annotations
 import itertools
 import math
 import os
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,7 +28,8 @@ from piezod.protocol import array_frame, encode_request
 from piezod.paths import default_runtime_dir, endpoints
 from piezod.errors import PiezodError
 
-__all__ = ["BadReply", "ClientError", "Client", "DaemonError", "DaemonTimeout", "RecordError",
+__all__ = ["BadReply", "ClientError", "Client", "DaemonError", "DaemonTimeout", "NotOnTarget",
+           "RecordError",
            "TelemetryBlock", "TrajectoryResult"]
 
 
@@ -37,6 +39,11 @@ class ClientError(PiezodError, ValueError):
 
 class DaemonTimeout(PiezodError, TimeoutError):
     """No answer from the daemon in time."""
+
+
+class NotOnTarget(PiezodError, RuntimeError):
+    """A wait for on target that cannot end well: the trajectory was cancelled, or another
+    one followed it."""
 
 
 @dataclass
@@ -81,6 +88,45 @@ class TrajectoryResult:
         return float(np.max(np.abs(self.e))) if len(self.e) else 0.0
 
 
+def on_target_reached(st: dict[str, Any], followed: bool) -> bool:
+    """From a trajectory_status reply `st` (and, once it is done, whether another trajectory
+    `followed` it, by status): True when on target after it; NotOnTarget when it cannot be
+    any more."""
+    if st.get("on_target"):
+        return True
+    if st["state"] == "cancelled":
+        raise NotOnTarget(f"trajectory {st['id']} was cancelled: it will not be on target")
+    if st["state"] == "done" and followed:
+        raise NotOnTarget(f"another trajectory followed {st['id']}: on target after it is "
+                          f"no longer asked")
+    return False
+
+
+def followed(status: dict[str, Any]) -> bool:
+    """Whether a status shows a trajectory playing or queued."""
+    return bool(status.get("trajectory") or status.get("queued"))
+
+
+EVENTS = b"events/"       # the topic of the daemon's events
+
+
+def read_event(parts: list[bytes]) -> dict[str, Any] | None:
+    """An `events/` message as its map; None for anything else on the PUB."""
+    if len(parts) != 2 or parts[0] != EVENTS:
+        return None
+    ev = msgpack.unpackb(parts[1], raw=False)
+    return ev if isinstance(ev, dict) and isinstance(ev.get("event"), str) else None
+
+
+def telemetry_block(parts: list[bytes], expect: int | None) -> TelemetryBlock:
+    """A `telemetry/` message as a block; `expect` is the seq the previous one ended at."""
+    hdr = msgpack.unpackb(parts[1], raw=False)
+    data = np.frombuffer(parts[2], dtype=hdr["dtype"]).reshape(hdr["shape"])
+    gap = 0 if expect is None else hdr["seq"] - expect
+    return TelemetryBlock(seq=hdr["seq"], t0=hdr["t0"], data=data, fields=hdr["fields"],
+                          gap=gap)
+
+
 class Client:
     def __init__(self, endpoint: str | None = None, runtime_dir: str | os.PathLike | None = None,
                  timeout: float = 5.0, retries: int = 2, telemetry_endpoint: str | None = None,
@@ -112,6 +158,7 @@ class Client:
         # request ids unique to this client (the daemon knows a retry by such an id alone)
         self._prefix = f"{self.routing_id.hex()}-"
         self.sock: zmq.Socket | None = None
+        self._lock = threading.RLock()         # calls from several threads take turns
         self._open()
 
     def _open(self) -> None:
@@ -143,7 +190,14 @@ class Client:
              frames: list[bytes] | None = None, timeout: float | None = None) -> Any:
         """Send one command, return its result or raise DaemonError / DaemonTimeout
         (BadReply for an answer that is not the protocol's).  Each try waits `timeout` s
-        (default the client's); a retry sends the same request id from the same routing id."""
+        (default the client's); a retry sends the same request id from the same routing id.
+        Safe to call from several threads: their calls take turns on the client's socket
+        (subscriptions each have a socket of their own, for the thread that iterates it)."""
+        with self._lock:                  # one request out at a time on the one socket
+            return self._call(cmd, params, frames, timeout)
+
+    def _call(self, cmd: str, params: dict[str, Any] | None, frames: list[bytes] | None,
+              timeout: float | None) -> Any:
         rid = self._prefix + str(next(self._ids))
         msg = [encode_request(rid, cmd, params), *(frames or [])]
         wait = self.timeout if timeout is None else timeout
@@ -184,10 +238,38 @@ class Client:
                 raise DaemonTimeout(f"trajectory {tid} still {st['state']} after {timeout:g} s")
             time.sleep(poll)
 
-    def move_to(self, x: float, wait: bool = True, timeout: float = 30.0) -> dict[str, Any]:
-        """Move the setpoint to x (m) along a smooth profile; with wait, until it is there."""
-        r = self.call("move_to", {"x": float(x)})
-        if wait:
+    def wait_on_target(self, tid: int, timeout: float, poll: float = 0.02) -> dict[str, Any]:
+        """Wait until the axis is on target after trajectory `tid` (it played to its end and
+        |e| stayed within the tolerance for the settle time); its trajectory_status then.
+        DaemonTimeout after `timeout` s; NotOnTarget if it was cancelled or another
+        trajectory followed it."""
+        deadline = time.monotonic() + timeout
+        while True:
+            st = self.call("trajectory_status", {"id": tid})
+            after = st["state"] == "done" and followed(self.call("status"))
+            if on_target_reached(st, after):
+                return st
+            if time.monotonic() > deadline:
+                raise DaemonTimeout(f"trajectory {tid} {st['state']}, not on target after "
+                                    f"{timeout:g} s")
+            time.sleep(poll)
+
+    def move_to(self, x: float, wait: bool = True, timeout: float = 30.0,
+                on_target: bool = False, tolerance: float | None = None,
+                settle: float | None = None) -> dict[str, Any]:
+        """Move the setpoint to x (m) along a smooth profile; with wait, until the setpoint
+        is there, or with on_target also until the position is (|e| within `tolerance` m for
+        `settle` s; the daemon's [on_target] values for those not given).  `timeout` (s) is
+        on top of the move's duration."""
+        p: dict[str, Any] = {"x": float(x)}
+        if tolerance is not None:
+            p["tolerance"] = float(tolerance)
+        if settle is not None:
+            p["settle"] = float(settle)
+        r = self.call("move_to", p)
+        if wait and on_target:
+            self.wait_on_target(r["id"], timeout=r["duration"] + timeout)
+        elif wait:
             self.wait_trajectory(r["id"], timeout=r["duration"] + timeout)
         return r
 
@@ -287,12 +369,28 @@ class Client:
                 parts = sub.recv_multipart()
                 if parts[0] != b"telemetry/":
                     continue
-                hdr = msgpack.unpackb(parts[1], raw=False)
-                data = np.frombuffer(parts[2], dtype=hdr["dtype"]).reshape(hdr["shape"])
-                gap = 0 if expect is None else hdr["seq"] - expect
-                expect = hdr["seq"] + hdr["n"]
-                yield TelemetryBlock(seq=hdr["seq"], t0=hdr["t0"], data=data,
-                                     fields=hdr["fields"], gap=gap)
+                block = telemetry_block(parts, expect)
+                expect = block.seq + len(block.data)
+                yield block
+        finally:
+            sub.close(0)
+
+    def events(self, timeout: float | None = None) -> Iterator[dict[str, Any]]:
+        """The daemon's events (docs/protocol.md, "Telemetry": started, done, cancelled,
+        state, fault, on_target) as maps, as they arrive; DaemonTimeout after `timeout` s
+        without one."""
+        sub = self.ctx.socket(zmq.SUB)
+        sub.setsockopt(zmq.LINGER, 0)
+        sub.setsockopt(zmq.SUBSCRIBE, EVENTS)
+        self._secure(sub)
+        sub.connect(self.telemetry_endpoint)
+        try:
+            while True:
+                if timeout is not None and not sub.poll(int(timeout * 1000)):
+                    raise DaemonTimeout(f"no event in {timeout:g} s")
+                ev = read_event(sub.recv_multipart())
+                if ev is not None:
+                    yield ev
         finally:
             sub.close(0)
 

@@ -68,6 +68,9 @@ def _check_record_layout() -> None:
     pairs = (("FIELDS", len(records.RECORD_FIELDS)), ("FLAG_MASK", records.FLAG_MASK),
              ("STATE_SHIFT", records.STATE_SHIFT), ("STATE_MASK", records.STATE_MASK),
              ("FAULT_SHIFT", records.FAULT_SHIFT), ("FAULT_MASK", records.FAULT_MASK))
+    if lib.PZ_FLAG_ON_TARGET != records.FLAG_ON_TARGET:
+        raise ImportError(f"piezod.records FLAG_ON_TARGET is {records.FLAG_ON_TARGET}, the C "
+                          f"core's is {lib.PZ_FLAG_ON_TARGET}")
     for name, value in pairs:
         if getattr(lib, "PZ_REC_" + name) != value:
             raise ImportError(f"piezod.records {name} is {value}, the C core's "
@@ -129,6 +132,11 @@ class RtLoop:
         st = backend.c_sample_time
         L.backend.sample_time = st if st is not None else ffi.NULL
         L.measured_age = int(cfg.measured_age)
+        if not (cfg.on_target_tolerance > 0 and cfg.on_target_settle >= 0):
+            raise CoreError(f"on-target tolerance {cfg.on_target_tolerance!r} m must be > 0 "
+                            f"and settle {cfg.on_target_settle!r} s >= 0")
+        L.ont_tol = cfg.on_target_tolerance
+        L.ont_settle = self.settle_ticks(cfg.on_target_settle, cfg.rate)
         L.osc_lim.u_rms, L.osc_lim.e_rms = cfg.osc_u_rms, cfg.osc_e_rms
         L.osc_lim.time, L.osc_lim.swings = cfg.osc_time, cfg.osc_swings
         L.backend.ctx = backend.c_ctx
@@ -227,13 +235,22 @@ class RtLoop:
         self.L.stall_ns = int(seconds * 1e9)
         self.request(lib.PZ_REQ_STALL)
 
+    @staticmethod
+    def settle_ticks(settle: float, rate: float) -> int:
+        """A settle time (s) as the ticks in a row the loop counts (at least 1)."""
+        return max(1, int(round(settle * rate)))
+
     def queue(self, x: np.ndarray, v: np.ndarray, a: np.ndarray, start_tick: int,
-              traj_id: int) -> bool:
-        """Hand a trajectory to the loop; False while the previous one is still queued."""
+              traj_id: int, on_target: tuple[float, float] | None = None) -> bool:
+        """Hand a trajectory to the loop; False while the previous one is still queued.
+        `on_target`: its own (tolerance m, settle s) for the hold after it; None: the
+        loop's."""
         arrs = [np.ascontiguousarray(q, dtype=np.float64) for q in (x, v, a)]
         t = ffi.new("pz_traj *")
         t.x, t.x1, t.x2 = (ffi.cast("double *", ffi.from_buffer(q)) for q in arrs)
         t.n, t.start_tick, t.id = len(arrs[0]), start_tick, traj_id
+        if on_target is not None:
+            t.tol, t.settle = on_target[0], self.settle_ticks(on_target[1], self.cfg.rate)
         if lib.pz_loop_set_traj(self.L, t) != lib.PZ_OK:
             return False
         self._keep.append((traj_id, arrs))
@@ -320,6 +337,19 @@ class RtLoop:
         """(playing trajectory id, its index, id of the last one done, its start tick)."""
         L = self.L
         return int(L.traj_id), int(L.traj_index), int(L.traj_done_id), int(L.active_start)
+
+    # -- reading
+    @property
+    def on_target(self) -> bool:
+        """The last tick was on target: closed loop, holding (no trajectory playing), |e|
+        within the tolerance in force for its settle time."""
+        return bool(self.L.on_target)
+
+    @property
+    def on_target_limits(self) -> tuple[float, float]:
+        """The on-target tolerance (m) and settle time (s) in force: the last trajectory's
+        own, else the configured ones."""
+        return float(self.L.ont_tol_now), int(self.L.ont_settle_now) / self.cfg.rate
 
     # -- reading
     @property

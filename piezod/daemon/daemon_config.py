@@ -73,7 +73,9 @@ class DaemonConfig:
                           osc_u_rms=g("safety.oscillation_voltage"),
                           osc_e_rms=g("safety.oscillation_error"),
                           osc_time=g("safety.oscillation_time"),
-                          osc_swings=g("safety.rail_swings"))
+                          osc_swings=g("safety.rail_swings"),
+                          on_target_tolerance=g("on_target.tolerance"),
+                          on_target_settle=g("on_target.settle"))
         rd = g("daemon.runtime_dir")
         return cls(runtime_dir=Path(rd) if rd else default_runtime_dir(), name=g("daemon.name"),
                    backend=g("daemon.backend"), plant=g("sim.plant"), noise=g("sim.noise"),

@@ -55,6 +55,8 @@ class Trajectory:
     handed: bool = False             # given to the C loop (False while it waits here)
     order: int = 0                   # when it was queued: 1, 2, ... (0 = never); ids are
                                      # not that order (an older upload may start later)
+    on_target: tuple[float, float] | None = None   # its own on-target tolerance (m) and
+                                                   # settle (s); None: the configured ones
 
     @property
     def n(self) -> int:
@@ -141,6 +143,10 @@ class Registry:
         if t is None:
             raise ProtocolError(Code.NOT_FOUND, f"no trajectory with id {tid!r}")
         return t
+
+    def find(self, tid: int) -> Trajectory | None:
+        """The trajectory `tid`, or None if there is none (or it was forgotten)."""
+        return self._items.get(tid)
 
     def active(self) -> list[Trajectory]:
         """The queued and running ones, oldest first."""

@@ -24,6 +24,7 @@ from piezod.daemon.commands.excite import restore_after_excite
 from piezod.daemon.commands.info import build_status
 from piezod.daemon.daemon_config import DaemonConfig
 from piezod.daemon.dispatch import Dispatcher
+from piezod.daemon.events import EventWatcher, HostClock
 from piezod.daemon.registry import Registry
 from piezod.daemon.runtime_dir import RuntimeLock
 from piezod.daemon.sdnotify import Notifier
@@ -114,6 +115,8 @@ class Daemon:
         self.stopping = False
         self.net: Sockets | None = None
         self.telemetry: TelemetryPublisher | None = None
+        self.events: EventWatcher | None = None
+        self.clock = HostClock(self.loop)            # daemon time against the host's clocks
 
     # ------------------------------------------------------------------ the loop
     def start_loop(self) -> None:
@@ -161,7 +164,8 @@ class Daemon:
         back after an excitation."""
         loop, reg = self.loop, self.registry
         self.refresh()
-        t = reg.handoff(lambda t: loop.queue(t.x, t.v, t.a, t.start_tick, t.id))
+        t = reg.handoff(lambda t: loop.queue(t.x, t.v, t.a, t.start_tick, t.id,
+                                                  t.on_target))
         if t is not None and t.start_tick is not None and loop.tick > t.start_tick:
             log.warning("trajectory %d reached the loop %d ticks after its start tick",
                         t.id, loop.tick - t.start_tick)
@@ -199,6 +203,8 @@ class Daemon:
             self.net = net if net is not None else Sockets(self.cfg)
             self.telemetry = TelemetryPublisher(self.loop, self.net, self.stats, self.rate)
             self.start_loop()
+            self.events = EventWatcher(self.loop, self.registry, self.net, self.clock,
+                                       self.rate)
         except BaseException:
             if self.net is not None:
                 self.net.close()
@@ -219,7 +225,7 @@ class Daemon:
         return 0 if not self.loop.alive else 1
 
     def _serve_until_stopped(self, notify: Notifier) -> None:
-        assert self.net is not None and self.telemetry is not None
+        assert self.net is not None and self.telemetry is not None and self.events is not None
         poller = zmq.Poller()
         for r in self.net.routers:
             poller.register(r, zmq.POLLIN)
@@ -230,6 +236,7 @@ class Daemon:
                     or self.loop.mailbox() is not None)
             events = dict(poller.poll(timeout=1e3 * (POLL_BUSY_S if busy else POLL_S)))
             self.periodic()
+            self.events.poll()
             self.dispatch.run_parked()
             for r in self.net.routers:
                 if r in events:
@@ -263,11 +270,17 @@ class Daemon:
         def meanwhile() -> None:
             assert self.telemetry is not None and self.net is not None
             self.telemetry.publish()
+            if self.events is not None:
+                self.refresh()
+                self.events.poll()
             for r in self.net.routers:
                 self._read(r)
 
         self.stop_loop(meanwhile=meanwhile)
         self.telemetry.publish()
+        if self.events is not None:
+            self.refresh()
+            self.events.poll()
         try:
             self.net.publish_status(self.status())
         except zmq.ZMQError:

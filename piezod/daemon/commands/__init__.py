@@ -49,6 +49,10 @@ def _positions(d: Daemon) -> tuple[float, float]:
 
 
 ID = Param("id", "integer", min=1, max=2**53, required=True)
+ON_TARGET = (Param("tolerance", "number", "m", 0.0, 1e-3, above_min=True,
+                   note="on target after it: |e| within this; default [on_target] tolerance"),
+             Param("settle", "number", "s", 0.0, 10.0,
+                   note="for this long (at least a tick); default [on_target] settle"))
 _GAINS = (
     Param("kind", "string", choices=tuple(CONTROLLER_KINDS)),
     Param("switching", "string", choices=("sat", "sgn")),
@@ -91,7 +95,7 @@ COMMANDS: dict[str, Command] = _table(
     Command("set_controller", controller.set_controller, "new gains, applied at the next tick",
             ordered=True, params=_GAINS),
     Command("move_to", motion.move_to, "a smooth move of the setpoint to x", ordered=True,
-            params=(Param("x", "number", "m", required=True, limit=_positions),)),
+            params=(Param("x", "number", "m", required=True, limit=_positions), *ON_TARGET)),
     Command("stop", motion.stop, "decelerate smoothly to rest", ordered=True),
     Command("abort", motion.abort, "hold the present setpoint now", ordered=True),
     Command("load_trajectory", trajectories.load_trajectory,
@@ -107,7 +111,11 @@ COMMANDS: dict[str, Command] = _table(
             params=(ID, Param("at", "number", "s", note=f"daemon time, at most "
                                                          f"{trajectories.MAX_AHEAD:g} s after "
                                                          f"now (LIMIT)"),
-                    Param("approach", "bool", default=False))),
+                    Param("at_monotonic", "number", "s",
+                          note="instead of at: the host's CLOCK_MONOTONIC (hello's clock)"),
+                    Param("at_realtime", "number", "s",
+                          note="instead of at: the host's CLOCK_REALTIME, Unix time"),
+                    Param("approach", "bool", default=False), *ON_TARGET)),
     Command("cancel_trajectory", trajectories.cancel_trajectory,
             "end a queued or running trajectory with a smooth stop", ordered=True, params=(ID,)),
     Command("trajectory_status", trajectories.trajectory_status,

@@ -13,7 +13,7 @@ if TYPE_CHECKING:
     from piezod.daemon.server import Daemon
 
 __all__ = ["START_LEAD", "Start", "number", "need_running", "start_tick", "setpoint_at", "queue",
-           "progress", "Params",
+           "progress", "on_target_of", "on_target_after", "Params",
            "Frames"]
 
 Params = dict[str, Any]
@@ -94,10 +94,30 @@ def queue(d: Daemon, t: Trajectory, start: Start) -> dict[str, Any]:
                 raise ProtocolError(Code.BUSY, f"trajectory {box[0]} in the loop's mailbox is "
                                                f"about to start: ask again")
             d.loop.withdraw()
-    handed = d.loop.queue(t.x, t.v, t.a, start.tick, t.id)
+    handed = d.loop.queue(t.x, t.v, t.a, start.tick, t.id, t.on_target)
     d.registry.queue(t, start.tick, handed)
     return {"id": t.id, "start_time": start.tick / d.rate, "duration": t.n / d.rate,
             "samples": t.n}
+
+
+def on_target_of(d: Daemon, params: Params) -> tuple[float, float] | None:
+    """A move's or trajectory's own on-target (tolerance m, settle s) from its `tolerance`
+    and `settle` parameters, the configured value for the one not given; None if neither."""
+    if "tolerance" not in params and "settle" not in params:
+        return None
+    cfg = d.cfg.loop
+    return (number(params, "tolerance", cfg.on_target_tolerance),
+            number(params, "settle", cfg.on_target_settle))
+
+
+def on_target_after(d: Daemon, t: Trajectory) -> bool:
+    """Whether the axis is on target after `t`: it played to its end, it is the last one
+    the loop finished, nothing plays or waits since, and the loop says on target."""
+    from piezod.daemon.registry import TrajState
+
+    done = d.loop.progress()[2]
+    return (t.state is TrajState.DONE and done == t.id and d.loop.cut_id != t.id
+            and d.loop.mailbox() is None and d.loop.on_target)
 
 
 def progress(d: Daemon, t: Trajectory) -> float:

@@ -38,7 +38,8 @@ def hello(d: Daemon, params: Params, frames: Frames) -> dict[str, Any]:
             "telemetry": {"fields": [f for f, _ in RECORD_FIELDS],
                           "units": [u for _, u in RECORD_FIELDS]},
             "params": {n: describe(c.params, d) for n, c in sorted(d.commands.items())},
-            "reference_params": {n: references.describe(n) for n in references.NAMES}}
+            "reference_params": {n: references.describe(n) for n in references.NAMES},
+            "clock": d.clock.info()}
 
 
 def build_status(d: Daemon) -> dict[str, Any]:
@@ -60,8 +61,11 @@ def build_status(d: Daemon) -> dict[str, Any]:
             "controller": d.cp.kind, "controller_refused": d.controller_refused,
             "position": float(last[1]), "setpoint": float(last[2]), "error": float(last[3]),
             "voltage": float(last[5]), "trajectory": traj, "envelope": loop.envelope_cuts(),
+            "on_target": loop.on_target, "on_target_tolerance": loop.on_target_limits[0],
+            "on_target_settle": loop.on_target_limits[1],
             "queued": [t.id for t in active if t.state is TrajState.QUEUED],
-            "timing": loop.timing(), "clients": d.dispatch.recent_clients(time.monotonic()),
+            "timing": loop.timing(), "clock": d.clock.info(),
+            "clients": d.dispatch.recent_clients(time.monotonic()),
             "server": dict(d.stats)}
 
 

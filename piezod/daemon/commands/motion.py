@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-from piezod.daemon.commands.common import (Frames, Params, need_running, number, queue,
-                                           setpoint_at, start_tick)
+from piezod.daemon.commands.common import (Frames, Params, need_running, number, on_target_of,
+                                           queue, setpoint_at, start_tick)
 from piezod.protocol import Code, ProtocolError
 from piezod.trajectory import TrajectoryError, move_profile, stop_profile
 
@@ -16,7 +16,8 @@ __all__ = ["move_to", "stop", "abort"]
 
 
 def move_to(d: Daemon, params: Params, frames: Frames) -> dict[str, Any]:
-    """A quintic move from the setpoint state at its start tick to x (m), within the limits."""
+    """A quintic move from the setpoint state at its start tick to x (m), within the limits;
+    its own on-target `tolerance` (m) and `settle` (s) for the hold after it, if given."""
     need_running(d)
     x = number(params, "x")
     lim = d.cfg.limits
@@ -28,7 +29,9 @@ def move_to(d: Daemon, params: Params, frames: Frames) -> dict[str, Any]:
         prof = move_profile(setpoint_at(d, start), x, lim, d.rate)
     except TrajectoryError as exc:
         raise ProtocolError(Code.LIMIT, str(exc)) from None
-    return queue(d, d.registry.new("move", *prof), start)
+    t = d.registry.new("move", *prof)
+    t.on_target = on_target_of(d, params)
+    return queue(d, t, start)
 
 
 def stop(d: Daemon, params: Params, frames: Frames) -> dict[str, Any]:

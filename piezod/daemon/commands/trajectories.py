@@ -7,8 +7,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from piezod import references
-from piezod.daemon.commands.common import (Frames, Params, need_running, number, progress, queue,
-                                           setpoint_at, start_tick)
+from piezod.daemon.commands.common import (Frames, Params, need_running, number, on_target_after,
+                                           on_target_of, progress, queue, setpoint_at,
+                                           start_tick)
 from piezod.daemon.commands.motion import stop
 from piezod.daemon.registry import TrajState, Trajectory
 from piezod.protocol import Code, ProtocolError, frame_array
@@ -82,6 +83,23 @@ def _prepend_approach(d: Daemon, t: Trajectory, s0: tuple[float, float, float]) 
     t.x, t.v, t.a = np.concatenate([ax, t.x]), np.concatenate([av, t.v]), np.concatenate([aa, t.a])
 
 
+def _start_time(d: Daemon, params: Params) -> float | None:
+    """Daemon time (s) from `at`, or from the host's `at_monotonic` or `at_realtime` (s);
+    None when none is given; BAD_PARAMS for more than one."""
+    given = [k for k in ("at", "at_monotonic", "at_realtime") if k in params]
+    if len(given) > 1:
+        raise ProtocolError(Code.BAD_PARAMS, f"give one of at, at_monotonic and at_realtime, "
+                                             f"not {' and '.join(given)}")
+    if not given:
+        return None
+    v = number(params, given[0])
+    if given[0] == "at_monotonic":
+        return d.clock.daemon_time_of(monotonic=v)
+    if given[0] == "at_realtime":
+        return d.clock.daemon_time_of(realtime=v)
+    return v
+
+
 def start_trajectory(d: Daemon, params: Params, frames: Frames) -> dict[str, Any]:
     """Play a loaded trajectory from daemon time `at` (s) or as soon as possible; its first
     sample must continue the setpoint unless `approach` asks for a move to it first."""
@@ -89,13 +107,14 @@ def start_trajectory(d: Daemon, params: Params, frames: Frames) -> dict[str, Any
     t = d.registry.get(params.get("id"))
     if t.state is not TrajState.LOADED:
         raise ProtocolError(Code.BUSY, f"trajectory {t.id} is {t.state.value}")
-    at = number(params, "at") if "at" in params else None
+    at = _start_time(d, params)
     now = d.loop.tick / d.rate
     if at is not None and at > now + MAX_AHEAD:
         raise ProtocolError(Code.LIMIT, f"at = {at:.6g} s is more than {MAX_AHEAD:g} s after "
                                         f"the daemon's time now ({now:.3f} s)")
     start = start_tick(d, None if at is None else max(at, 0.0))    # a past time: at once
     s0 = setpoint_at(d, start)
+    t.on_target = on_target_of(d, params)
     if abs(t.x[0] - s0[0]) > MATCH_X or abs(t.v[0] - s0[1]) > MATCH_V:
         if params.get("approach", False) is not True:
             raise ProtocolError(Code.LIMIT, (
@@ -108,10 +127,17 @@ def start_trajectory(d: Daemon, params: Params, frames: Frames) -> dict[str, Any
             out = queue(d, t, start)
         except ProtocolError:               # refused: the trajectory is as it was loaded
             t.x, t.v, t.a, t.approach = before
+            t.on_target = None
             raise
     else:
-        out = queue(d, t, start)
+        try:
+            out = queue(d, t, start)
+        except ProtocolError:
+            t.on_target = None
+            raise
     out["approach"] = t.approach
+    out["start_monotonic"] = d.clock.monotonic(out["start_time"])
+    out["start_realtime"] = d.clock.realtime(out["start_time"])
     return out
 
 
@@ -130,4 +156,5 @@ def trajectory_status(d: Daemon, params: Params, frames: Frames) -> dict[str, An
     done = {TrajState.RUNNING: None, TrajState.DONE: 1.0}.get(t.state, 0.0)
     return {"id": t.id, "state": t.state.value,
             "progress": progress(d, t) if done is None else done, "samples": t.n,
-            "start_time": None if t.start_tick is None else t.start_tick / d.rate}
+            "start_time": None if t.start_tick is None else t.start_tick / d.rate,
+            "on_target": on_target_after(d, t)}

@@ -119,6 +119,14 @@ SCHEMA: dict[str, dict[str, Opt]] = {
                                 "from one end of the voltage range to the other (within 5 % of "
                                 "each), each within 0.5 s of the last; 0 = never"),
     },
+    "on_target": {
+        "tolerance": Opt("m", _L.on_target_tolerance, 1e-12, 1e-3,
+                         help="on target: holding (no trajectory playing) with |e| within this "
+                              "..."),
+        "settle": Opt("s", _L.on_target_settle, 0.0, 10.0,
+                      help="... for this long (at least a tick); a move or trajectory may "
+                           "bring its own (docs/protocol.md)"),
+    },
     "endpoints": {
         "tcp_command": Opt("str", "", help="extra command endpoint, e.g. \"tcp://127.0.0.1:5555\"; "
                                            "the ipc sockets in daemon.runtime_dir are always there"),
@@ -156,6 +164,7 @@ TABLE_HELP = {
                   "for the kind (see docs/controller.md)",
     "limits": "output voltage, slew and trajectory limits",
     "safety": "safe state and fault thresholds",
+    "on_target": "when the axis is in position (status.on_target, telemetry flag 16)",
     "endpoints": "TCP endpoints and CURVE security (ipc sockets need neither)",
     "realtime": "real-time settings, tried at start, a warning when refused",
     "telemetry": "what the daemon publishes and keeps",
