@@ -125,3 +125,29 @@ def test_waiting_on_a_cancelled_trajectory_is_not_on_target(daemon):
         with pytest.raises(NotOnTarget, match="cancelled"):
             c.wait_on_target(s["id"], timeout=s["duration"] + 10)
         assert c.call("trajectory_status", {"id": info["id"]})["on_target"] is False
+
+
+def test_the_cli_moves_and_waits_on_target(daemon):
+    from helpers import piezod_cli
+
+    rd = ("--runtime-dir", str(daemon))
+    r = piezod_cli("move", "19.5 um", "--on-target", "--tolerance", "30 nm", *rd, check=True)
+    assert "on target: position 19.5" in r.stdout and "within 30 nm" in r.stdout
+    with Client(runtime_dir=daemon) as c:
+        st = c.status()
+        assert st["on_target"] and st["on_target_tolerance"] == pytest.approx(30e-9)
+        assert abs(st["position"] - 19.5e-6) <= 30e-9
+    r = piezod_cli("wait", "--on-target", *rd, check=True)          # nothing plays
+    assert r.stdout.startswith("on target at 19.5")
+    r = piezod_cli("trajectory", "ramp", "--settle", "5 ms", *rd, check=True)
+    tid = int(r.stdout.split()[1])
+    r = piezod_cli("wait", "--on-target", *rd, check=True)
+    assert r.stdout.strip() == f"trajectory {tid} done, on target"
+    with Client(runtime_dir=daemon) as c:
+        assert c.call("trajectory_status", {"id": tid})["on_target"] is True
+        assert c.status()["on_target_settle"] == pytest.approx(0.005)
+    for args, msg in ((("move", "20 um", "--on-target", "--no-wait"), "--no-wait"),
+                      (("move", "20 um", "--tolerance", "0 nm"), "--tolerance"),
+                      (("trajectory", "ramp", "--on-target"), "--wait")):
+        r = piezod_cli(*args, *rd)
+        assert r.returncode == 2 and msg in r.stderr, (args, r.stderr)

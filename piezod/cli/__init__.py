@@ -6,7 +6,7 @@ import argparse
 import sys
 from typing import Sequence
 
-from piezod.cli import bench, client, daemon, emulate, offline, service
+from piezod.cli import bench, client, control, daemon, emulate, offline, service
 from piezod.cli._common import CliError
 from piezod.errors import PiezodError
 
@@ -15,9 +15,11 @@ __all__ = ["CliError", "main"]
 # (group, its commands) in the order `piezod --help` lists them
 _ORDER = ((offline, ("simulate", "experiments")), (daemon, ("run",)),
           (offline, ("excite", "identify", "plot", "robustness")), (daemon, ("check-config",)),
-          (emulate, ("emulate",)), (daemon, ("safe-off",)),
-          (client, ("status", "move", "trajectory", "record", "shutdown")), (bench, ("bench",)),
-          (service, ("systemd",)))
+          (emulate, ("emulate",)), (daemon, ("safe-off",)), (control, ("list-devices",)),
+          (client, ("status", "move")),
+          (control, ("stop", "abort", "enable", "disable", "clear-fault")),
+          (client, ("trajectory", "wait")), (control, ("controller", "monitor")),
+          (client, ("record", "shutdown")), (bench, ("bench",)), (service, ("systemd",)))
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -12,7 +12,7 @@ import sys
 from piezod.errors import PiezodError
 
 __all__ = ["CliError", "add_commands", "client", "client_opts", "metres", "nonneg", "param",
-           "positive", "runtime_dir", "say"]
+           "pairs", "positive", "quantity", "runtime_dir", "say", "unknown", "value_in"]
 
 
 class CliError(PiezodError):
@@ -100,16 +100,71 @@ def metres(text: str) -> float:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def param(text: str) -> tuple[str, object]:
-    """KEY=VALUE for a named reference: a number, or numbers separated by commas."""
-    if "=" not in text:
-        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
-    k, v = text.split("=", 1)
+def quantity(kind: str, what: str, positive: bool = False):
+    """A converter to a finite float in `kind` (an SI unit of piezod.units: "Hz", "s"): a
+    bare number in that unit, or a quantity with one ("1 kHz"); > 0 with `positive`."""
+    def conv(text: str) -> float:
+        try:
+            v = value_in(what, text, kind)
+        except CliError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+        if positive and not v > 0:
+            raise argparse.ArgumentTypeError(f"{what} must be positive, got {text!r}")
+        return v
+    return conv
+
+
+def value_in(key: str, text: str, unit: str) -> float:
+    """The finite SI value of `text` for `key`, whose unit is `unit`: a bare number is in
+    `unit`; a quantity ("2 ms") needs a unit piezod.units knows for it.  CliError naming
+    `key` if not."""
+    from piezod.units import UNITS, UnitError, parse_quantity
+
     try:
-        vals = [float(p) for p in v.split(",")]
+        v = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{k}: {v!r} is not a number or a list of numbers") from None
-    return k.strip(), (vals if "," in v else vals[0])
+        if unit not in UNITS or unit == "1":
+            raise CliError(f"{key}: {text!r} is not a number"
+                           + (f" ({unit}, without a unit)" if unit and unit != "1" else "")) \
+                from None
+        try:
+            v = parse_quantity(key, text, unit)
+        except UnitError as exc:
+            raise CliError(str(exc)) from None
+    if not math.isfinite(v):
+        raise CliError(f"{key}: {text!r} is not a finite number")
+    return v
+
+
+def param(text: str) -> tuple[str, str]:
+    """KEY=VALUE, both kept as text (what VALUE may be depends on KEY: the command reads it)."""
+    k, eq, v = text.partition("=")
+    if not eq or not k.strip() or not v.strip():
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    return k.strip(), v.strip()
+
+
+def pairs(given: list[tuple[str, str]] | None) -> dict[str, str]:
+    """The KEY=VALUE arguments as a dict; CliError for a key given twice."""
+    out: dict[str, str] = {}
+    for k, v in given or ():
+        if k in out:
+            raise CliError(f"{k} is given twice ({out[k]!r} and {v!r})")
+        out[k] = v
+    return out
+
+
+def unknown(what: str, key: str, names) -> CliError:
+    """The error for a `key` that is none of `names`: "WHAT has no parameter 'KEY' (did you
+    mean ...?); it has ..." (a name it begins, else a close one)."""
+    import difflib
+
+    names = list(names)
+    near = [n for n in names if n.startswith(key)] or \
+        difflib.get_close_matches(key, names, n=1)
+    return CliError(f"{what} has no parameter {key[:40]!r}"
+                    + (f" (did you mean {near[0]!r}?)" if len(near) == 1 else "")
+                    + f"; it has {', '.join(names)}")
 
 
 def say(msg: str) -> None:

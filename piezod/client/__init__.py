@@ -299,13 +299,18 @@ class Client:
     def run_trajectory(self, name: str | None = None, x: np.ndarray | None = None,
                        approach: bool = True, timeout: float = 60.0,
                        progress: Callable[[str], None] | None = None,
+                       tolerance: float | None = None, settle: float | None = None,
                        **params: Any) -> TrajectoryResult:
         """Upload, start, wait, and return the recorded tracking of the run; `progress`
-        gets a line about once a second."""
+        gets a line about once a second; `tolerance` (m) and `settle` (s): its own on
+        target (wait_on_target(result.id) waits for it)."""
         info = self.load_trajectory(name, x=x, **params)
+        own = {k: float(v) for k, v in (("tolerance", tolerance), ("settle", settle))
+               if v is not None}
         sub = self.subscribe(timeout=max(2.0, self.timeout))
         try:
-            started = self.call("start_trajectory", {"id": info["id"], "approach": approach})
+            started = self.call("start_trajectory", {"id": info["id"], "approach": approach,
+                                                     **own})
             data, f, state, _ = self.collect(sub, info["id"], started["samples"],
                                              started["duration"], timeout, progress,
                                              f"trajectory {info['id']}")
