@@ -189,6 +189,19 @@ def test_an_enabled_output_with_an_external_input_is_refused_untouched(tmp_path)
 
 # ---------------------------------------------------------------- (b), (c) reconnects
 
+def reconnected(emu, c, timeout: float = 10.0) -> None:
+    """Wait until the backend says both links are connected; on a timeout, say what the
+    backend and the emulator's KSG101 report."""
+    try:
+        wait_for(lambda: c.status()["backend"]["connected"], timeout, "reconnected")
+    except AssertionError as exc:
+        b = c.status()["backend"]
+        keys = ("connected", "reconnects", "io_thread", "connect_thread", "io_errors",
+                "last_io_error", "error", "notes")
+        raise AssertionError(f"{exc}: backend {({k: b.get(k) for k in keys})}, emulator "
+                             f"{emu.state()}") from None
+
+
 def test_a_kpz101_replugged_mid_run_is_read_back_and_ramped_down_without_a_step(rig, tmp_path):
     # Before: the reopened KPZ101 was sent 0 V at once, 60-90 V -> 0 V in one step.
     emu, c, _ = rig
@@ -202,7 +215,7 @@ def test_a_kpz101_replugged_mid_run_is_read_back_and_ramped_down_without_a_step(
     assert emu.state()["kpz"]["enabled"]                     # the device holds its voltage
     t_replug = time.monotonic()
     emu.inject("replug", "kpz")
-    wait_for(lambda: c.status()["backend"]["connected"], 10.0, "reconnected")
+    reconnected(emu, c)
     disabled_within(emu, 5.0, "ramped down from the voltage read back, then disabled")
     ev = output_since(emu, tmp_path, t0)
     step, where = largest_step(ev)
@@ -223,7 +236,7 @@ def test_a_ksg101_reconnect_never_holds_up_the_kpz101_writes(rig, tmp_path):
     emu.inject("unplug", "ksg")
     fault_within(c, 3.0, "fault on unplug")
     emu.inject("replug", "ksg")
-    wait_for(lambda: c.status()["backend"]["connected"], 10.0, "reconnected")
+    reconnected(emu, c)
     t1 = time.monotonic() + 0.2
     wait_for(lambda: time.monotonic() > t1, 1.0, "writes after the reconnect")
     ev = output_since(emu, tmp_path, t0)
@@ -252,7 +265,7 @@ def test_a_termios_error_while_reopening_does_not_stop_the_reconnects(rig):
     wait_for(lambda: (s := emu.state()["ksg"])["unplugs"] == 2 and not s["plugged"], 5.0,
              "pulled during the reopen")
     emu.inject("replug", "ksg")
-    wait_for(lambda: c.status()["backend"]["connected"], 10.0, "reconnected")
+    reconnected(emu, c)
     b = c.status()["backend"]
     # the reopen's termios.error, counted (the emulator pulls the cable within the host's
     # 50 ms wait between the purges)

@@ -6,6 +6,8 @@ plant (2 nm of sensor noise), checked row by row from the daemon's own record.""
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -132,13 +134,15 @@ def test_the_cli_moves_and_waits_on_target(daemon):
 
     rd = ("--runtime-dir", str(daemon))
     r = piezod_cli("move", "19.5 um", "--on-target", "--tolerance", "30 nm", *rd, check=True)
-    assert "on target: position 19.5" in r.stdout and "within 30 nm" in r.stdout
+    got = re.search(r"on target: position (\d+\.\d+) um, \|e\| within 30 nm", r.stdout)
+    assert got and abs(float(got[1]) - 19.5) <= 0.03 + 1e-4, r.stdout
     with Client(runtime_dir=daemon) as c:
         st = c.status()
         assert st["on_target"] and st["on_target_tolerance"] == pytest.approx(30e-9)
         assert abs(st["position"] - 19.5e-6) <= 30e-9
     r = piezod_cli("wait", "--on-target", *rd, check=True)          # nothing plays
-    assert r.stdout.startswith("on target at 19.5")
+    got = re.fullmatch(r"on target at (\d+\.\d+) um\n", r.stdout)
+    assert got and abs(float(got[1]) - 19.5) <= 0.03 + 1e-4, r.stdout
     r = piezod_cli("trajectory", "ramp", "--settle", "5 ms", *rd, check=True)
     tid = int(r.stdout.split()[1])
     r = piezod_cli("wait", "--on-target", *rd, check=True)
