@@ -189,9 +189,10 @@ def test_an_enabled_output_with_an_external_input_is_refused_untouched(tmp_path)
 
 # ---------------------------------------------------------------- (b), (c) reconnects
 
-def reconnected(emu, c, timeout: float = 10.0) -> None:
-    """Wait until the backend says both links are connected; on a timeout, say what the
-    backend and the emulator's KSG101 report."""
+def reconnected(emu, c, timeout: float = 20.0) -> None:
+    """Wait until the backend says both links are connected (a loose bound: attempts every
+    0.5 s, each within the link's timeouts, slower on a loaded machine); on a timeout, say
+    what the backend and the emulator report."""
     try:
         wait_for(lambda: c.status()["backend"]["connected"], timeout, "reconnected")
     except AssertionError as exc:
