@@ -18,44 +18,20 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
-import msgpack
 import numpy as np
 import zmq
 
 from piezod.client.recordfile import RecordError, record_target, save_npz
 from piezod.client.replies import BadReply, DaemonError, new_routing_id, read_reply
-from piezod.protocol import array_frame, encode_request
+from piezod.client.wire import (EVENTS, ClientError, DaemonTimeout, NotOnTarget,
+                                TelemetryBlock, curve_keys, dealer, followed, load_request,
+                                on_target_reached, read_event, secure, telemetry_block)
+from piezod.protocol import encode_request
 from piezod.paths import default_runtime_dir, endpoints
-from piezod.errors import PiezodError
 
 __all__ = ["BadReply", "ClientError", "Client", "DaemonError", "DaemonTimeout", "NotOnTarget",
            "RecordError",
            "TelemetryBlock", "TrajectoryResult"]
-
-
-class ClientError(PiezodError, ValueError):
-    """The client's own arguments are wrong (before anything is sent)."""
-
-
-class DaemonTimeout(PiezodError, TimeoutError):
-    """No answer from the daemon in time."""
-
-
-class NotOnTarget(PiezodError, RuntimeError):
-    """A wait for on target that cannot end well: the trajectory was cancelled, or another
-    one followed it."""
-
-
-@dataclass
-class TelemetryBlock:
-    seq: int              # sequence number of the first row
-    t0: float             # daemon time of the first row, s
-    data: np.ndarray      # rows x fields
-    fields: list[str]
-    gap: int              # rows missed before this block (0 when none)
-
-    def __getitem__(self, name: str) -> np.ndarray:
-        return self.data[:, self.fields.index(name)]
 
 
 @dataclass
@@ -88,45 +64,6 @@ class TrajectoryResult:
         return float(np.max(np.abs(self.e))) if len(self.e) else 0.0
 
 
-def on_target_reached(st: dict[str, Any], followed: bool) -> bool:
-    """From a trajectory_status reply `st` (and, once it is done, whether another trajectory
-    `followed` it, by status): True when on target after it; NotOnTarget when it cannot be
-    any more."""
-    if st.get("on_target"):
-        return True
-    if st["state"] == "cancelled":
-        raise NotOnTarget(f"trajectory {st['id']} was cancelled: it will not be on target")
-    if st["state"] == "done" and followed:
-        raise NotOnTarget(f"another trajectory followed {st['id']}: on target after it is "
-                          f"no longer asked")
-    return False
-
-
-def followed(status: dict[str, Any]) -> bool:
-    """Whether a status shows a trajectory playing or queued."""
-    return bool(status.get("trajectory") or status.get("queued"))
-
-
-EVENTS = b"events/"       # the topic of the daemon's events
-
-
-def read_event(parts: list[bytes]) -> dict[str, Any] | None:
-    """An `events/` message as its map; None for anything else on the PUB."""
-    if len(parts) != 2 or parts[0] != EVENTS:
-        return None
-    ev = msgpack.unpackb(parts[1], raw=False)
-    return ev if isinstance(ev, dict) and isinstance(ev.get("event"), str) else None
-
-
-def telemetry_block(parts: list[bytes], expect: int | None) -> TelemetryBlock:
-    """A `telemetry/` message as a block; `expect` is the seq the previous one ended at."""
-    hdr = msgpack.unpackb(parts[1], raw=False)
-    data = np.frombuffer(parts[2], dtype=hdr["dtype"]).reshape(hdr["shape"])
-    gap = 0 if expect is None else hdr["seq"] - expect
-    return TelemetryBlock(seq=hdr["seq"], t0=hdr["t0"], data=data, fields=hdr["fields"],
-                          gap=gap)
-
-
 class Client:
     def __init__(self, endpoint: str | None = None, runtime_dir: str | os.PathLike | None = None,
                  timeout: float = 5.0, retries: int = 2, telemetry_endpoint: str | None = None,
@@ -140,17 +77,7 @@ class Client:
         cmd, tel = endpoints(rd)
         self.endpoint = endpoint or cmd
         self.telemetry_endpoint = telemetry_endpoint or tel
-        self._curve: tuple[bytes, bytes, bytes] | None = None
-        if server_key or client_key:
-            if not (server_key and client_key):
-                raise ClientError("CURVE needs both server_key and client_key")
-            from zmq.auth import load_certificate
-
-            server_public, _ = load_certificate(server_key)
-            public, secret = load_certificate(client_key)
-            if not secret:
-                raise ClientError(f"{client_key} holds no secret key")
-            self._curve = (server_public, public, secret)
+        self._curve = curve_keys(server_key, client_key)
         self.timeout, self.retries = timeout, retries
         self.ctx = zmq.Context.instance()
         self._ids = itertools.count(1)
@@ -164,15 +91,10 @@ class Client:
     def _open(self) -> None:
         if self.sock is not None:
             self.sock.close(0)
-        self.sock = self.ctx.socket(zmq.DEALER)
-        self.sock.setsockopt(zmq.LINGER, 0)
-        self.sock.setsockopt(zmq.ROUTING_ID, self.routing_id)
-        self._secure(self.sock)
-        self.sock.connect(self.endpoint)
+        self.sock = dealer(self.ctx, self.routing_id, self.endpoint, self._curve)
 
     def _secure(self, sock: zmq.Socket) -> None:
-        if self._curve is not None:
-            sock.curve_serverkey, sock.curve_publickey, sock.curve_secretkey = self._curve
+        secure(sock, self._curve)
 
     def close(self) -> None:
         if self.sock is not None:
@@ -284,16 +206,7 @@ class Client:
                         **params: Any) -> dict[str, Any]:
         """A named reference (with its parameters) or sampled positions x (m) at the loop
         rate, optionally with x' (m/s) and x'' (m/s^2)."""
-        if name is not None:
-            return self.call("load_trajectory", {"name": name, "params": params})
-        if x is None:
-            raise ClientError("give a name or x")
-        frames, p = [], {}
-        for key, arr in (("x", x), ("v", v), ("a", a)):
-            if arr is not None:
-                head, buf = array_frame(np.asarray(arr, dtype="<f8"))
-                frames.append(buf)
-                p[key] = {"frame": len(frames), **head}
+        p, frames = load_request(name, x, v, a, params)
         return self.call("load_trajectory", p, frames=frames, timeout=max(self.timeout, 30.0))
 
     def run_trajectory(self, name: str | None = None, x: np.ndarray | None = None,

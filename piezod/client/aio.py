@@ -20,11 +20,12 @@ import numpy as np
 import zmq
 import zmq.asyncio
 
-from piezod.client import (EVENTS, ClientError, DaemonTimeout, TelemetryBlock, followed,
-                           on_target_reached, read_event, telemetry_block)
 from piezod.client.replies import new_routing_id, read_reply
+from piezod.client.wire import (EVENTS, DaemonTimeout, TelemetryBlock, curve_keys, dealer,
+                                followed, load_request, on_target_reached, read_event,
+                                secure, telemetry_block)
 from piezod.paths import default_runtime_dir, endpoints
-from piezod.protocol import array_frame, encode_request
+from piezod.protocol import encode_request
 
 __all__ = ["AsyncClient"]
 
@@ -36,7 +37,11 @@ class AsyncClient:
 
     def __init__(self, endpoint: str | None = None, runtime_dir: str | os.PathLike | None = None,
                  timeout: float = 5.0, retries: int = 2,
-                 telemetry_endpoint: str | None = None) -> None:
+                 telemetry_endpoint: str | None = None,
+                 server_key: str | os.PathLike | None = None,
+                 client_key: str | os.PathLike | None = None) -> None:
+        """As Client's arguments (CURVE keys included)."""
+        self._curve = curve_keys(server_key, client_key)
         rd = Path(runtime_dir) if runtime_dir else default_runtime_dir()
         cmd, tel = endpoints(rd)
         self.endpoint = endpoint or cmd
@@ -53,10 +58,7 @@ class AsyncClient:
     def _open(self) -> None:
         if self.sock is not None:
             self.sock.close(0)
-        self.sock = self.ctx.socket(zmq.DEALER)
-        self.sock.setsockopt(zmq.LINGER, 0)
-        self.sock.setsockopt(zmq.ROUTING_ID, self.routing_id)
-        self.sock.connect(self.endpoint)
+        self.sock = dealer(self.ctx, self.routing_id, self.endpoint, self._curve)
 
     async def close(self) -> None:
         if self.sock is not None:
@@ -115,16 +117,7 @@ class AsyncClient:
                               v: np.ndarray | None = None, a: np.ndarray | None = None,
                               **params: Any) -> dict[str, Any]:
         """As Client.load_trajectory: a named reference, or positions x (m) at the loop rate."""
-        if name is not None:
-            return await self.call("load_trajectory", {"name": name, "params": params})
-        if x is None:
-            raise ClientError("give a name or x")
-        frames, p = [], {}
-        for key, arr in (("x", x), ("v", v), ("a", a)):
-            if arr is not None:
-                head, buf = array_frame(np.asarray(arr, dtype="<f8"))
-                frames.append(buf)
-                p[key] = {"frame": len(frames), **head}
+        p, frames = load_request(name, x, v, a, params)
         return await self.call("load_trajectory", p, frames=frames,
                                timeout=max(self.timeout, 30.0))
 
@@ -166,7 +159,7 @@ class AsyncClient:
 
     # ------------------------------------------------------------------ events
     def _events(self) -> "_Subscription":
-        return _Subscription(self.ctx, self.telemetry_endpoint, EVENTS)
+        return _Subscription(self.ctx, self.telemetry_endpoint, EVENTS, self._curve)
 
     async def _await(self, sub: "_Subscription", tid: int, on_target: bool,
                      timeout: float) -> dict[str, Any]:
@@ -212,6 +205,7 @@ class AsyncClient:
         sock.setsockopt(zmq.LINGER, 0)
         sock.setsockopt(zmq.RCVHWM, 100000)
         sock.setsockopt(zmq.SUBSCRIBE, b"telemetry/")
+        secure(sock, self._curve)
         sock.connect(self.telemetry_endpoint)
         expect: int | None = None
         try:
@@ -231,10 +225,12 @@ class AsyncClient:
 class _Subscription:
     """A SUB on the events topic for the span of one wait."""
 
-    def __init__(self, ctx: zmq.asyncio.Context, endpoint: str, topic: bytes) -> None:
+    def __init__(self, ctx: zmq.asyncio.Context, endpoint: str, topic: bytes,
+                 curve: Any) -> None:
         self.sock = ctx.socket(zmq.SUB)
         self.sock.setsockopt(zmq.LINGER, 0)
         self.sock.setsockopt(zmq.SUBSCRIBE, topic)
+        secure(self.sock, curve)
         self.sock.connect(endpoint)
 
     async def __aenter__(self) -> "_Subscription":
