@@ -186,36 +186,26 @@ def _cmd_identify(a: argparse.Namespace) -> int:
 
 
 def _read_run(path: str):
-    """(t s, x m, x_d m, u V) of a `piezod record`, `simulate --out` or `excite` file."""
-    import zipfile
+    """(t s, x m, x_d m, u V) of any record (piezod.records.load): the daemon's HDF5
+    recording, a `piezod record`, `simulate --out` or `excite` file; an open-loop record
+    (excite) has no x_d, and x stands for it."""
+    from piezod.records import BadRecord, load
 
-    import numpy as np
-
-    if not zipfile.is_zipfile(path):
-        raise CliError(f"{path}: not an npz file (plot takes piezod record, simulate --out "
-                       f"or excite files)")
     try:
-        z = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as exc:
-        raise CliError(f"{path}: not a readable npz file ({exc})") from None
-    with z:
-        if "data" in z.files and "fields" in z.files:          # piezod record
-            f = [str(v) for v in z["fields"]]
-            d = z["data"]
-            if not len(d):
-                raise CliError(f"{path}: the record is empty")
-            return tuple(d[:, f.index(k)] for k in ("t", "x", "x_d", "u"))
-        if all(k in z.files for k in ("t", "x", "x_d", "u")):   # simulate --out
-            return z["t"], z["x"], z["x_d"], z["u"]
-        if all(k in z.files for k in ("t", "x", "u")):          # excite: open loop
-            return z["t"], z["x"], z["x"], z["u"]
-        raise CliError(f"{path}: has neither data+fields (piezod record) nor t, x, u "
-                       f"arrays (found {', '.join(z.files)})")
+        rec = load(path)
+        if not len(rec):
+            raise CliError(f"{path}: the record is empty")
+        if "x_d" in rec.fields:
+            return tuple(rec.need("t", "x", "x_d", "u"))
+        t, x, u = rec.need("t", "x", "u")
+    except BadRecord as exc:
+        raise CliError(str(exc)) from None
+    return t, x, x, u
 
 
 def _cmd_plot(a: argparse.Namespace) -> int:
-    """The figure set of a recorded or simulated run: `piezod record`, `simulate --out` or
-    `excite` files."""
+    """The figure set of a recorded or simulated run: the daemon's HDF5 recordings,
+    `piezod record`, `simulate --out` or `excite` files."""
     t, x, xd, u = _read_run(a.file)
     from piezod.offline.plots import plot_run
 

@@ -69,28 +69,31 @@ def save_record(rec: Record, path: str | Path) -> Path:
 
 
 def load_record(path: str | Path) -> Record:
-    """A record, checked: channels present, units SI, long enough, finite, not saturated."""
-    import zipfile
+    """A record, checked: channels present, units SI, long enough, finite, not saturated.
+    Any record piezod.records.load reads will do (excite's npz, the daemon's HDF5
+    recordings, `piezod record`'s npz), if it has t (s), u (V) and x (m)."""
+    from piezod.records import BadRecord, load
 
     path = Path(path)
     if not path.exists():
         raise IdentifyError(f"{path}: no such file")
-    if not zipfile.is_zipfile(path):
-        raise IdentifyError(f"{path}: not a readable npz record (not an npz file)")
     try:
-        with np.load(path, allow_pickle=False) as z:
-            missing = [k for k in ("t", "u", "x") if k not in z.files]
-            if missing:
-                raise IdentifyError(f"{path}: missing channel(s) {', '.join(missing)} "
-                                    f"(a record has t in s, u in V, x in m)")
-            t, u, x = (np.asarray(z[k], dtype=float) for k in ("t", "u", "x"))
-            meta = json.loads(str(z["meta"])) if "meta" in z.files else {}
-    except (OSError, ValueError) as exc:
-        if isinstance(exc, IdentifyError):
-            raise
-        raise IdentifyError(f"{path}: not a readable npz record ({exc})") from None
+        r = load(path)
+    except BadRecord as exc:
+        if exc.reason.startswith("not a record"):
+            raise IdentifyError(f"{path}: not a readable npz record ({exc.reason})") from None
+        raise IdentifyError(str(exc)) from None
+    missing = [k for k in ("t", "u", "x") if k not in r.fields]
+    if missing:
+        raise IdentifyError(f"{path}: missing channel(s) {', '.join(missing)} "
+                            f"(a record has t in s, u in V, x in m)")
+    t, u, x = (np.asarray(r.fields[k], dtype=float) for k in ("t", "u", "x"))
+    meta = dict(r.attrs) if r.layout == "columns-npz" else {"rate_hz": r.rate, **r.attrs}
     meta["path"] = str(path)
-    units = meta.get("units", {"t": "s", "u": "V", "x": "m"})
+    if r.gaps:
+        raise IdentifyError(f"{path}: {r.gaps} rows are missing (gaps): a record with a hole "
+                            f"cannot be identified from")
+    units = r.units
     for k, want in (("t", "s"), ("u", "V"), ("x", "m")):
         if units.get(k, want) != want:
             raise IdentifyError(f"{path}: channel {k} is in {units[k]!r}; records are SI ({k} in {want})")
