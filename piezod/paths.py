@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-__all__ = ["default_runtime_dir", "endpoints"]
+__all__ = ["default_runtime_dir", "default_recording_dir", "recording_dir", "endpoints"]
 
 
 def default_runtime_dir() -> Path:
@@ -15,6 +15,26 @@ def default_runtime_dir() -> Path:
     if os.environ.get("XDG_RUNTIME_DIR"):
         return Path(os.environ["XDG_RUNTIME_DIR"]) / "piezod"
     return Path("/run/piezod")
+
+
+def default_recording_dir() -> Path:
+    """Where the daemon writes its recordings unless `[recording] directory` says:
+    $STATE_DIRECTORY (systemd's StateDirectory=, /var/lib/piezod in the units), else
+    $XDG_STATE_HOME/piezod, else ~/.local/state/piezod (/var/lib/piezod without a home)."""
+    if os.environ.get("STATE_DIRECTORY"):
+        return Path(os.environ["STATE_DIRECTORY"].split(":")[0])
+    if os.environ.get("XDG_STATE_HOME"):
+        return Path(os.environ["XDG_STATE_HOME"]) / "piezod"
+    try:
+        return Path.home() / ".local" / "state" / "piezod"
+    except RuntimeError:              # no $HOME and no passwd entry
+        return Path("/var/lib/piezod")
+
+
+def recording_dir(value: str) -> Path:
+    """The directory `[recording] directory` names (its $VARIABLES expanded), or the default
+    (default_recording_dir) when it is empty."""
+    return Path(os.path.expandvars(value)) if value else default_recording_dir()
 
 
 def endpoints(runtime_dir: Path) -> tuple[str, str]:

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 from piezod.core.rtloop import LoopConfig
 from piezod.loop_config import Envelope
 from piezod.params import ControllerParams
-from piezod.paths import default_runtime_dir
+from piezod.paths import default_runtime_dir, recording_dir
 from piezod.trajectory import Limits
 
 if TYPE_CHECKING:
@@ -46,6 +46,7 @@ class DaemonConfig:
     tcp_telemetry: str
     curve_secret_key: str                # zmq.auth secret key file of the server
     curve_clients: str                   # directory of authorised client public keys
+    recording_dir: Path                  # where recordings go ([recording] directory)
 
     @property
     def rate(self) -> float:
@@ -85,4 +86,5 @@ class DaemonConfig:
                    tcp_command=g("endpoints.tcp_command"),
                    tcp_telemetry=g("endpoints.tcp_telemetry"),
                    curve_secret_key=g("endpoints.curve_secret_key"),
-                   curve_clients=g("endpoints.curve_clients"))
+                   curve_clients=g("endpoints.curve_clients"),
+                   recording_dir=recording_dir(g("recording.directory")))

@@ -371,10 +371,49 @@ def check_endpoint_collision(cfg: Config, add: Add, bad: set[str]) -> None:
             at=("endpoints", "tcp_command"))
 
 
+# ---------------------------------------------------------------- recording
+
+def check_recording_directory(cfg: Config, add: Add, bad: set[str]) -> None:
+    """A `[recording] directory` given is an absolute path (its $VARIABLES expanded) to a
+    directory this user may write in, or one that can be made (its nearest existing parent
+    is); the default is only refused when something else than a directory is there (it is
+    made when a recording starts)."""
+    from pathlib import Path
+
+    from piezod.paths import recording_dir
+
+    value = cfg.values["recording"]["directory"]
+    d = recording_dir(value)
+    key = ("recording", "directory")
+    if not value:
+        if d.exists() and not d.is_dir():
+            add(key, f"the default recording directory {d} is not a directory: set "
+                     f"recording.directory")
+        return
+    if not d.is_absolute():
+        unset = " (it names a variable that is not set)" if "$" in str(d) else ""
+        add(key, f"{value!r} is {str(d)!r}, not an absolute path{unset}")
+        return
+    who = f"this user (uid {os.geteuid()})"
+    if d.exists():
+        if not d.is_dir():
+            add(key, f"{d} is not a directory")
+        elif not os.access(d, os.W_OK | os.X_OK):
+            add(key, f"{d} is not writable by {who}")
+        return
+    parent = Path(d.parent)
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        add(key, f"{d} cannot be made: {parent} is not a directory")
+    elif not os.access(parent, os.W_OK | os.X_OK):
+        add(key, f"{d} does not exist and cannot be made: {parent} is not writable by {who}")
+
+
 _CHECKS_BEFORE_PRESETS: tuple[Check, ...] = (
     check_apt_devices, check_rate_vs_backend, check_spin, check_keep_awake)
 _CHECKS_AFTER_PRESETS: tuple[Check, ...] = (
     check_voltage_limits, check_safe_voltage, check_drive_range, check_position_reach,
     check_position_order, check_sensor_range, check_sim_delays, check_controller,
     check_endpoint_addresses,
-    check_curve_files, check_endpoint_collision, check_rate_finite)
+    check_curve_files, check_endpoint_collision, check_rate_finite, check_recording_directory)

@@ -145,6 +145,13 @@ SCHEMA: dict[str, dict[str, Opt]] = {
         "status_rate": Opt("Hz", 2.0, 0.1, 100.0),
         "ring": Opt("s", _L.ring_seconds, 1.0, 600.0, help="per-tick history kept in memory"),
     },
+    "recording": {
+        "directory": Opt("str", "", help="where record_start and start_trajectory "
+                                         "record=true write NAME.h5; default "
+                                         "$STATE_DIRECTORY (systemd's StateDirectory=), else "
+                                         "$XDG_STATE_HOME/piezod, else ~/.local/state/piezod; "
+                                         "$VARIABLES expand; an absolute path"),
+    },
 }
 
 TABLE_HELP = {
@@ -159,6 +166,7 @@ TABLE_HELP = {
     "endpoints": "TCP endpoints and CURVE security (ipc sockets need neither)",
     "realtime": "real-time settings, tried at start, a warning when refused",
     "telemetry": "what the daemon publishes and keeps",
+    "recording": "the daemon's own recordings to HDF5 (docs/protocol.md, \"Recording\")",
 }
 
 # keys that were options once: refused as unknown, with the reason instead of a did-you-mean
