@@ -24,6 +24,7 @@ from piezod.daemon.commands.excite import restore_after_excite
 from piezod.daemon.commands.info import build_status
 from piezod.daemon.daemon_config import DaemonConfig
 from piezod.daemon.dispatch import Dispatcher
+from piezod.daemon.recorder import Recorder
 from piezod.daemon.registry import Registry
 from piezod.daemon.runtime_dir import RuntimeLock
 from piezod.daemon.sdnotify import Notifier
@@ -114,6 +115,7 @@ class Daemon:
         self.stopping = False
         self.net: Sockets | None = None
         self.telemetry: TelemetryPublisher | None = None
+        self.recorder = Recorder(self)             # HDF5 recordings from the ring
 
     # ------------------------------------------------------------------ the loop
     def start_loop(self) -> None:
@@ -170,6 +172,7 @@ class Daemon:
             loop.hold()
         check_retune(self)
         restore_after_excite(self)
+        self.recorder.feed()
 
     # ------------------------------------------------------------------ status
     def status(self) -> dict[str, Any]:
@@ -263,10 +266,12 @@ class Daemon:
         def meanwhile() -> None:
             assert self.telemetry is not None and self.net is not None
             self.telemetry.publish()
+            self.recorder.feed()
             for r in self.net.routers:
                 self._read(r)
 
         self.stop_loop(meanwhile=meanwhile)
+        self.recorder.close()         # the rows up to the loop's last, the file closed
         self.telemetry.publish()
         try:
             self.net.publish_status(self.status())

@@ -45,6 +45,11 @@ class Backend:
         """Zero the position sensor where the actuator is now (backends with has_zero)."""
         raise NotImplementedError
 
+    def serials(self) -> dict[str, int] | None:
+        """The devices' serial numbers by model, for a recording's attributes; None when the
+        backend has none (the simulated plant)."""
+        return None
+
     def fault_reason(self) -> str | None:
         """Why the backend failed, when the loop reports a backend fault."""
         return None

@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any, Callable
 from piezod import references
 from piezod.daemon.commands import (admin, controller, excite, info, motion, output,
                                     trajectories)
+from piezod.daemon.commands import recording
 from piezod.daemon.commands.params import Param
 from piezod.params import CONTROLLER_KINDS, HYSTERESIS_MODES
 
@@ -107,7 +108,9 @@ COMMANDS: dict[str, Command] = _table(
             params=(ID, Param("at", "number", "s", note=f"daemon time, at most "
                                                          f"{trajectories.MAX_AHEAD:g} s after "
                                                          f"now (LIMIT)"),
-                    Param("approach", "bool", default=False))),
+                    Param("approach", "bool", default=False),
+                    Param("record", "bool", default=False,
+                          note="record its rows, start tick to end, to HDF5 (record_start)"))),
     Command("cancel_trajectory", trajectories.cancel_trajectory,
             "end a queued or running trajectory with a smooth stop", ordered=True, params=(ID,)),
     Command("trajectory_status", trajectories.trajectory_status,
@@ -122,6 +125,16 @@ COMMANDS: dict[str, Command] = _table(
             params=(Param("signal", "string", choices=tuple(excite.SIGNALS), required=True),
                     Param("settle", "number", "s", 0.0, excite.MAX_SETTLE, default=1.0))),
     Command("shutdown", admin.shutdown, "ramp to the safe voltage and exit"),
+    Command("record_start", recording.record_start,
+            "record every row of the loop to NAME.h5 in the recording directory",
+            params=(Param("name", "string", note="a file stem: 1-64 of A-Z a-z 0-9 . _ -, "
+                                                 "not starting with a dot; default "
+                                                 "piezod-DATE-TIME"),
+                    Param("seconds", "number", "s", 0.0, recording.MAX_SECONDS,
+                          above_min=True, note="default: until record_stop"))),
+    Command("record_stop", recording.record_stop, "end the recording now"),
+    Command("record_status", recording.record_status,
+            "the recording running and the last one", readonly=True),
 )
 
 # fault injection for the test suite only (PIEZOD_TEST_HOOKS=1): never on in a service

@@ -62,7 +62,8 @@ def build_status(d: Daemon) -> dict[str, Any]:
             "voltage": float(last[5]), "trajectory": traj, "envelope": loop.envelope_cuts(),
             "queued": [t.id for t in active if t.state is TrajState.QUEUED],
             "timing": loop.timing(), "clients": d.dispatch.recent_clients(time.monotonic()),
-            "server": dict(d.stats)}
+            "server": dict(d.stats),
+            "recording": d.recorder.status()}
 
 
 def status(d: Daemon, params: Params, frames: Frames) -> dict[str, Any]:

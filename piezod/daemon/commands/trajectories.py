@@ -84,11 +84,29 @@ def _prepend_approach(d: Daemon, t: Trajectory, s0: tuple[float, float, float]) 
 
 def start_trajectory(d: Daemon, params: Params, frames: Frames) -> dict[str, Any]:
     """Play a loaded trajectory from daemon time `at` (s) or as soon as possible; its first
-    sample must continue the setpoint unless `approach` asks for a move to it first."""
+    sample must continue the setpoint unless `approach` asks for a move to it first; with
+    `record`, its rows from its start tick to its end go to trajectory-ID-DATE.h5."""
     need_running(d)
     t = d.registry.get(params.get("id"))
     if t.state is not TrajState.LOADED:
         raise ProtocolError(Code.BUSY, f"trajectory {t.id} is {t.state.value}")
+    if params.get("record", False) is not True:
+        return _start(d, t, params)
+    from piezod.daemon.recorder import _stamp
+
+    res = d.recorder.reserve(None, f"trajectory-{t.id}-{_stamp()}")
+    try:
+        out = _start(d, t, params)
+    except BaseException:              # refused: no recording, no file
+        res.discard()
+        raise
+    first = int(t.start_tick)          # the tick its first sample (or its approach) plays at
+    d.recorder.begin(res, first, first + t.n, traj=t.id, approach=t.approach)
+    out["recording"] = str(res.final)
+    return out
+
+
+def _start(d: Daemon, t: Trajectory, params: Params) -> dict[str, Any]:
     at = number(params, "at") if "at" in params else None
     now = d.loop.tick / d.rate
     if at is not None and at > now + MAX_AHEAD:

@@ -192,6 +192,12 @@ class AptBackend(Backend):
             if dev is not None:
                 dev.link.close()
 
+    def serials(self) -> dict[str, int] | None:
+        """The serials the cubes reported at start-up (HW_GET_INFO), by model."""
+        return {name: dev.link.info.serial for name, dev in (("kpz101", self.kpz),
+                                                              ("ksg101", self.ksg))
+                if dev is not None and dev.link.info is not None} or None
+
     def status(self) -> dict[str, Any]:
         return {"name": "apt", "kpz101": self.kpz.link.path if self.kpz else None,
                 "ksg101": self.ksg.link.path if self.ksg else None,
