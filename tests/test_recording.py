@@ -23,7 +23,8 @@ from piezod import __version__, records
 from piezod.daemon.commands.params import check
 from piezod.protocol import Code, ProtocolError
 from piezod.records import FIELD_NAMES, RECORD_FIELDS, BadRecord
-from helpers import RATE, in_process_daemon, wait_for
+from helpers import RATE, Client, in_process_daemon, piezod_cli, start_sim_daemon, stop_daemon, \
+    wait_for
 
 
 @contextmanager
@@ -375,3 +376,35 @@ def test_plot_and_identify_read_the_daemon_s_recordings(tmp_path, recdir):
                                      f.attrs.__setitem__("gap_rows", 4)))
     with pytest.raises(IdentifyError, match="4 rows are missing"):
         load_record(gappy)
+
+
+# ---------------------------------------------------------------- a real daemon
+
+def test_piezod_record_format_h5_and_a_shutdown_mid_recording(tmp_path):
+    """`piezod record --format h5` through a daemon subprocess prints the path the daemon
+    wrote; a recording running at SIGTERM is closed whole with the rows up to the end."""
+    rd, recdir = tmp_path / "rt", tmp_path / "rec"
+    rd.mkdir(mode=0o700)
+    proc = start_sim_daemon(rd, "--set", f"recording.directory={recdir}")
+    try:
+        r = piezod_cli("record", "--format", "h5", "--seconds", "0.5", "--runtime-dir", rd,
+                       "cli-run", check=True)
+        assert f"to {recdir / 'cli-run.h5'} (on the daemon's machine)" in r.stdout
+        assert "500 rows, no gaps" in r.stdout
+        rec = records.load(recdir / "cli-run.h5")
+        assert len(rec) == 500 and rec.gaps == 0 and np.all(np.diff(rec["seq"]) == 1)
+        bad = piezod_cli("record", "--format", "h5", "--seconds", "1", "--runtime-dir", rd,
+                         "../up")
+        assert bad.returncode == 2 and "the name must be a file stem" in bad.stderr
+        with Client(runtime_dir=rd) as c:
+            started = c.record_start(name="cut")
+            wait_for(lambda: (c.status()["recording"] or {}).get("rows", 0) > 100, 10,
+                     "rows recorded")
+    finally:
+        stop_daemon(proc)
+    assert proc.returncode == 0
+    rec = records.load(recdir / "cut.h5")
+    assert rec.attrs["ended"] == "the daemon stopped" and rec.attrs["complete"]
+    assert rec["seq"][0] == started["started_seq"] and rec.gaps == 0
+    assert np.all(np.diff(rec["seq"]) == 1) and len(rec) > 100
+    assert sorted(p.name for p in recdir.iterdir()) == ["cli-run.h5", "cut.h5"]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from piezod.cli._common import (add_commands, client, client_opts, metres, param,
+from piezod.cli._common import (CliError, add_commands, client, client_opts, metres, param,
                                 positive, say)
 
 __all__ = ["register"]
@@ -56,10 +56,36 @@ def _cmd_trajectory(a: argparse.Namespace) -> int:
 
 def _cmd_record(a: argparse.Namespace) -> int:
     # a RecordError (missing directory, full disk) is a PiezodError: one line, status 2
+    if a.format == "h5":
+        return _record_h5(a)
+    if not a.file:
+        raise CliError("record --format npz needs FILE (where to write it, on this machine)")
     with client(a) as c:
         path = c.record(a.seconds, a.file)
     print(f"recorded {a.seconds:g} s to {path}")
     return 0
+
+
+def _record_h5(a: argparse.Namespace) -> int:
+    """The daemon records (record_start with seconds); this waits and prints its path."""
+    from piezod.records import NAME_RULE, valid_name
+
+    if a.file is not None and not valid_name(a.file):
+        raise CliError(f"record --format h5: the name must be {NAME_RULE} (got {a.file!r}); "
+                       f"the file goes to the daemon's recording directory")
+    name = a.file
+    with client(a) as c:
+        r = c.record_h5(a.seconds, name=name, progress=None if a.json else say)
+    if a.json:
+        print(json.dumps(r))
+    elif r["state"] != "closed":
+        raise CliError(f"the daemon's recording failed: {r.get('error')}; what was written "
+                       f"is in {r['path']} (on the daemon's machine)")
+    else:
+        gaps = f", {r['gap_rows']} rows MISSING (gaps)" if r["gap_rows"] else ", no gaps"
+        print(f"recorded {r['seconds']:g} s, {r['rows']} rows{gaps}, to {r['path']} "
+              f"(on the daemon's machine)")
+    return 0 if r["state"] == "closed" else 2
 
 
 def _cmd_shutdown(a: argparse.Namespace) -> int:
@@ -98,15 +124,25 @@ def _add_trajectory(sub) -> None:
 
 
 def _add_record(sub) -> None:
-    rc = sub.add_parser("record", help="record telemetry to an npz file",
-                        description="Record every tick's telemetry to FILE (.npz appended if "
-                        "it has another suffix). The file is written whole or not at all: a "
-                        "missing directory is refused before recording, and a failed write "
-                        "(a full disk) leaves no file and an older FILE as it was.")
+    rc = sub.add_parser("record", help="record every tick: telemetry to npz here, or the "
+                                       "daemon to HDF5",
+                        description="--format npz (the default): record every tick's telemetry "
+                        "to FILE on this machine (.npz appended if it has another suffix). The "
+                        "file is written whole or not at all: a missing directory is refused "
+                        "before recording, and a failed write (a full disk) leaves no file and "
+                        "an older FILE as it was. Telemetry may drop rows under load (the npz "
+                        "counts them in `gaps`). --format h5: the daemon records from its own "
+                        "ring, gap-free unless its writer falls a whole ring behind, to "
+                        "FILE.h5 in its recording directory on its machine ([recording] "
+                        "directory; FILE is then a name, default piezod-DATE-TIME); this "
+                        "waits until the file is closed and prints its path.")
     client_opts(rc)
     rc.add_argument("--seconds", type=positive(float, "--seconds"), required=True,
                     help="how long to record, s")
-    rc.add_argument("file")
+    rc.add_argument("--format", choices=("npz", "h5"), default="npz",
+                    help="npz: telemetry to FILE here (default); h5: the daemon records")
+    rc.add_argument("--json", action="store_true", help="h5: print the summary as JSON")
+    rc.add_argument("file", nargs="?", help="npz: the file to write; h5: the recording's name")
     rc.set_defaults(func=_cmd_record)
 
 

@@ -296,6 +296,56 @@ class Client:
         finally:
             sub.close(0)
 
+    def record_start(self, name: str | None = None, seconds: float | None = None
+                     ) -> dict[str, Any]:
+        """The daemon records every row of its loop to NAME.h5 in its recording directory
+        (on its machine): `seconds` (s) of them, or until record_stop."""
+        params: dict[str, Any] = {}
+        if name is not None:
+            params["name"] = name
+        if seconds is not None:
+            params["seconds"] = seconds
+        return self.call("record_start", params)
+
+    def record_stop(self) -> dict[str, Any]:
+        return self.call("record_stop")
+
+    def record_status(self) -> dict[str, Any]:
+        return self.call("record_status")
+
+    def wait_recording(self, path: str, timeout: float, poll: float = 0.2) -> dict[str, Any]:
+        """The summary of the daemon's recording to `path` once its file is closed (or the
+        recording failed): {path, rows, gap_rows, seconds, state, ended, error, ...}."""
+        deadline = time.monotonic() + timeout
+        while True:
+            last = self.record_status().get("last")
+            if isinstance(last, dict) and last.get("state") in ("closed", "failed") and \
+                    str(last.get("path", "")).startswith(path):
+                return last
+            if time.monotonic() > deadline:
+                raise DaemonTimeout(f"the daemon's recording to {path} is not closed after "
+                                    f"{timeout:g} s")
+            time.sleep(poll)
+
+    def record_h5(self, seconds: float, name: str | None = None,
+                  progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+        """Have the daemon record `seconds` (s) to HDF5 and wait until its file is closed;
+        its summary (`path` is on the daemon's machine).  Ctrl-C stops the recording there
+        (the rows so far are kept) and waits for the file."""
+        if not (isinstance(seconds, (int, float)) and math.isfinite(seconds) and seconds > 0):
+            raise ClientError(f"seconds must be a positive number of seconds, got {seconds!r}")
+        r = self.record_start(name=name, seconds=float(seconds))
+        path = str(r["path"])
+        if progress:
+            progress(f"recording {seconds:g} s to {path} (on the daemon's machine)")
+        try:
+            return self.wait_recording(path, timeout=seconds + 60.0)
+        except KeyboardInterrupt:
+            self.record_stop()
+            if progress:
+                progress("interrupted: the recording is stopped; waiting for its file")
+            return self.wait_recording(path, timeout=60.0)
+
     def record(self, seconds: float, path: str | os.PathLike) -> Path:
         """Record `seconds` (s) of every tick's telemetry to an npz file: `data` (rows x
         fields), `fields`, `units`, `rate` (Hz) and `gaps` (rows missed, 0 when complete).
