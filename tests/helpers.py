@@ -111,6 +111,7 @@ def in_process_daemon(runtime_dir: str | Path, config: str = "", rate: float = R
         yield d
     finally:
         d.stop_loop()
+        d.recorder.close()            # a recording left running: closed, as at shutdown
 
 
 @contextmanager

@@ -94,7 +94,10 @@ def until(pred, d: Daemon, timeout: float = 10.0, what: str = ""):
 
 @pytest.fixture(scope="module")
 def d(tmp_path_factory):
-    with in_process_daemon(tmp_path_factory.mktemp("rt"), rate=RATE, test_hooks=True) as daemon:
+    # its valid record_start requests record into a directory of the test's own
+    rec = tmp_path_factory.mktemp("recordings")
+    with in_process_daemon(tmp_path_factory.mktemp("rt"), rate=RATE, test_hooks=True,
+                           **{"recording.directory": str(rec)}) as daemon:
         yield daemon
 
 

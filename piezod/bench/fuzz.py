@@ -60,7 +60,9 @@ def _reset(w: _Wire, gains: dict[str, Any]) -> None:
 
 def bench_fuzz(requests: int = 100_000, seed: int = 0, rate: float = 1000.0) -> dict[str, Any]:
     rd = tempfile.mkdtemp(prefix="piezod-fuzz-")
-    proc = start_daemon(["--sim", "--rate", str(rate), "--runtime-dir", rd], rd, quiet=True)
+    # its valid record_start requests record into the bench's own directory, not the default
+    proc = start_daemon(["--sim", "--rate", str(rate), "--runtime-dir", rd, "--set",
+                         f"recording.directory={rd}/recordings"], rd, quiet=True)
     try:
         return _run(_Wire(endpoints(Path(rd))[0]), requests, seed)
     finally:
