@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 
 from piezod.cli._common import CliError, add_commands, nonneg, positive
 
@@ -152,6 +153,30 @@ def _show_soak(r: dict) -> None:
     print(f"  real-time settings: {r['rt']}")
 
 
+def _show_record(r: dict) -> None:
+    print(f"daemon recording to HDF5 at {r['rate_hz']:g} Hz, {r['repeats']} pair(s) of "
+          f"{r['seconds']:g} s rounds (with a recording, then without), each with "
+          f"4 subscribers and a 1e6-sample trajectory uploaded and played:")
+    print(f"  rows recorded   {', '.join(map(str, r['rows']))} (expected "
+          f"{r['expected_rows']} a round); seq contiguous: {'yes' if r['contiguous'] else 'NO'}")
+    print(f"  gap rows        {', '.join(map(str, r['gap_rows']))}")
+    print(f"  file size       {', '.join(f'{m:.1f}' for m in r['file_mib'])} MiB")
+    for k in ("recording", "without"):
+        rs = r["rounds"][k]
+        each = ", ".join(f"{x['p99_us']:.1f}" for x in rs)
+        p50 = statistics.median(x["p50_us"] for x in rs)
+        print(f"  lateness {k:9s} p99 {r['p99_us'][k]:8.1f} us (median; per round: {each}), "
+              f"p50 {p50:.1f} us, max {max(x['max_us'] for x in rs):.0f} us, misses "
+              f"{sum(x['misses'] for x in rs)}")
+    print(f"  p99 with recording / without = {r['p99_ratio']:.2f}")
+    subs = [s["gap_rows"] for k in ("recording", "without") for x in r["rounds"][k]
+            for s in x["subscribers"]]
+    print(f"  telemetry subscribers' gap rows meanwhile: {', '.join(map(str, subs))}; the "
+          f"loop missed {r['loop_misses']} ticks in all")
+    print(f"  real-time settings: {r['rt']}; overrun fault off (limit {r['overrun_limit']} "
+          f"late ticks in a row); faults: {', '.join(r['faults']) or 'none'}")
+
+
 def _run_core(a: argparse.Namespace) -> dict:
     from piezod.bench import bench_core
 
@@ -196,6 +221,14 @@ def _run_telemetry(a: argparse.Namespace) -> dict:
     return bench_telemetry(rate=a.rate or 10000.0, seconds=a.seconds or 60.0)
 
 
+def _run_record(a: argparse.Namespace) -> dict:
+    from piezod.bench.record import bench_record
+
+    return bench_record(rate=a.rate or 10000.0, seconds=a.seconds or 60.0,
+                        repeats=a.repeats or 1, rt_priority=a.rt_priority, mlock=a.mlock,
+                        cpu=a.cpu, spin=a.spin)
+
+
 def _run_fuzz(a: argparse.Namespace) -> dict:
     from piezod.bench.fuzz import bench_fuzz
 
@@ -213,7 +246,7 @@ _BENCHES = {"core": (_run_core, _show_core), "loop": (_run_loop, _show_loop),
             "loop-load": (_run_loop_load, _show_loop_load), "apt": (_run_apt, _show_apt),
             "identify": (_run_identify, _show_identify),
             "telemetry": (_run_telemetry, _show_telemetry), "fuzz": (_run_fuzz, _show_fuzz),
-            "soak": (_run_soak, _show_soak)}
+            "soak": (_run_soak, _show_soak), "record": (_run_record, _show_record)}
 
 
 def _cmd_bench(a: argparse.Namespace) -> int:
@@ -236,9 +269,9 @@ def _cmd_bench(a: argparse.Namespace) -> int:
 def _add_bench(sub) -> None:
     b = sub.add_parser("bench", help="benchmarks that print figures")
     b.add_argument("what", choices=["core", "loop", "apt", "identify", "telemetry", "fuzz",
-                                          "soak"])
+                                          "soak", "record"])
     b.add_argument("--rate", type=positive(float, "--rate"),
-                   help="loop: Hz (default 1000); telemetry: Hz (default 10000); "
+                   help="loop: Hz (default 1000); telemetry, record: Hz (default 10000); "
                         "fuzz, soak: Hz (default 1000); apt: only this rate (default: "
                         "60-100 %% of the bound)")
     b.add_argument("--requests", type=positive(int, "--requests"), default=100_000,
@@ -246,11 +279,13 @@ def _add_bench(sub) -> None:
     b.add_argument("--seed", type=int, default=0, help="fuzz, soak: the generator's seed (default 0)")
     b.add_argument("--seconds", type=positive(float, "--seconds"),
                    help="loop: s per run (default 5); apt: s per rate (5); telemetry: s (60); "
-                        "soak: s (3600)")
+                        "soak: s (3600); record: s per round (60)")
     b.add_argument("--rt-priority", type=int, default=0,
                    help="loop: SCHED_FIFO priority to ask for (default none); apt: (default 50)")
-    b.add_argument("--mlock", action="store_true", help="loop --load: the daemon does mlockall")
-    b.add_argument("--cpu", type=int, default=-1, help="loop --load: pin the daemon's loop thread")
+    b.add_argument("--mlock", action="store_true",
+                   help="loop --load, record: the daemon does mlockall")
+    b.add_argument("--cpu", type=int, default=-1,
+                   help="loop --load, record: pin the daemon's loop thread")
     b.add_argument("--spin", type=nonneg("seconds", "s"), default=0.0, metavar="SECONDS",
                    help="loop: busy-wait this long before each deadline, in every loop but "
                         "the naive one (default 0)")
@@ -260,7 +295,8 @@ def _add_bench(sub) -> None:
                    help="loop: a daemon subprocess, unloaded and under client load")
     b.add_argument("--repeats", type=positive(int, "--repeats"),
                    help="core: runs (default 7); loop: runs (default 3); loop --load: "
-                        "rounds of unloaded then loaded (default 3)")
+                        "rounds of unloaded then loaded (default 3); record: pairs of rounds "
+                        "with and without a recording (default 1)")
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=_cmd_bench)
 
