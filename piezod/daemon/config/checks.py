@@ -392,7 +392,8 @@ def check_recording_directory(cfg: Config, add: Add, bad: set[str]) -> None:
         return
     if not d.is_absolute():
         unset = " (it names a variable that is not set)" if "$" in str(d) else ""
-        add(key, f"{value!r} is {str(d)!r}, not an absolute path{unset}")
+        what = repr(value) if str(d) == value else f"{value!r} (that is {str(d)!r})"
+        add(key, f"{what} is not an absolute path{unset}")
         return
     who = f"this user (uid {os.geteuid()})"
     if d.exists():
