@@ -25,6 +25,7 @@ from piezod.daemon.commands.info import build_status
 from piezod.daemon.daemon_config import DaemonConfig
 from piezod.daemon.dispatch import Dispatcher
 from piezod.daemon.events import EventWatcher, HostClock
+from piezod.daemon.recorder import Recorder
 from piezod.daemon.registry import Registry
 from piezod.daemon.runtime_dir import RuntimeLock
 from piezod.daemon.sdnotify import Notifier
@@ -117,6 +118,7 @@ class Daemon:
         self.telemetry: TelemetryPublisher | None = None
         self.events: EventWatcher | None = None
         self.clock = HostClock(self.loop)            # daemon time against the host's clocks
+        self.recorder = Recorder(self)             # HDF5 recordings from the ring
 
     # ------------------------------------------------------------------ the loop
     def start_loop(self) -> None:
@@ -174,6 +176,7 @@ class Daemon:
             loop.hold()
         check_retune(self)
         restore_after_excite(self)
+        self.recorder.feed()
 
     # ------------------------------------------------------------------ status
     def status(self) -> dict[str, Any]:
@@ -273,10 +276,12 @@ class Daemon:
             if self.events is not None:
                 self.refresh()
                 self.events.poll()
+            self.recorder.feed()
             for r in self.net.routers:
                 self._read(r)
 
         self.stop_loop(meanwhile=meanwhile)
+        self.recorder.close()         # the rows up to the loop's last, the file closed
         self.telemetry.publish()
         if self.events is not None:
             self.refresh()

@@ -66,7 +66,8 @@ def build_status(d: Daemon) -> dict[str, Any]:
             "queued": [t.id for t in active if t.state is TrajState.QUEUED],
             "timing": loop.timing(), "clock": d.clock.info(),
             "clients": d.dispatch.recent_clients(time.monotonic()),
-            "server": dict(d.stats)}
+            "server": dict(d.stats),
+            "recording": d.recorder.status()}
 
 
 def status(d: Daemon, params: Params, frames: Frames) -> dict[str, Any]:

@@ -102,11 +102,29 @@ def _start_time(d: Daemon, params: Params) -> float | None:
 
 def start_trajectory(d: Daemon, params: Params, frames: Frames) -> dict[str, Any]:
     """Play a loaded trajectory from daemon time `at` (s) or as soon as possible; its first
-    sample must continue the setpoint unless `approach` asks for a move to it first."""
+    sample must continue the setpoint unless `approach` asks for a move to it first; with
+    `record`, its rows from its start tick to its end go to trajectory-ID-DATE.h5."""
     need_running(d)
     t = d.registry.get(params.get("id"))
     if t.state is not TrajState.LOADED:
         raise ProtocolError(Code.BUSY, f"trajectory {t.id} is {t.state.value}")
+    if params.get("record", False) is not True:
+        return _start(d, t, params)
+    from piezod.daemon.recorder import _stamp
+
+    res = d.recorder.reserve(None, f"trajectory-{t.id}-{_stamp()}")
+    try:
+        out = _start(d, t, params)
+    except BaseException:              # refused: no recording, no file
+        res.discard()
+        raise
+    first = int(t.start_tick)          # the tick its first sample (or its approach) plays at
+    d.recorder.begin(res, first, first + t.n, traj=t.id, approach=t.approach)
+    out["recording"] = str(res.final)
+    return out
+
+
+def _start(d: Daemon, t: Trajectory, params: Params) -> dict[str, Any]:
     at = _start_time(d, params)
     now = d.loop.tick / d.rate
     if at is not None and at > now + MAX_AHEAD:
@@ -114,7 +132,7 @@ def start_trajectory(d: Daemon, params: Params, frames: Frames) -> dict[str, Any
                                         f"the daemon's time now ({now:.3f} s)")
     start = start_tick(d, None if at is None else max(at, 0.0))    # a past time: at once
     s0 = setpoint_at(d, start)
-    t.on_target = on_target_of(d, params)
+    own = on_target_of(d, params)          # its own on target, given to the loop with it
     if abs(t.x[0] - s0[0]) > MATCH_X or abs(t.v[0] - s0[1]) > MATCH_V:
         if params.get("approach", False) is not True:
             raise ProtocolError(Code.LIMIT, (
@@ -123,6 +141,7 @@ def start_trajectory(d: Daemon, params: Params, frames: Frames) -> dict[str, Any
                 f"for an approach move"))
         before = t.x, t.v, t.a, t.approach
         _prepend_approach(d, t, s0)
+        t.on_target = own
         try:
             out = queue(d, t, start)
         except ProtocolError:               # refused: the trajectory is as it was loaded
@@ -130,6 +149,7 @@ def start_trajectory(d: Daemon, params: Params, frames: Frames) -> dict[str, Any
             t.on_target = None
             raise
     else:
+        t.on_target = own
         try:
             out = queue(d, t, start)
         except ProtocolError:
