@@ -316,10 +316,11 @@ def _model_info(d: Daemon) -> dict[str, Any]:
             "sha256": hashlib.sha256(text.encode()).hexdigest()}
 
 
-def _clock(loop: Any) -> dict[str, Any]:
-    """CLOCK_MONOTONIC and CLOCK_REALTIME (ns) of the loop's tick 0."""
-    t0 = loop.t0_ns
-    rt = time.clock_gettime_ns(time.CLOCK_REALTIME) - time.monotonic_ns() + t0
+def _clock(d: Any) -> dict[str, Any]:
+    """CLOCK_MONOTONIC and CLOCK_REALTIME (ns) of the loop's tick 0, by the daemon's clock
+    mapping (hello's `clock`: the same tick0_realtime)."""
+    t0 = d.loop.t0_ns
+    rt = t0 + d.clock.offset_ns
     iso = time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(rt // 10**9)) + \
         f".{rt % 10**9:09d}Z"
     return {"t0_monotonic_ns": t0, "t0_realtime_ns": rt, "t0_realtime": iso}
@@ -412,7 +413,7 @@ class Recorder:
             "name": res.name, "rate_hz": float(d.rate), "period_ns": d.loop.period_ns,
             "started_seq": first_seq, "stop_seq_planned": stop_seq,
             "started_time": first_seq / d.rate,
-            **_clock(d.loop),
+            **_clock(d),
             "config": json.dumps(dataclasses.asdict(d.cfg), default=str),
             "controller": json.dumps(d.cp.to_dict()),
             "model": json.dumps(_model_info(d)),
