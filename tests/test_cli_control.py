@@ -33,7 +33,7 @@ def rd(tmp_path_factory):
     path = tmp_path_factory.mktemp("rd")
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("PIEZOD_TEST_HOOKS", "1")
-        proc = start_sim_daemon(path)
+        proc = start_sim_daemon(path, "--set", f"recording.directory={path / 'rec'}")
     try:
         yield path
     finally:
@@ -281,7 +281,8 @@ def test_a_npy_file_plays_resampled_to_the_loop_rate_with_plain_progress(rd, c, 
     assert json.loads(out[-1]) == {"rc": 0, "tqdm": False}
     tid = int(re.fullmatch(r"trajectory (\d+) done: IAE \S+ m s, max \|e\| \S+ um", out[0])[1])
     assert f"{f}: 481 samples, 1201 at the loop's 1000 Hz (1.200 s)" in r.stderr
-    assert re.search(rf"trajectory {tid}: running, \d+\.\d of \d+\.\d s", r.stderr)
+    assert re.search(rf"trajectory {tid}: running, \d+\.\d of \d+\.\d s, \|e\| \d+\.\d nm "
+                     rf"max over the last second", r.stderr), r.stderr
     assert_played(c, tid, np.interp(np.arange(1201) / RATE, np.arange(n) / fr, x))
 
 
@@ -304,6 +305,39 @@ def test_csv_files_of_x_and_of_uneven_t_x_play_resampled(rd, c, tmp_path):
             check=True)
     tid = json.loads(r.stdout)["id"]
     assert_played(c, tid, np.interp(np.arange(401) / RATE, np.arange(101) / 250.0, x1))
+
+
+def test_h5_files_a_recording_and_a_dataset_x_play_resampled(rd, c, tmp_path):
+    h5py = pytest.importorskip("h5py")
+    ready(c)
+    # a piezod recording of a trajectory plays its setpoints x_d again
+    x0 = c.status()["setpoint"]
+    first = c.load_trajectory(x=smooth(np.arange(601) / RATE, 0.6) - 10e-6 + x0)["id"]
+    r = c.call("start_trajectory", {"id": first, "record": True, "approach": True})
+    c.wait_trajectory(first, timeout=10)
+    path = wait_for(lambda: (c.call("record_status")["last"] or {}).get("state") == "closed"
+                    and c.call("record_status")["last"]["path"], 10, "the recording closed")
+    assert path == r["recording"]
+    from piezod.records import load
+
+    rec = load(path)
+    out = cli(rd, "trajectory", "--file", path, "--wait", check=True)
+    tid = int(re.match(r"trajectory (\d+) done", out.stdout)[1])
+    assert_played(c, tid, np.interp(rec["t"][0] + np.arange(len(rec)) / RATE, rec["t"],
+                                     rec["x_d"]))
+    # another HDF5 file: a dataset x (m) at --file-rate
+    ready(c)
+    f = tmp_path / "x.h5"
+    x = smooth(np.arange(241) / 200.0, 1.2)
+    with h5py.File(f, "w") as h:
+        h["x"] = x
+    out = cli(rd, "trajectory", "--file", f, "--file-rate", "200", "--wait", check=True)
+    tid = int(re.match(r"trajectory (\d+) done", out.stdout)[1])
+    assert_played(c, tid, np.interp(np.arange(1201) / RATE, np.arange(241) / 200.0, x))
+    with h5py.File(tmp_path / "none.h5", "w") as h:
+        h["y"] = x
+    bad = cli(rd, "trajectory", "--file", tmp_path / "none.h5", "--file-rate", "200")
+    assert bad.returncode == 2 and "neither a piezod recording nor" in bad.stderr
 
 
 def test_bad_files_are_refused_before_anything_is_loaded(rd, c, tmp_path):
@@ -395,6 +429,8 @@ def test_wait_on_a_terminal_draws_a_bar_with_the_time_left(rd, c, tmp_path):
     bars = [b for b in seen.split("\r") if b.startswith(f"trajectory {tid}:")]
     assert re.search(r"\d+%\|.*\| \d+\.\d/\d+\.\d s, running, \d+\.\d s left", bars[0]), bars
     assert re.search(r"100%\|.*\| (\d+\.\d)/\1 s, done, 0\.0 s left", bars[-1]), bars
+    # the live error: the largest |e| over the second before each bar update, nm
+    assert any(re.search(r"s left, \|e\| \d+\.\d nm$", b) for b in bars), bars
     assert f"trajectory {tid}: running," not in seen        # no plain lines
 
 

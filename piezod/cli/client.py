@@ -85,13 +85,15 @@ def on_target_opts(q: argparse.ArgumentParser, what: str) -> None:
 # ------------------------------------------------------------------ trajectory
 
 _PROGRESS = re.compile(r"^(?P<label>.*): (?P<state>\w+), (?P<done>[\d.]+) of "
-                       r"(?P<total>[\d.]+) s$")
+                       r"(?P<total>[\d.]+) s(, \|e\| (?P<e>[\d.]+) nm max over the last "
+                       r"second)?$")
 
 
 class _Bar:
-    """A tqdm bar (the time played and the time left, s: a trajectory plays in real time)
-    fed by Client.run_trajectory's progress lines ("trajectory 3: running, 1.2 of 5.0 s",
-    about one a second); a line of another form is written as it is."""
+    """A tqdm bar (the time played and the time left, s: a trajectory plays in real time;
+    the live error, nm) fed by Client.run_trajectory's progress lines ("trajectory 3:
+    running, 1.2 of 5.0 s, |e| 12.3 nm max over the last second", about one a second); a
+    line of another form is written as it is."""
 
     def __init__(self, tqdm) -> None:
         self._tqdm, self.bar = tqdm, None
@@ -103,6 +105,8 @@ class _Bar:
         total = float(m["total"])
         done = min(float(m["done"]), total)
         left = f"{m['state']}, {total - done:.1f} s left"
+        if m["e"] is not None:
+            left += f", |e| {m['e']} nm"
         if self.bar is None:
             self.bar = self._tqdm(total=total, initial=done, desc=m["label"], postfix=left,
                                   file=sys.stderr, leave=True,
@@ -342,8 +346,10 @@ def _add_trajectory(sub) -> None:
     what = tj.add_mutually_exclusive_group(required=True)
     what.add_argument("name", nargs="?", choices=references.NAMES, metavar="NAME",
                       help=f"a named reference: {', '.join(references.NAMES)}")
-    what.add_argument("--file", metavar="F.npy|F.csv",
-                      help="positions (m) from a .npy or .csv file instead of a name")
+    what.add_argument("--file", metavar="F.npy|F.csv|F.h5",
+                      help="positions (m) from a file instead of a name: .npy (1-D), .csv "
+                           "(x, or t,x), .h5 (a piezod recording: its setpoints x_d played "
+                           "again; or a dataset x, with t or --file-rate)")
     tj.add_argument("--file-rate", type=quantity("Hz", "--file-rate", positive=True),
                     metavar="HZ", help="the sample rate of a --file without t: Hz, or with a "
                                        "unit ('1 kHz')")

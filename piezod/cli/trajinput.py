@@ -78,8 +78,8 @@ def read_positions(path: str, file_rate: float | None):
     import numpy as np
 
     suffix = os.path.splitext(path)[1].lower()
-    if suffix not in (".npy", ".csv"):
-        raise CliError(f"--file {path}: a trajectory file is .npy or .csv")
+    if suffix not in (".npy", ".csv", ".h5"):
+        raise CliError(f"--file {path}: a trajectory file is .npy, .csv or .h5")
     with open(path, "rb") as f:               # OSError: main reports it, status 2
         st = os.fstat(f.fileno())             # of the file read, not of a name
         if not stat.S_ISREG(st.st_mode):
@@ -87,7 +87,10 @@ def read_positions(path: str, file_rate: float | None):
         if st.st_size > MAX_FILE_BYTES:
             raise CliError(f"--file {path} is {st.st_size / 1e6:.0f} MB: a trajectory file "
                            f"may be at most {MAX_FILE_BYTES / 1e6:.0f} MB")
-        t, x, first = (None, _npy(path, f), 0) if suffix == ".npy" else _csv(path, f)
+        if suffix == ".h5":
+            t, x, first = (*_h5(path), 0)
+        else:
+            t, x, first = (None, _npy(path, f), 0) if suffix == ".npy" else _csv(path, f)
     if t is None and file_rate is None:
         raise CliError(f"--file {path} holds no times (t): give its sample rate, --file-rate HZ")
     if t is not None and file_rate is not None:
@@ -111,6 +114,43 @@ def read_positions(path: str, file_rate: float | None):
             raise CliError(f"--file {path}: t must increase strictly: t = {float(t[i + 1])!r} s "
                            f"at {where.format(i + 1 + first)} follows t = {float(t[i])!r} s")
     return t, x
+
+
+def _h5(path: str):
+    """(t s, x m) from an HDF5 file: a piezod recording (records.load) plays its setpoints
+    x_d again at its rows' times; another file needs a 1-D dataset `x` (m), with `t` (s)
+    or --file-rate."""
+    import numpy as np
+
+    from piezod.records import NO_H5PY, BadRecord, load
+
+    try:
+        import h5py
+    except ImportError:
+        raise CliError(f"--file {path}: an .h5 file needs h5py ({NO_H5PY})") from None
+    try:
+        with h5py.File(path, "r") as f:
+            recording = f.attrs.get("format") is not None
+            sets = {k: f[k] for k in ("t", "x") if isinstance(f.get(k), h5py.Dataset)}
+            if not recording:
+                if "x" not in sets:
+                    raise CliError(f"--file {path}: neither a piezod recording nor a file "
+                                   f"with a dataset x (m)")
+                for k, ds in sets.items():
+                    if ds.ndim != 1 or ds.dtype.kind not in "fiu":
+                        raise CliError(f"--file {path}: dataset {k} is {ds.dtype} of shape "
+                                       f"{ds.shape}: it must be 1-D numbers")
+                if "t" in sets and sets["t"].shape != sets["x"].shape:
+                    raise CliError(f"--file {path}: t and x have different lengths")
+                return ((np.asarray(sets["t"][()], float) if "t" in sets else None),
+                        np.asarray(sets["x"][()], float))
+    except OSError as exc:
+        raise CliError(f"--file {path}: not a readable HDF5 file ({exc})") from None
+    try:
+        r = load(path)
+    except BadRecord as exc:
+        raise CliError(f"--file {exc}") from None
+    return np.asarray(r["t"], float), np.asarray(r["x_d"], float)
 
 
 def _npy(path: str, f):

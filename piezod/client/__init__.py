@@ -240,10 +240,12 @@ class Client:
                 label: str = "") -> tuple[np.ndarray, list[str], str, int]:
         """The telemetry rows of trajectory `tid` (the daemon's own record of the run) from the
         subscription `sub`, until its `samples` rows are in or it ended: rows, field names,
-        its state, and the rows lost to gaps.  `progress` gets a line about once a second."""
+        its state, and the rows lost to gaps.  `progress` gets a line about once a second:
+        "LABEL: STATE, PLAYED of DURATION s, |e| E nm max over the last second"."""
         rows: list[np.ndarray] = []
         fields: list[str] = []
         state, gaps, got = "queued", 0, 0
+        e_max = -1.0                  # m: the largest |e| since the last progress line
         now = time.monotonic()
         deadline, check, say = now + duration + timeout, now, now + 1.0
         for block in sub:
@@ -252,6 +254,8 @@ class Client:
             mine = block.data[block["traj"] == tid]
             rows.append(mine)
             got += len(mine)
+            if len(mine) and "e" in fields:
+                e_max = max(e_max, float(np.abs(mine[:, fields.index("e")]).max()))
             if got >= samples:
                 state = "done"
                 break
@@ -262,8 +266,11 @@ class Client:
             if state in ("done", "cancelled") and not len(mine):
                 break
             if progress and now >= say:
-                progress(f"{label}: {state}, {got / samples * duration:.1f} of {duration:.1f} s")
-                say = now + 1.0
+                e = (f", |e| {e_max * 1e9:.1f} nm max over the last second" if e_max >= 0
+                     else "")
+                progress(f"{label}: {state}, {got / samples * duration:.1f} of "
+                         f"{duration:.1f} s{e}")
+                say, e_max = now + 1.0, -1.0
             if now > deadline:
                 raise DaemonTimeout(f"{label or f'trajectory {tid}'} still {state} after its deadline")
         data = np.concatenate(rows) if rows else np.empty((0, len(fields)))
