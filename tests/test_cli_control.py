@@ -381,7 +381,7 @@ def test_bad_files_are_refused_before_anything_is_loaded(rd, c, tmp_path):
          f"{cap + 1} samples at the loop's 1000 Hz, over the daemon's max_samples ({cap})"),
         ([tmp_path / "big.npy", "--file-rate", "1"],
          "big.npy is 801 MB: a trajectory file may be at most 800 MB"),
-        ([write("x.txt", "1e-5\n1e-5\n"), "--file-rate", "1"], "a trajectory file is .npy or .csv"),
+        ([write("x.txt", "1e-5\n1e-5\n"), "--file-rate", "1"], "a trajectory file is .npy, .csv or .h5"),
         ([tmp_path / "none.csv"], "No such file or directory"),
         ([tmp_path / "three.npy", "--file-rate", "0"], "--file-rate must be positive"),
         ([tmp_path / "three.npy", "--file-rate", "1", "-p", "freq=1"],
