@@ -53,9 +53,10 @@ class Group:
         return ids
 
     def start(self, ids: Sequence[int], lead: float = 0.3, clock: str = "monotonic",
-              approach: bool = False) -> list[dict[str, Any]]:
-        """Start trajectory ids[i] on daemon i at the host instant `lead` s from now; the
-        replies (each with start_monotonic and start_realtime).  Every start must land
+              approach: bool = False, record: bool = False) -> list[dict[str, Any]]:
+        """Start trajectory ids[i] on daemon i at the host instant `lead` s from now (with
+        `record`, each daemon records its own to HDF5); the replies (each with
+        start_monotonic and start_realtime).  Every start must land
         within one period of the instant asked (the largest of the daemons' periods):
         else those started are cancelled and GroupError says which daemon was late (a
         longer `lead` helps)."""
@@ -71,8 +72,10 @@ class Group:
         replies: list[dict[str, Any]] = []
         try:
             for c, tid in zip(self.clients, ids):
-                replies.append(c.call("start_trajectory", {"id": tid, key: at,
-                                                           "approach": approach}))
+                p = {"id": tid, key: at, "approach": approach}
+                if record:
+                    p["record"] = True
+                replies.append(c.call("start_trajectory", p))
             late = [(i, r[f"start_{clock}"] - at) for i, r in enumerate(replies)
                     if abs(r[f"start_{clock}"] - at) > period]
             if late:
