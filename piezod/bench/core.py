@@ -1,8 +1,9 @@
 """`piezod bench core`: the C controller step beside the pure-Python reference, and the batch
-simulation speed (figures, no pass/fail)."""
+simulation speed, and run_many's on every core against one (figures, no pass/fail)."""
 
 from __future__ import annotations
 
+import os
 import statistics
 import time
 from typing import Any
@@ -24,6 +25,37 @@ def _median_time(fn, repeats: int) -> float:
         fn()
         times.append(time.perf_counter() - t0)
     return statistics.median(times)
+
+
+def _parallel(preset, cp, rate: float, repeats: int, runs_per_cpu: int = 4) -> dict[str, Any]:
+    """run_many on every usable CPU against the same runs on one thread, in this process:
+    rounds alternate (one thread, then all), so a neighbour's load falls on both; the
+    speed-up is the median of the rounds' ratios.  cpu_per_wall: the process's CPU time over
+    the wall time of the threaded runs (how many cores they held on average)."""
+    cpus = core.usable_cpus()
+    t, xd, xd1, xd2 = references.make("sine").sample(rate)
+    opts = PlantOptions(noise_rms=2e-9)
+    runs = [core.Run(preset.plant, preset.model, cp.with_(lambda1=cp.lambda1 * (1 + 0.01 * i)),
+                     rate, xd, xd1, xd2, opts, seed=i) for i in range(runs_per_cpu * cpus)]
+    out = np.empty((len(runs), len(core.TRACE_SIGNALS), len(xd)))
+    core.run_many(runs, out=out)                       # warm: pages, thread start-up
+    ratios, walls, cpu_ratio = [], [], []
+    for _ in range(max(3, repeats)):
+        t0 = time.perf_counter()
+        core.run_many(runs, out=out, threads=1)
+        t1, c1 = time.perf_counter(), time.process_time()
+        core.run_many(runs, out=out, threads=cpus)
+        t2, c2 = time.perf_counter(), time.process_time()
+        ratios.append((t1 - t0) / (t2 - t1))
+        walls.append((t1 - t0, t2 - t1))
+        cpu_ratio.append((c2 - c1) / (t2 - t1))
+    return {"parallel_speedup": statistics.median(ratios), "parallel_cpus": cpus,
+            "parallel_runs": len(runs), "parallel_rate_hz": rate,
+            "parallel_one_thread_ms_per_run": statistics.median(w[0] for w in walls)
+            / len(runs) * 1e3,
+            "parallel_ms_per_run": statistics.median(w[1] for w in walls) / len(runs) * 1e3,
+            "parallel_cpu_per_wall": statistics.median(cpu_ratio),
+            "parallel_speedups": ratios, "load_average": list(os.getloadavg())}
 
 
 def bench_core(repeats: int = 7, plant: str = "pk4fyc2", rate: float = 10000.0,
@@ -80,7 +112,9 @@ def bench_core(repeats: int = 7, plant: str = "pk4fyc2", rate: float = 10000.0,
     p_s = _median_time(py_steps, max(3, repeats // 2))
     step_ns = c_s / n * 1e9
     python_step_ns = p_s / m * 1e9
+    par = _parallel(preset, cp, rate, repeats)
     return {
+        **par,
         "step_ns": step_ns,
         "python_step_ns": python_step_ns,
         "speedup": python_step_ns / step_ns,

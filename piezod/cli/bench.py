@@ -31,6 +31,12 @@ def _show_core(r: dict) -> None:
     print(f"  into new arrays       {r['batch_fresh_ns_per_tick']:8.1f} ns/tick (a new block each "
           f"run, its page faults included; above: the caller's block, reused)")
     print(f"medians of {r['repeats']} runs of {r['ticks']} ticks; {r['substeps']} plant substeps/tick")
+    print(f"run_many on {r['parallel_cpus']} CPUs {r['parallel_speedup']:8.2f} x one thread's "
+          f"throughput (target >= 1.8 x on 2 cores; {r['parallel_runs']} runs of the sine at "
+          f"{r['parallel_rate_hz']:g} Hz, {r['parallel_ms_per_run']:.1f} against "
+          f"{r['parallel_one_thread_ms_per_run']:.1f} ms a run; the threads held "
+          f"{r['parallel_cpu_per_wall']:.2f} CPUs; load average "
+          f"{' '.join(f'{v:.2f}' for v in r['load_average'])})")
 
 
 def _show_loop(r: dict) -> None:

@@ -7,3 +7,7 @@ settings that loop needs.  Everything else talks to the core through these modul
 
 from piezod.core.model import *  # noqa: F401,F403
 from piezod.core.model import __all__  # noqa: F401
+from piezod.core.batch import *  # noqa: F401,F403,E402
+from piezod.core import batch as _batch  # noqa: E402
+
+__all__ = [*__all__, *_batch.__all__]
