@@ -6,7 +6,7 @@ import argparse
 import sys
 from typing import Sequence
 
-from piezod.cli import bench, client, control, daemon, emulate, offline, service
+from piezod.cli import bench, client, control, daemon, emulate, offline, service, tune
 from piezod.cli._common import CliError
 from piezod.errors import PiezodError
 
@@ -14,7 +14,7 @@ __all__ = ["CliError", "main"]
 
 # (group, its commands) in the order `piezod --help` lists them
 _ORDER = ((offline, ("simulate", "experiments")), (daemon, ("run",)),
-          (offline, ("excite", "identify", "plot", "robustness")), (daemon, ("check-config",)),
+          (offline, ("excite", "identify", "plot", "robustness")), (tune, ("tune",)), (daemon, ("check-config",)),
           (emulate, ("emulate",)), (daemon, ("safe-off",)), (control, ("list-devices",)),
           (client, ("status", "move")),
           (control, ("stop", "abort", "enable", "disable", "clear-fault")),
