@@ -107,10 +107,16 @@ def _print(r: dict[str, Any]) -> None:
               f"{max(f[ref]['du_rms'] for f in d['figures']):10.3f}   "
               f"{t['figures'][0][ref]['du_rms']:10.3f} / "
               f"{max(f[ref]['du_rms'] for f in t['figures']):10.3f}")
-    for w in ("default", "tuned"):
+    g = r.get("given")
+    if g:
+        print(f"  given ({g['file']}): " + ", ".join(f"{k} {v:.4g}" for k, v in g["gains"].items())
+              + f"; J {g['J']:.4g}")
+        for ref in s["references"]:
+            print(f"  {ref:10s} {g['figures'][0][ref]['true_iae']:10.3e} / {_row(g['figures'], ref)}")
+    for w in _sets(r):
         bad = sum(not all(f[x]["stable"] for x in f) for f in r[w]["figures"])
         print(f"  {w}: {bad} of {len(r[w]['figures'])} sample plants limit-cycle")
-    for w in ("default", "tuned"):
+    for w in _sets(r):
         m = r.get("margins", {}).get(w)
         if m:
             dm, gm = m["delay_margin"], m["gain_margin"]
@@ -123,8 +129,8 @@ def _print(r: dict[str, Any]) -> None:
     if v:
         print(f"verify: {len(v['cases'])} new plants (seed {v['seed']}), worst true IAE (m s):")
         for ref in s["references"]:
-            print(f"  {ref:10s} default {_row(v['default'], ref)}   tuned {_row(v['tuned'], ref)}")
-        for w in ("default", "tuned"):
+            print(f"  {ref:10s} " + "   ".join(f"{w} {_row(v[w], ref)}" for w in _sets(r)))
+        for w in _sets(r):
             bad = [i for i, f in enumerate(v[w]) if not all(f[x]["stable"] for x in f)]
             print(f"  {w}: {len(bad)} of {len(v[w])} limit-cycle" +
                   (f" (plants {bad})" if bad else ""))
@@ -190,12 +196,19 @@ def _cmd_tune(a: argparse.Namespace) -> int:
         a.noise = 2e-9
     spec = _spec(a)
     r = T.tune(spec, progress=None if a.json else say)
+    given = _given(a.gains, r["default_params"]) if a.gains else None
+    if given is not None:
+        r["given_params"] = given
+        cases = T.sample_plants(spec, spec.samples, spec.seed)
+        figs = T.evaluate(spec, [given], cases)[0]
+        r["given"] = {"gains": T._gains_row(given), "figures": figs, "file": a.gains,
+                      "J": T.objective(spec, figs, r["default"]["figures"][0])}
     if not a.no_margins:
-        r["margins"] = {w: T.margins(spec, r[f"{w}_params"]) for w in ("default", "tuned")}
+        r["margins"] = {w: T.margins(spec, r[f"{w}_params"]) for w in _sets(r)}
     if a.verify:
         seed = spec.seed + 1_000_003
-        cases, ev = T.verify(spec, [r["default_params"], r["tuned_params"]], a.verify, seed)
-        r["verify"] = {"seed": seed, "cases": cases, "default": ev[0], "tuned": ev[1]}
+        cases, ev = T.verify(spec, [r[f"{w}_params"] for w in _sets(r)], a.verify, seed)
+        r["verify"] = {"seed": seed, "cases": cases, **dict(zip(_sets(r), ev))}
     if a.out:
         from pathlib import Path
 
@@ -223,6 +236,23 @@ def _cmd_tune(a: argparse.Namespace) -> int:
             print("applied to the daemon (set_controller): " +
                   ", ".join(f"{k} = {applied[k]:.4g}" for k in T.TUNED_KEYS))
     return 0
+
+
+def _sets(r: dict[str, Any]) -> tuple[str, ...]:
+    return ("default", "tuned", "given") if "given" in r else ("default", "tuned")
+
+
+def _given(path: str, base):
+    """The gains of a [controller] table (piezod tune --out's, or a daemon config's)."""
+    import tomllib
+
+    from piezod.params import ParamError, controller_from_dict
+
+    try:
+        data = tomllib.loads(open(path, encoding="utf-8").read())
+        return controller_from_dict(data.get("controller") or {}, base, where="controller.")
+    except (OSError, tomllib.TOMLDecodeError, ParamError) as exc:
+        raise CliError(f"--gains {path}: {exc}") from None
 
 
 def _apply(a: argparse.Namespace, cp) -> dict[str, Any]:
@@ -281,6 +311,9 @@ def _add_tune(sub) -> None:
     t.add_argument("--popsize", type=positive(int, "--popsize"), default=6, help="de only")
     t.add_argument("--verify", type=int, nargs="?", const=16, default=0, metavar="N",
                    help="then run both gain sets on N new plants (default 16)")
+    t.add_argument("--gains", metavar="FILE.toml",
+                   help="also report these gains (a [controller] table, e.g. another tune's "
+                        "--out) on the same sample, verify set and margins")
     t.add_argument("--no-margins", action="store_true",
                    help="skip the delay and gain margins (robustness.py's)")
     t.add_argument("--out", metavar="FILE.toml", help="write the tuned gains as [controller]")
