@@ -80,6 +80,7 @@ def test_bench_core_json():
     assert r["batch_isa"] in ("avx2+fma", "baseline")
     assert r["batch_baseline_ns_per_tick"] > 0 and r["baseline_realtime_factor"] > 1
     assert r["parallel_speedup"] > 0 and r["parallel_cpus"] >= 1 and r["parallel_cpu_per_wall"] > 0
+    assert r["parallel_process_speedup"] > 0
 
 
 def test_bench_loop_load_alternates_rounds_and_takes_the_median_p99():

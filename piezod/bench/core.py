@@ -27,11 +27,23 @@ def _median_time(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
+def _runs_job(runs) -> int:
+    """A process's share of the runs (module level: it pickles); nothing comes back."""
+    out = np.empty((len(core.TRACE_SIGNALS), runs[0].ticks))
+    for r in runs:
+        core.run_one(r, out)
+    return len(runs)
+
+
 def _parallel(preset, cp, rate: float, repeats: int, runs_per_cpu: int = 4) -> dict[str, Any]:
     """run_many on every usable CPU against the same runs on one thread, in this process:
-    rounds alternate (one thread, then all), so a neighbour's load falls on both; the
-    speed-up is the median of the rounds' ratios.  cpu_per_wall: the process's CPU time over
-    the wall time of the threaded runs (how many cores they held on average)."""
+    rounds alternate (one thread, then all, then the runs split over as many processes), so
+    a neighbour's load falls on each; the speed-ups are the medians of the rounds' ratios.
+    cpu_per_wall: the process's CPU time over the wall time of the threaded runs (how many
+    cores they held on average).  Processes have no GIL: threads doing as well as they do
+    means the GIL is not what bounds the threads (the machine's free CPU is)."""
+    from concurrent.futures import ProcessPoolExecutor
+
     cpus = core.usable_cpus()
     t, xd, xd1, xd2 = references.make("sine").sample(rate)
     opts = PlantOptions(noise_rms=2e-9)
@@ -39,17 +51,24 @@ def _parallel(preset, cp, rate: float, repeats: int, runs_per_cpu: int = 4) -> d
                      rate, xd, xd1, xd2, opts, seed=i) for i in range(runs_per_cpu * cpus)]
     out = np.empty((len(runs), len(core.TRACE_SIGNALS), len(xd)))
     core.run_many(runs, out=out)                       # warm: pages, thread start-up
-    ratios, walls, cpu_ratio = [], [], []
-    for _ in range(max(3, repeats)):
-        t0 = time.perf_counter()
-        core.run_many(runs, out=out, threads=1)
-        t1, c1 = time.perf_counter(), time.process_time()
-        core.run_many(runs, out=out, threads=cpus)
-        t2, c2 = time.perf_counter(), time.process_time()
-        ratios.append((t1 - t0) / (t2 - t1))
-        walls.append((t1 - t0, t2 - t1))
-        cpu_ratio.append((c2 - c1) / (t2 - t1))
+    ratios, walls, cpu_ratio, proc = [], [], [], []
+    parts = [runs[i::cpus] for i in range(cpus)]
+    with ProcessPoolExecutor(cpus) as pool:
+        list(pool.map(_runs_job, [p[:1] for p in parts]))     # warm the workers
+        for _ in range(max(3, repeats)):
+            t0 = time.perf_counter()
+            core.run_many(runs, out=out, threads=1)
+            t1, c1 = time.perf_counter(), time.process_time()
+            core.run_many(runs, out=out, threads=cpus)
+            t2, c2 = time.perf_counter(), time.process_time()
+            list(pool.map(_runs_job, parts))
+            t3 = time.perf_counter()
+            ratios.append((t1 - t0) / (t2 - t1))
+            proc.append((t1 - t0) / (t3 - t2))
+            walls.append((t1 - t0, t2 - t1))
+            cpu_ratio.append((c2 - c1) / (t2 - t1))
     return {"parallel_speedup": statistics.median(ratios), "parallel_cpus": cpus,
+            "parallel_process_speedup": statistics.median(proc),
             "parallel_runs": len(runs), "parallel_rate_hz": rate,
             "parallel_one_thread_ms_per_run": statistics.median(w[0] for w in walls)
             / len(runs) * 1e3,

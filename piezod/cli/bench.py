@@ -35,7 +35,8 @@ def _show_core(r: dict) -> None:
           f"throughput (target >= 1.8 x on 2 cores; {r['parallel_runs']} runs of the sine at "
           f"{r['parallel_rate_hz']:g} Hz, {r['parallel_ms_per_run']:.1f} against "
           f"{r['parallel_one_thread_ms_per_run']:.1f} ms a run; the threads held "
-          f"{r['parallel_cpu_per_wall']:.2f} CPUs; load average "
+          f"{r['parallel_cpu_per_wall']:.2f} CPUs; as many processes: "
+          f"{r['parallel_process_speedup']:.2f} x; load average "
           f"{' '.join(f'{v:.2f}' for v in r['load_average'])})")
 
 
