@@ -70,6 +70,7 @@ def _spec(a: argparse.Namespace):
                     kind=a.kind, samples=a.samples, seed=a.seed, quantile=a.quantile,
                     chatter_weight=a.chatter_weight, saturation_weight=a.saturation_weight,
                     bounds=dict(a.bound or []), method=a.method, maxiter=a.maxiter,
+                    starts=a.starts,
                     popsize=a.popsize)
 
 
@@ -308,6 +309,9 @@ def _add_tune(sub) -> None:
                         "evolution (each generation's runs at once)")
     t.add_argument("--maxiter", type=positive(int, "--maxiter"), default=30,
                    help="de: generations; nelder-mead: 10 x this many evaluations (default 30)")
+    t.add_argument("--starts", type=positive(int, "--starts"), default=1,
+                   help="nelder-mead: runs, the first from the defaults, each next from the "
+                        "best so far with a fresh simplex (default 1)")
     t.add_argument("--popsize", type=positive(int, "--popsize"), default=6, help="de only")
     t.add_argument("--verify", type=int, nargs="?", const=16, default=0, metavar="N",
                    help="then run both gain sets on N new plants (default 16)")

@@ -97,6 +97,7 @@ class TuneSpec:
     bounds: dict[str, tuple[float, float]] = field(default_factory=dict)
     method: str = "nelder-mead"         # or "de": differential evolution
     maxiter: int = 30                   # de: generations; nelder-mead: evaluations / 10
+    starts: int = 1                     # nelder-mead: runs, each from the best so far
     popsize: int = 8
     threads: int | None = None
     base: ControllerParams | None = None    # default: the preset's gains for kind, else piezod's
@@ -166,6 +167,8 @@ def check(spec: TuneSpec) -> None:
         _fail(f"--quantile {spec.quantile:g}: in (0, 1] (1: the worst case)")
     if spec.method not in ("de", "nelder-mead"):
         _fail(f"--method {spec.method}: de or nelder-mead")
+    if spec.starts < 1:
+        _fail(f"--starts {spec.starts}: 1 or more")
     if spec.samples < 0:
         _fail(f"--samples {spec.samples}: 0 or more")
     try:
@@ -372,14 +375,20 @@ def tune(spec: TuneSpec, progress: Callable[[str], None] | None = None,
     else:
         from scipy.optimize import minimize
 
-        # a simplex of +-0.3 decades about the defaults (inside the box)
-        simplex = [x0] + [np.clip(x0 + 0.3 * np.eye(len(keys))[i] * (1 if x0[i] + 0.3 <= ub[i]
-                                                                      else -1), lb, ub)
-                          for i in range(len(keys))]
-        res = minimize(lambda x: float(f(x[:, None])[0]), x0, method="Nelder-Mead",
-                       bounds=list(zip(lb, ub)), callback=cb,
-                       options={"maxfev": 10 * spec.maxiter, "xatol": 0.005, "fatol": 1e-3,
-                                "initial_simplex": np.array(simplex)})
+        # a simplex of +-0.3 decades about the start (inside the box); each restart from
+        # the best point so far, with a fresh simplex (Nelder-Mead's own shrinks)
+        start, res = x0, None
+        for _ in range(spec.starts):
+            simplex = [start] + [np.clip(start + 0.3 * np.eye(len(keys))[i]
+                                         * (1 if start[i] + 0.3 <= ub[i] else -1), lb, ub)
+                                 for i in range(len(keys))]
+            r = minimize(lambda x: float(f(x[:, None])[0]), start, method="Nelder-Mead",
+                         bounds=list(zip(lb, ub)), callback=cb,
+                         options={"maxfev": 10 * spec.maxiter, "xatol": 0.005, "fatol": 1e-3,
+                                  "initial_simplex": np.array(simplex)})
+            if res is None or r.fun < res.fun:
+                res = r
+            start = res.x
     tuned = _gains_of(res.x, base, keys)
     d1 = evaluate(spec, [tuned], cases, refs, executor)[0]
     j0, j1 = objective(spec, d0, norm), objective(spec, d1, norm)
@@ -414,7 +423,7 @@ def describe(spec: TuneSpec) -> dict[str, Any]:
             "samples": spec.samples, "seed": spec.seed, "quantile": spec.quantile,
             "references": list(spec.references), "chatter_weight": spec.chatter_weight,
             "saturation_weight": spec.saturation_weight, "bounds": bounds(spec),
-            "method": spec.method, "maxiter": spec.maxiter, "popsize": spec.popsize}
+            "method": spec.method, "starts": spec.starts, "maxiter": spec.maxiter, "popsize": spec.popsize}
 
 
 def _case_row(c: PlantCase) -> dict[str, Any]:
