@@ -56,7 +56,7 @@ def _spec(a: argparse.Namespace):
     from piezod.params import ParamError, load_preset
 
     try:
-        preset = load_preset(a.plant)
+        preset = load_preset(a.plant or "pk4fyc2")
     except (ParamError, OSError) as exc:
         raise CliError(f"--plant {a.plant}: {exc}") from None
     rate = a.rate
@@ -186,6 +186,13 @@ def _cmd_tune(a: argparse.Namespace) -> int:
             a.sensor_delay = (src["sensor_delay_s"], "s")
         if a.actuator_delay == (0.0, "ticks"):
             a.actuator_delay = (src["actuator_delay_s"], "s")
+        if a.plant is None:
+            from piezod.params import PRESETS
+
+            if src["plant"] not in PRESETS:
+                raise CliError(f"the daemon runs the model {src['plant']!r}, not a preset: "
+                               f"give its file with --plant")
+            a.plant = src["plant"]
         if a.noise is None and src["noise"] is not None:
             a.noise = src["noise"]
         if not a.json:
@@ -277,8 +284,9 @@ def _add_tune(sub) -> None:
 
     t = sub.add_parser("tune", help="search the controller's gains over perturbed plants "
                                     "(needs scipy: the 'identify' extra)")
-    t.add_argument("--plant", default="pk4fyc2",
-                   help=f"preset ({', '.join(PRESETS)}) or a model TOML file (piezod identify's)")
+    t.add_argument("--plant", help=f"preset ({', '.join(PRESETS)}) or a model TOML file (piezod "
+                                   f"identify's); default pk4fyc2, or with --daemon the "
+                                   f"daemon's preset")
     t.add_argument("--rate", type=positive(float, "--rate"), help="loop rate, Hz (default 1000, "
                    "or the daemon's with --daemon)")
     t.add_argument("--sensor-delay", type=delay("--sensor-delay"), default=(0.0, "ticks"),

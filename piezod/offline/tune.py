@@ -28,6 +28,7 @@ scipy is imported here only (the `identify` extra).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -256,11 +257,16 @@ def _runs(spec: TuneSpec, cp: ControllerParams, cases: list[PlantCase], refs) ->
     return runs
 
 
-def _figures(spec: TuneSpec, run: core.Run, tr: core.Trace, name: str) -> dict[str, float]:
+@functools.lru_cache(maxsize=None)
+def _ref(name: str) -> references.Reference:
+    return references.make(name)
+
+
+def _figures(run: core.Run, tr: core.Trace, name: str) -> dict[str, float]:
     from piezod.loop_config import LoopConfig
 
     e = tr.x_true - tr.x_d
-    ref = references.make(name)
+    ref = _ref(name)
     # a step's du is the step's own: on a step, the command's chatter is judged from 0.2 s
     # after the last edge
     start = (int((ref.edges()[-1][0] + 0.2) * run.rate) if isinstance(ref, references.Step)
@@ -295,7 +301,7 @@ def evaluate(spec: TuneSpec, gains: list[ControllerParams], cases: list[PlantCas
     for i in range(0, len(runs), step):
         part = runs[i:i + step]
         trs = core.run_many(part, threads=spec.threads, executor=executor)
-        flat.extend(_figures(spec, r, t, names[(i + j) % len(names)])
+        flat.extend(_figures(r, t, names[(i + j) % len(names)])
                     for j, (r, t) in enumerate(zip(part, trs)))
     k = 0
     for _ in gains:
@@ -311,7 +317,7 @@ def _score(spec: TuneSpec, figs: dict[str, dict[str, float]], norm) -> float:
     j = 0.0
     for n, f in figs.items():
         j += f["true_iae"] / norm[n]["true_iae"] / len(figs)
-        if not isinstance(references.make(n), references.Step):
+        if not isinstance(_ref(n), references.Step):
             j += spec.chatter_weight * max(0.0, f["du_rms"] / norm[n]["du_rms"] - 1.0)
         j += spec.saturation_weight * f["saturated"]
         if not f["stable"]:
