@@ -48,6 +48,7 @@ def test_threads_are_bitwise_the_runs_one_by_one_into_the_callers_block():
     assert all(np.array_equal(a, _rows(t)) for a, t in zip(alone, one))
 
 
+@pytest.mark.e2e            # worker processes
 def test_a_process_pool_gives_the_same_results():
     runs = _runs(4, 1500)
     alone = [_rows(core.run_one(r)) for r in runs]
