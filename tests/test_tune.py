@@ -87,6 +87,7 @@ def _half_travel(tmp_path) -> Path:
     (["--bound", "gamma=1:2"], r"--bound gamma: not a tuned gain"),
     (["--uncertainty", "1.5"], r"--uncertainty 1.5: a fraction in \[0, 1\)"),
     (["--apply"], r"--apply sends the gains to a daemon: give --daemon too"),
+    (["--references", "sinus"], r"--references sinus: known references are ramp, "),
 ])
 def test_bad_input_exits_2_naming_the_problem(tmp_path, capsys, args, said):
     args = [a.replace("{short}", str(_half_travel(tmp_path))) for a in args]

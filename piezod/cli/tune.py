@@ -70,7 +70,7 @@ def _spec(a: argparse.Namespace):
                     kind=a.kind, samples=a.samples, seed=a.seed, quantile=a.quantile,
                     chatter_weight=a.chatter_weight, saturation_weight=a.saturation_weight,
                     bounds=dict(a.bound or []), method=a.method, maxiter=a.maxiter,
-                    starts=a.starts,
+                    starts=a.starts, references=tuple(a.references),
                     popsize=a.popsize)
 
 
@@ -146,20 +146,23 @@ def _plot(r: dict[str, Any], spec, path: str) -> None:
 
     plt = _plt()
     fig, ax = plt.subplots(1, 2, figsize=(12, 4.5), constrained_layout=True)
+    ref = "sine" if "sine" in spec.references else spec.references[0]
     for w, mk in (("default", "o"), ("tuned", "s")):
-        ax[0].plot([f["sine"]["true_iae"] for f in r[w]["figures"]], mk, label=f"{w}, sample")
+        ax[0].plot([f[ref]["true_iae"] for f in r[w]["figures"]], mk, label=f"{w}, sample")
         if r.get("verify"):
             n = len(r[w]["figures"])
             ax[0].plot(np.arange(n, n + len(r["verify"][w])),
-                       [f["sine"]["true_iae"] for f in r["verify"][w]], mk, mfc="none",
+                       [f[ref]["true_iae"] for f in r["verify"][w]], mk, mfc="none",
                        label=f"{w}, verify")
-    ax[0].set(yscale="log", xlabel="plant (0: nominal)", ylabel="true sine IAE (m s)",
-              title="the paper's sine on each plant")
+    ax[0].set(yscale="log", xlabel="plant (0: nominal)", ylabel=f"true {ref} IAE (m s)",
+              title=f"{ref} on each plant")
     ax[0].legend()
     t, xd, xd1, xd2 = references.make("sine").sample(spec.rate)
     opts = PlantOptions(noise_rms=spec.noise, sensor_delay=spec.sensor_delay,
                         actuator_delay=spec.actuator_delay)
     for w in ("default", "tuned"):
+        if "sine" not in spec.references:
+            break
         tr = core.run_one(core.Run(spec.preset.plant, spec.preset.model, r[f"{w}_params"],
                                    spec.rate, xd, xd1, xd2, opts))
         ax[1].plot(t, (tr.x_true - tr.x_d) * 1e9, lw=0.7, label=w)
@@ -307,6 +310,9 @@ def _add_tune(sub) -> None:
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--quantile", type=float, default=1.0,
                    help="of the per-plant objective over the sample (default 1: the worst case)")
+    t.add_argument("--references", nargs="+", default=["ramp", "sine", "step-1um"],
+                   metavar="REF", help="the references the objective averages (and the "
+                                       "report and --verify show); default ramp sine step-1um")
     t.add_argument("--chatter-weight", type=nonneg("a weight", ""), default=1.0)
     t.add_argument("--saturation-weight", type=nonneg("a weight", ""), default=10.0)
     t.add_argument("--bound", type=_bound, action="append", metavar="NAME=LOW:HIGH",

@@ -168,6 +168,10 @@ def check(spec: TuneSpec) -> None:
         _fail(f"--quantile {spec.quantile:g}: in (0, 1] (1: the worst case)")
     if spec.method not in ("de", "nelder-mead"):
         _fail(f"--method {spec.method}: de or nelder-mead")
+    unknown = [n for n in spec.references if n not in references.NAMES]
+    if unknown or not spec.references:
+        _fail(f"--references {' '.join(unknown)}: known references are "
+              f"{', '.join(references.NAMES)}")
     if spec.starts < 1:
         _fail(f"--starts {spec.starts}: 1 or more")
     if spec.samples < 0:
