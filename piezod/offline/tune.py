@@ -134,6 +134,9 @@ def bounds(spec: TuneSpec) -> dict[str, tuple[float, float]]:
               f"filter must stay below {FILTER_MAX_FRACTION:g} x the rate, "
               f"{FILTER_MAX_FRACTION * spec.rate:g} Hz)")
     b["filter_hz"] = (lo, min(hi, fmax))
+    if not lo < fmax:
+        _fail(f"bounds of filter_hz: {lo:g} Hz leaves no room below {fmax:g} Hz, the highest "
+              f"filter tune tries at {spec.rate:g} Hz (0.9 x {FILTER_MAX_FRACTION:g} x the rate)")
     if base.reach > 2 * math.pi * lo:
         _fail(f"bounds of filter_hz: the reaching rate {base.reach:g} 1/s needs a filter of at "
               f"least {base.reach / (2 * math.pi):.3g} Hz (reach <= 2 pi filter_hz); got "
