@@ -27,6 +27,7 @@ def test_tune_reads_the_daemon_and_applies_the_gains_unless_a_trajectory_runs(tm
         with Client(runtime_dir=rt, timeout=5.0) as c:
             c.enable()
             time.sleep(1.5)                         # a second of record at hold
+            before = c.call("get_controller")
             r = piezod_cli("tune", "--daemon", "--runtime-dir", rt, *SMALL, "--apply",
                            timeout=120, check=True)
             out = json.loads(r.stdout)
@@ -36,6 +37,8 @@ def test_tune_reads_the_daemon_and_applies_the_gains_unless_a_trajectory_runs(tm
                 s["actuator_delay"] == pytest.approx(1.26e-3 * 390)
             # measured at hold: the sensor noise (3 nm) from the record's tick-to-tick steps
             assert 1.5e-9 < out["daemon"]["noise"] < 6e-9 and s["noise"] == out["daemon"]["noise"]
+            # the tuned gains beside those the daemon ran, which --apply replaced
+            assert all(out["default"]["gains"][k] == before[k] for k in out["default"]["gains"])
             got = c.call("get_controller")
             for k, v in out["tuned"]["gains"].items():
                 assert got[k] == pytest.approx(v, rel=1e-12), k

@@ -48,7 +48,7 @@ def _from_daemon(a: argparse.Namespace) -> dict[str, Any]:
     actuator = be.get("actuator_delay_s") or cp.get("actuator_delay") or 0.0
     return {"rate": float(hello["rate_hz"]), "sensor_delay_s": float(sensor),
             "actuator_delay_s": float(actuator), "noise": noise, "plant": hello.get("plant"),
-            "kind": cp.get("kind"), "state": st.get("state")}
+            "kind": cp.get("kind"), "state": st.get("state"), "gains": cp}
 
 
 def _spec(a: argparse.Namespace):
@@ -93,6 +93,8 @@ def _print(r: dict[str, Any]) -> None:
           f"defaults' + {s['saturation_weight']:g} x share of ticks at a rail (+1000 a "
           f"limit cycle); {s['method']}, {r['evaluations']} gain sets in {r['seconds']:.1f} s")
     d, t = r["default"], r["tuned"]
+    if r.get("daemon"):
+        print("  (default: the gains the daemon runs now)")
     units = {**TUNED_KEYS, "reach": "1/s"}
     print(f"  {'gain':10s} {'default':>11s} {'tuned':>11s}")
     for k, u in units.items():
@@ -206,7 +208,16 @@ def _cmd_tune(a: argparse.Namespace) -> int:
     if a.noise is None:
         a.noise = 2e-9
     spec = _spec(a)
+    if src is not None and src["kind"] == spec.kind:
+        # beside the gains the daemon runs now (on apt the link gains), not piezod's defaults
+        import dataclasses
+
+        from piezod.params import ControllerParams
+
+        names = {f.name for f in dataclasses.fields(ControllerParams)}
+        spec.base = ControllerParams(**{k: v for k, v in src["gains"].items() if k in names})
     r = T.tune(spec, progress=None if a.json else say)
+    r["daemon"] = src
     given = _given(a.gains, r["default_params"]) if a.gains else None
     if given is not None:
         r["given_params"] = given
@@ -236,7 +247,7 @@ def _cmd_tune(a: argparse.Namespace) -> int:
         applied = _apply(a, r["tuned_params"])
     if a.json:
         out = {k: v for k, v in r.items() if not k.endswith("_params")}
-        print(json.dumps({**out, "daemon": src, "applied": applied}, default=float))
+        print(json.dumps({**out, "applied": applied}, default=float))
     else:
         _print(r)
         if a.out:
