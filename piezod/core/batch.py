@@ -71,11 +71,10 @@ def run_one(run: Run, out: np.ndarray | None = None) -> Trace:
 
 def _chunk_rows(runs: Sequence[Run]) -> list[np.ndarray]:
     """An executor's task (module level, so it pickles): the rows of each run's trace."""
-    return [_rows(run_one(r)) for r in runs]
-
-
-def _rows(t: Trace) -> np.ndarray:
-    return np.stack([getattr(t, k) for k in TRACE_SIGNALS])
+    blocks = [np.empty((len(TRACE_SIGNALS), r.ticks)) for r in runs]
+    for r, b in zip(runs, blocks):
+        run_one(r, b)
+    return blocks
 
 
 def _blocks(runs: Sequence[Run], out) -> list[np.ndarray]:
