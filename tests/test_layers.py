@@ -3,7 +3,8 @@
 Lowest first: the models (flat modules and presets) < piezod.core (the only importer of the
 compiled piezod._core) < piezod.hw < piezod.daemon.  Beside them: piezod.client imports only
 models; piezod.offline models, core and client; piezod.testing models and client (it runs the
-daemon as a subprocess); piezod.bench anything but the CLI; piezod.cli is on top.
+daemon as a subprocess); piezod.epics (the EPICS IOC, a client of the daemon) models, client
+and testing (its bench runs a daemon); piezod.bench anything but the CLI; piezod.cli is on top.
 
 Every module under piezod/ is parsed, not imported, so an import inside a function counts as
 much as one at the top.  Imports under `if TYPE_CHECKING:` load nothing and are not edges.
@@ -18,7 +19,8 @@ PKG = Path(__file__).resolve().parent.parent / "piezod"
 
 MODELS = {"units", "params", "gains", "metrics", "protocol", "paths", "records", "errors",
           "trajectory", "references", "presets", "loop_config"}
-ALL = {"models", "core", "hw", "daemon", "client", "offline", "testing", "bench", "cli"}
+ALL = {"models", "core", "hw", "daemon", "client", "offline", "testing", "epics", "bench",
+       "cli"}
 # the layers each layer may import (its own included); "_core" is the compiled core
 ALLOWED = {
     "models": {"models"},
@@ -28,6 +30,7 @@ ALLOWED = {
     "client": {"models", "client"},
     "offline": {"models", "core", "client", "offline"},
     "testing": {"models", "client", "testing"},
+    "epics": {"models", "client", "testing", "epics"},
     "bench": ALL - {"cli"},
     "cli": ALL,
     "build": set(),           # piezod/_build.py, the cffi build script

@@ -6,7 +6,7 @@ import argparse
 import sys
 from typing import Sequence
 
-from piezod.cli import bench, client, daemon, emulate, offline, service
+from piezod.cli import bench, client, daemon, emulate, epics, offline, service
 from piezod.cli._common import CliError
 from piezod.errors import PiezodError
 
@@ -17,7 +17,7 @@ _ORDER = ((offline, ("simulate", "experiments")), (daemon, ("run",)),
           (offline, ("excite", "identify", "plot", "robustness")), (daemon, ("check-config",)),
           (emulate, ("emulate",)), (daemon, ("safe-off",)),
           (client, ("status", "move", "trajectory", "record", "shutdown")), (bench, ("bench",)),
-          (service, ("systemd",)))
+          (service, ("systemd",)), (epics, ("epics-ioc",)))
 
 
 def _parser() -> argparse.ArgumentParser:
