@@ -24,6 +24,7 @@ pytestmark = pytest.mark.e2e
 
 PREFIX = "PZT:"
 MAX_SAMPLES = 5000        # the test daemon's limits.max_samples
+DAEMON_ARGS = ("--set", f"limits.max_samples={MAX_SAMPLES}")
 
 
 def _free_port() -> int:
@@ -56,8 +57,9 @@ def ioc(tmp_path_factory):
         for k, v in env.items():
             mp.setenv(k, v)
         mp.setenv("PIEZOD_TEST_HOOKS", "1")
-        daemon = start_sim_daemon(rd, "--set", f"limits.max_samples={MAX_SAMPLES}")
+        daemon = start_sim_daemon(rd, *DAEMON_ARGS)
         mp.delenv("PIEZOD_TEST_HOOKS")
+        state = {"rd": rd, "daemon": daemon, "port": port, "env": {**os.environ, **env}}
         proc = piezod_popen("epics-ioc", "--prefix", PREFIX, "--axis", f"X={rd}")
         try:
             from caproto.threading.client import Context
@@ -66,7 +68,8 @@ def ioc(tmp_path_factory):
             (val,) = ctx.get_pvs(f"{PREFIX}X", timeout=2.0)
             wait_for(lambda: proc.poll() is not None or _connected(val), 20.0, "the IOC's PVs")
             assert proc.poll() is None, proc.communicate(timeout=5)
-            yield {"rd": rd, "ctx": ctx, "proc": proc, "env": {**os.environ, **env}}
+            state.update(ctx=ctx, proc=proc)
+            yield state
         finally:
             proc.terminate()
             try:
@@ -74,7 +77,7 @@ def ioc(tmp_path_factory):
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
-            stop_daemon(daemon)
+            stop_daemon(state["daemon"])
 
 
 def _connected(pv) -> bool:
@@ -303,3 +306,34 @@ def test_state_jitter_and_a_daemon_fault_raise_an_alarm_on_the_motor(ioc):
     st = m.set(13e-6)
     st.wait(timeout=10)
     assert st.success and severity(ioc) == 0
+
+
+def _sockets(port: int) -> set[str]:
+    """The local addresses of this host's sockets on `port` (TCP and UDP, IPv4 and IPv6)."""
+    found = set()
+    for table in ("tcp", "udp", "tcp6", "udp6"):
+        try:
+            lines = Path(f"/proc/net/{table}").read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            addr, _, hexport = line.split()[1].partition(":")
+            if int(hexport, 16) == port:
+                found.add(addr if len(addr) > 8 else
+                          ".".join(str(b) for b in reversed(bytes.fromhex(addr))))
+    return found
+
+
+@pytest.mark.skipif(not Path("/proc/net/tcp").exists(), reason="reads /proc/net")
+def test_the_ioc_serves_on_loopback_only(ioc):
+    assert _sockets(ioc["port"]) == {"127.0.0.1"}
+
+
+def test_a_silent_daemon_raises_invalid_comm_and_a_restarted_one_clears_it(ioc):
+    stop_daemon(ioc["daemon"])
+    wait_for(lambda: severity(ioc) == 3 and int(read(ioc, ".RBV").metadata.status) == 9,
+             15.0, "INVALID/COMM with the daemon gone")
+    assert value(ioc, ".MSTA") & (1 << 12)                      # COMM_ERR
+    ioc["daemon"] = start_sim_daemon(ioc["rd"], *DAEMON_ARGS)
+    wait_for(lambda: severity(ioc) == 0, 15.0, "the alarm cleared once the daemon answers")
+    assert value(ioc, ":State") == "idle"

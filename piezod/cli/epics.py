@@ -34,8 +34,8 @@ def _cmd_ioc(a: argparse.Namespace) -> int:
                            "--config, give each axis its directory")
         prefix = check_prefix(a.prefix if a.prefix is not None else
                               prefix if prefix is not None else DEFAULT_PREFIX)
-        interfaces = check_interfaces(a.interfaces.split(",") if a.interfaces else
-                                      interfaces or [LOOPBACK])
+        given = [i.strip() for i in a.interfaces.split(",")] if a.interfaces else None
+        interfaces = check_interfaces(given or interfaces or [LOOPBACK])
         axes = check_axes(axes, prefix)
     except EpicsConfigError as exc:
         raise CliError(str(exc)) from None
