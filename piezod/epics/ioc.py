@@ -288,8 +288,9 @@ def axis_group(max_samples: int) -> type[PVGroup]:
                     await self.motor.write(float(st["setpoint"]), verify_value=False)
             except (DaemonError, DaemonTimeout):
                 alarm = al.COMM
-            if alarm != al.NONE and alarm != al.FAULT:
-                await self._alarm("move", alarm)
+            if alarm != al.FAULT:             # a fault shows while the daemon is in it
+                # a success clears a refusal made while it moved
+                await self._alarm("move", None if alarm == al.NONE else alarm)
             self.busy = False
             await f.done_moving_to_value.write(1, verify_value=False)
             await self._readback()

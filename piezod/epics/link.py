@@ -166,8 +166,8 @@ class DaemonLink:
                     ) -> str:
         """How trajectory `tid` ended, from the events in `q` (checked against
         trajectory_status every CHECK_S s in case an event was lost): "on_target", "done"
-        (with on_target False), "cancelled", "fault", or "timeout" at `deadline`
-        (CLOCK_MONOTONIC s)."""
+        (with on_target False), "cancelled" (also: done, but another trajectory followed it
+        before it was on target), "fault", or "timeout" at `deadline` (CLOCK_MONOTONIC s)."""
         check = 0.0
         done = False
         while True:
@@ -182,6 +182,9 @@ class DaemonLink:
                     if not on_target:
                         return "done"
                     done = True
+                    now_st = await self.client.status()
+                    if now_st.get("trajectory") or now_st.get("queued"):
+                        return "cancelled"    # another one followed: not on target after it
                 if self.status.get("state") == "fault":
                     return "fault"
                 check = now + CHECK_S
@@ -204,4 +207,4 @@ class DaemonLink:
                 if kind == "on_target" and ev.get("on_target") and on_target:
                     return "on_target"
             elif done and kind == "started":
-                check = 0.0       # another trajectory followed: trajectory_status says so
+                return "cancelled"    # another one followed (a stop): not on target after it
