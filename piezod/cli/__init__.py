@@ -6,7 +6,7 @@ import argparse
 import sys
 from typing import Sequence
 
-from piezod.cli import bench, client, control, daemon, emulate, offline, service, tune
+from piezod.cli import bench, client, control, daemon, emulate, epics, offline, service, tune
 from piezod.cli._common import CliError
 from piezod.errors import PiezodError
 
@@ -19,7 +19,8 @@ _ORDER = ((offline, ("simulate", "experiments")), (daemon, ("run",)),
           (client, ("status", "move")),
           (control, ("stop", "abort", "enable", "disable", "clear-fault")),
           (client, ("trajectory", "wait")), (control, ("controller", "monitor")),
-          (client, ("record", "shutdown")), (bench, ("bench",)), (service, ("systemd",)))
+          (client, ("record", "shutdown")), (bench, ("bench",)), (service, ("systemd",)),
+          (epics, ("epics-ioc",)))
 
 
 def _parser() -> argparse.ArgumentParser:
