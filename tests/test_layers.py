@@ -3,7 +3,9 @@
 Lowest first: the models (flat modules and presets) < piezod.core (the only importer of the
 compiled piezod._core) < piezod.hw < piezod.daemon.  Beside them: piezod.client imports only
 models; piezod.offline models, core and client; piezod.testing models and client (it runs the
-daemon as a subprocess); piezod.bench anything but the CLI; piezod.cli is on top.
+daemon as a subprocess); piezod.bluesky (the optional ophyd-async devices) models, client and
+testing (its bench starts a daemon); piezod.bench anything but the CLI; piezod.cli is on top.
+Only piezod.bluesky imports bluesky or ophyd_async (the `bluesky` extra).
 
 Every module under piezod/ is parsed, not imported, so an import inside a function counts as
 much as one at the top.  Imports under `if TYPE_CHECKING:` load nothing and are not edges.
@@ -18,7 +20,8 @@ PKG = Path(__file__).resolve().parent.parent / "piezod"
 
 MODELS = {"units", "params", "gains", "metrics", "protocol", "paths", "records", "errors",
           "trajectory", "references", "presets", "loop_config"}
-ALL = {"models", "core", "hw", "daemon", "client", "offline", "testing", "bench", "cli"}
+ALL = {"models", "core", "hw", "daemon", "client", "offline", "testing", "bluesky", "bench",
+       "cli"}
 # the layers each layer may import (its own included); "_core" is the compiled core
 ALLOWED = {
     "models": {"models"},
@@ -28,6 +31,7 @@ ALLOWED = {
     "client": {"models", "client"},
     "offline": {"models", "core", "client", "offline"},
     "testing": {"models", "client", "testing"},
+    "bluesky": {"models", "client", "testing", "bluesky"},
     "bench": ALL - {"cli"},
     "cli": ALL,
     "build": set(),           # piezod/_build.py, the cffi build script
@@ -171,3 +175,32 @@ def test_the_checker_sees_what_it_is_meant_to():
     src = ('"""Wraps piezod._core."""\nimport importlib\nfrom piezod._core import lib\n'
            'ffi = importlib.import_module("piezod._core").ffi   # piezod._core\n')
     assert [line for line, _ in core_mentions(src, "piezod.hw.probe")] == [3, 4]
+
+
+OPTIONAL = ("bluesky", "ophyd_async")      # the `bluesky` extra's packages
+
+
+def third_party_imports(source: str, name: str) -> list[tuple[int, str]]:
+    """(line, top-level package) of every import of a non-piezod package in the source."""
+    out = []
+    for node in _nodes(ast.parse(source, name)):
+        if isinstance(node, ast.Import):
+            out += [(node.lineno, a.name.split(".")[0]) for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
+            out.append((node.lineno, node.module.split(".")[0]))
+    return sorted(set(out))
+
+
+def test_only_piezod_bluesky_imports_the_bluesky_extra():
+    bad = []
+    for path in sources():
+        name = module_name(path)
+        if layer_of(name) == "bluesky":
+            continue
+        bad += [f"{path.relative_to(PKG.parent)}:{line}: imports {pkg}"
+                for line, pkg in third_party_imports(path.read_text(), name) if pkg in OPTIONAL]
+    assert not bad, "the bluesky extra is optional; only piezod/bluesky/ may import it:\n" + \
+        "\n".join(bad)
+    # the check sees an import inside a function, and not a piezod module of the same name
+    src = "def f():\n    from ophyd_async.core import Device\nfrom piezod import bluesky\n"
+    assert third_party_imports(src, "piezod.hw.x") == [(2, "ophyd_async"), (3, "piezod")]

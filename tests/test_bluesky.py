@@ -1,0 +1,369 @@
+"""piezod.bluesky (issue 20, part 1): the ophyd-async device of a piezod axis and its flyer,
+run by a real bluesky RunEngine against real daemons on the simulated plant."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import threading
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("ophyd_async", reason="the bluesky extra is not installed: "
+                    "pip install 'piezod[bluesky]'")
+pytest.importorskip("bluesky", reason="the bluesky extra is not installed: "
+                    "pip install 'piezod[bluesky]'")
+
+import bluesky.plan_stubs as bps  # noqa: E402
+import bluesky.plans as bp  # noqa: E402
+import bluesky.preprocessors as bpp  # noqa: E402
+from bluesky import RunEngine  # noqa: E402
+from bluesky.run_engine import call_in_bluesky_event_loop  # noqa: E402
+from bluesky.utils import FailedStatus  # noqa: E402
+from ophyd_async.core import init_devices  # noqa: E402
+
+from piezod.bluesky import AxisFault, MoveStopped, PiezodAxis, PiezodFlyer  # noqa: E402
+from piezod.client import Client  # noqa: E402
+from helpers import RATE, start_sim_daemon, stop_daemon, wait_for  # noqa: E402
+
+pytestmark = pytest.mark.e2e
+
+HOME = 20e-6             # m: inside the simulated plant's limits
+
+
+def _start(rd):
+    os.environ["PIEZOD_TEST_HOOKS"] = "1"          # debug_stall, for the fault test
+    try:
+        proc = start_sim_daemon(rd)
+    finally:
+        del os.environ["PIEZOD_TEST_HOOKS"]
+    with Client(runtime_dir=rd) as c:
+        c.enable()
+        wait_for(lambda: c.status()["state"] == "running", what="closed loop")
+        c.move_to(HOME, on_target=True)
+    return proc
+
+
+@pytest.fixture(scope="module")
+def daemons(tmp_path_factory):
+    rds = [tmp_path_factory.mktemp("bs-a"), tmp_path_factory.mktemp("bs-b")]
+    procs = []
+    try:
+        for rd in rds:
+            procs.append(_start(rd))
+        yield rds
+    finally:
+        for p in procs:
+            stop_daemon(p)
+
+
+@pytest.fixture(scope="module")
+def rig(daemons):
+    """A RunEngine, its documents, the two axes, a flyer of one and of both, and a Client
+    of each daemon."""
+    RE = RunEngine({}, call_returns_result=True)
+    docs: list[tuple[str, dict]] = []
+    RE.subscribe(lambda name, doc: docs.append((name, doc)))
+    with init_devices():
+        x = PiezodAxis(runtime_dir=daemons[0])
+        y = PiezodAxis(runtime_dir=daemons[1])
+        fx = PiezodFlyer(x)
+        fxy = PiezodFlyer([x, y])
+    clients = [Client(runtime_dir=rd) for rd in daemons]
+    yield type("Rig", (), dict(RE=RE, docs=docs, x=x, y=y, fx=fx, fxy=fxy, cx=clients[0],
+                               cy=clients[1], rds=daemons))
+    for c in clients:
+        c.close()
+
+
+@pytest.fixture
+def rig_(rig):
+    """The rig with its document list emptied, each axis home and on target."""
+    rig.docs.clear()
+    for c in (rig.cx, rig.cy):
+        st = c.status()
+        if st["state"] == "fault":
+            c.call("clear_fault")
+            wait_for(lambda: c.status()["state"] == "idle", what="fault cleared")
+        if c.status()["state"] != "running":
+            c.enable()
+            wait_for(lambda: c.status()["state"] == "running", what="closed loop")
+        c.move_to(HOME, on_target=True)
+    return rig
+
+
+def _events(docs, stream="primary"):
+    desc = {d["uid"] for n, d in docs if n == "descriptor" and d["name"] == stream}
+    return [d for n, d in docs if n == "event" and d["descriptor"] in desc]
+
+
+def _cause(exc: BaseException) -> BaseException:
+    """The device's own exception behind the RunEngine's FailedStatus."""
+    while isinstance(exc, FailedStatus) and exc.__cause__ is not None:
+        exc = exc.__cause__
+    return exc
+
+
+# ---------------------------------------------------------------------- describe, read
+def test_describe_gives_units_precision_and_the_daemons_limits(rig_):
+    x, hello = rig_.x, rig_.cx.hello()
+    dk = call_in_bluesky_event_loop(x.describe())
+    assert set(dk) == {"x", "x-setpoint", "x-error", "x-voltage"}
+    lim = hello["limits"]
+    assert dk["x"]["units"] == "m" and dk["x"]["precision"] == 9
+    assert dk["x"]["limits"]["control"] == {"low": lim["x_min"], "high": lim["x_max"]}
+    assert dk["x-voltage"]["units"] == "V"
+    assert x.hints == {"fields": ["x"]}
+    conf = call_in_bluesky_event_loop(x.read_configuration())
+    gains = rig_.cx.call("get_controller")
+    assert conf["x-controller"]["value"] == gains["kind"]
+    assert conf["x-kp"]["value"] == gains["kp"] and conf["x-lambda1"]["value"] == gains["lambda1"]
+    assert conf["x-rate"]["value"] == RATE and conf["x-backend"]["value"] == "sim"
+    cdk = call_in_bluesky_event_loop(x.describe_configuration())
+    assert cdk["x-lambda1"]["units"] == "1/s" and cdk["x-rate"]["units"] == "Hz"
+
+
+def test_a_read_is_the_daemons_position_now_stamped_with_its_clock(rig_):
+    x, c = rig_.x, rig_.cx
+    clock = c.hello()["clock"]
+    before = c.status()
+    r = call_in_bluesky_event_loop(x.read())
+    after = c.status()
+    t0 = clock["tick0_realtime"]
+    # stamped with daemon time mapped to the wall clock, between the two statuses asked
+    assert t0 + before["time"] <= r["x"]["timestamp"] <= t0 + after["time"]
+    assert abs(r["x"]["timestamp"] - time.time()) < 1.0
+    assert abs(r["x"]["value"] - HOME) <= before["on_target_tolerance"]
+    assert r["x-setpoint"]["value"] == pytest.approx(HOME, abs=1e-15)
+    loc = call_in_bluesky_event_loop(x.locate())
+    assert loc["setpoint"] == pytest.approx(HOME, abs=1e-15)
+    assert abs(loc["readback"] - HOME) <= before["on_target_tolerance"]
+
+
+def test_a_subscribed_readback_follows_telemetry_until_cleared(rig_):
+    x = rig_.x
+    seen: list[dict] = []
+
+    async def watch():
+        x.position.subscribe_reading(seen.append)
+        try:
+            await x.set(HOME + 1e-6)
+            wait = time.monotonic() + 2
+            while len(seen) < 12 and time.monotonic() < wait:   # ~20 blocks a second
+                await asyncio.sleep(0.02)
+        finally:
+            x.position.clear_sub(seen.append)
+        return x._feeding
+
+    feeding = call_in_bluesky_event_loop(watch())
+    assert feeding is None                       # cleared: telemetry no longer fed
+    values = [r["x"]["value"] for r in seen]
+    stamps = [r["x"]["timestamp"] for r in seen]
+    assert len(seen) >= 12 and len(set(values)) >= 5
+    assert all(b >= a for a, b in zip(stamps, stamps[1:]))
+    assert abs(values[-1] - (HOME + 1e-6)) <= rig_.cx.status()["on_target_tolerance"]
+
+
+# ---------------------------------------------------------------------- moves
+def test_mv_returns_on_target_at_the_point_with_progress_in_metres(rig_):
+    x, c = rig_.x, rig_.cx
+    target = HOME + 1.3e-6
+    updates = []
+
+    async def move():
+        st = x.set(target)
+        st.watch(lambda **kw: updates.append(kw))
+        await st
+        return c.status()         # right away: the daemon must say on target already
+
+    st = call_in_bluesky_event_loop(move())
+    assert st["on_target"] is True
+    assert st["setpoint"] == pytest.approx(target, abs=1e-15)
+    assert abs(st["position"] - target) <= st["on_target_tolerance"]
+    assert updates and all(u["unit"] == "m" and u["target"] == target for u in updates)
+    assert updates[0]["initial"] == pytest.approx(HOME, abs=st["on_target_tolerance"])
+    assert abs(updates[-1]["current"] - target) <= st["on_target_tolerance"]
+    # and through the RunEngine
+    rig_.RE(bps.mv(x, HOME))
+    st = c.status()
+    assert st["on_target"] is True and st["setpoint"] == pytest.approx(HOME, abs=1e-15)
+
+
+def test_a_target_outside_the_limits_fails_the_plan_and_moves_nothing(rig_):
+    lim = rig_.cx.hello()["limits"]
+    with pytest.raises(Exception) as ei:
+        rig_.RE(bps.mv(rig_.x, lim["x_max"] + 1e-6))
+    assert isinstance(_cause(ei.value), ValueError)
+    assert "outside the daemon's position limits" in str(_cause(ei.value))
+    with pytest.raises(Exception) as ei:
+        rig_.RE(bps.mv(rig_.x, float("nan")))
+    assert "finite" in str(_cause(ei.value))
+    assert rig_.cx.status()["setpoint"] == pytest.approx(HOME, abs=1e-15)
+
+
+def test_scan_readbacks_are_at_each_point_and_fresh_in_every_event(rig_):
+    x, c = rig_.x, rig_.cx
+    tol = c.status()["on_target_tolerance"]
+    points = np.linspace(HOME, HOME + 0.4e-6, 5)
+    rig_.RE(bp.scan([x], x, points[0], points[-1], len(points)))
+    ev = _events(rig_.docs)
+    assert len(ev) == len(points)
+    got = np.array([e["data"]["x"] for e in ev])
+    assert np.all(np.abs(got - points) <= tol), (got - points) / 1e-9
+    # not stale: each event its own position, setpoint and stamp
+    assert len(set(got.tolist())) == len(points)
+    assert np.allclose([e["data"]["x-setpoint"] for e in ev], points, rtol=0, atol=1e-15)
+    stamps = [e["timestamps"]["x"] for e in ev]
+    assert all(b > a for a, b in zip(stamps, stamps[1:]))
+
+
+def test_rel_scan_is_about_the_setpoint_and_returns_there(rig_):
+    x, c = rig_.x, rig_.cx
+    tol = c.status()["on_target_tolerance"]
+    rig_.RE(bp.rel_scan([x], x, -0.2e-6, 0.2e-6, 3))
+    got = np.array([e["data"]["x"] for e in _events(rig_.docs)])
+    assert np.all(np.abs(got - (HOME + np.array([-0.2e-6, 0.0, 0.2e-6]))) <= tol)
+    st = c.status()
+    assert st["setpoint"] == pytest.approx(HOME, abs=1e-15)     # reset_positions_wrapper
+
+
+def test_a_stop_during_a_move_fails_the_plan(rig_):
+    x, c = rig_.x, rig_.cx
+
+    def plan_stopped_by_the_plan():
+        yield from bps.abs_set(x, HOME + 10e-6, group="m")
+        yield from bps.sleep(0.1)
+        yield from bps.stop(x)
+        yield from bps.wait("m")
+
+    with pytest.raises(FailedStatus) as ei:
+        rig_.RE(plan_stopped_by_the_plan())
+    assert isinstance(_cause(ei.value), MoveStopped), repr(_cause(ei.value))
+    wait_for(lambda: not c.status()["trajectory"], 5.0, "the stop played")
+    st = c.status()
+    assert abs(st["setpoint"] - (HOME + 10e-6)) > 1e-6     # it stopped on the way
+
+    def plan_stopped_by_another_client():
+        yield from bps.abs_set(x, HOME, group="m")
+        yield from bps.sleep(0.1)
+        with Client(runtime_dir=rig_.rds[0]) as other:
+            other.stop()
+        yield from bps.wait("m")
+
+    with pytest.raises(FailedStatus) as ei:
+        rig_.RE(plan_stopped_by_another_client())
+    assert isinstance(_cause(ei.value), MoveStopped)
+    assert "cancelled on the daemon" in str(_cause(ei.value))
+
+
+def test_a_fault_of_the_daemon_fails_the_move(rig_):
+    x, c = rig_.x, rig_.cx
+    done = threading.Event()
+
+    def stall_once_moving():
+        wait_for(lambda: c.status()["trajectory"], 5.0, "the move playing")
+        c.call("debug_stall", {"seconds": 0.3})     # 300 late ticks: an overrun fault
+        done.set()
+
+    t = threading.Thread(target=stall_once_moving)
+    t.start()
+    try:
+        with pytest.raises(FailedStatus) as ei:
+            rig_.RE(bps.mv(x, HOME + 10e-6))
+    finally:
+        t.join(10)
+    assert done.is_set()
+    exc = _cause(ei.value)
+    assert isinstance(exc, AxisFault) and "faulted" in str(exc), repr(exc)
+    assert c.status()["state"] == "fault"
+
+
+# ---------------------------------------------------------------------- flying
+def _ring_rows(c: Client, tid: int) -> tuple[np.ndarray, list[str], int]:
+    snap = c.call("snapshot", {"seconds": 5.0})
+    rows = np.frombuffer(snap["data"], dtype=snap["dtype"]).reshape(snap["shape"])
+    fields = list(snap["fields"])
+    mine = np.flatnonzero(rows[:, fields.index("traj")] == tid)
+    return rows[mine], fields, int(snap["seq"]) + mine
+
+
+def _wave(n: int, x0: float, amp: float) -> np.ndarray:
+    t = np.arange(n) / RATE
+    return x0 + amp * (1 - np.cos(2 * np.pi * t / (n / RATE))) / 2     # at rest at both ends
+
+
+def test_a_fly_plan_collects_every_tick_as_the_daemon_recorded_it(rig_):
+    x, fx, c = rig_.x, rig_.fx, rig_.cx
+    pos = _wave(400, HOME + 0.5e-6, 1e-6)
+
+    def plan():
+        yield from bps.prepare(fx, pos, wait=True)
+        yield from bp.fly([fx])
+
+    rig_.RE(plan())
+    pages = [d for n, d in rig_.docs if n == "event_page"]
+    assert len(pages) == 1
+    data = {k: np.array(v) for k, v in pages[0]["data"].items()}
+    assert len(data["x"]) == len(pos)
+    assert np.all(np.diff(data["x-tick"]) == 1)                        # gap-free
+    assert np.array_equal(data["x-setpoint"], pos)                     # the samples asked
+    tid = fx._flights[0].id
+    rows, fields, seqs = _ring_rows(c, tid)
+    skip = len(rows) - len(pos)                                        # the approach
+    assert skip >= 0
+    for key, field in (("x", "x"), ("x-setpoint", "x_d"), ("x-error", "e"), ("x-voltage", "u")):
+        assert np.array_equal(data[key], rows[skip:, fields.index(field)]), key
+    assert np.array_equal(data["x-tick"], seqs[skip:])
+    t0 = c.hello()["clock"]["tick0_realtime"]
+    assert np.allclose(pages[0]["timestamps"]["x"], t0 + rows[skip:, fields.index("t")],
+                       rtol=0, atol=1e-6)
+
+
+def test_two_axes_fly_from_one_start_instant(rig_):
+    fxy, cx, cy = rig_.fxy, rig_.cx, rig_.cy
+    n = 300
+    rig_.RE(bps.prepare(fxy, [_wave(n, HOME, 1e-6), _wave(n, HOME + 1e-6, -0.5e-6)],
+                        wait=True))
+    rig_.RE(bp.fly([fxy]))
+    page = [d for n_, d in rig_.docs if n_ == "event_page"][0]
+    assert len(page["data"]["x"]) == len(page["data"]["y"]) == n
+    firsts = []
+    for c, f in zip((cx, cy), fxy._flights):
+        rows, fields, _ = _ring_rows(c, f.id)
+        skip = len(rows) - n
+        firsts.append(c.hello()["clock"]["tick0_monotonic"] + rows[skip, fields.index("t")])
+    assert abs(firsts[0] - firsts[1]) <= 1.0 / RATE + 1e-9      # within one period
+
+
+def test_a_stopped_flight_fails_complete(rig_):
+    fx, c = rig_.fx, rig_.cx
+
+    @bpp.run_decorator()
+    def plan():
+        yield from bps.prepare(fx, _wave(3000, HOME, 2e-6), wait=True)
+        yield from bps.kickoff(fx, wait=True)
+        yield from bps.complete(fx, wait=False, group="c")
+        yield from bps.sleep(0.3)
+        c.call("abort")
+        yield from bps.wait("c")
+
+    with pytest.raises(Exception) as ei:
+        rig_.RE(plan())
+    assert isinstance(_cause(ei.value), MoveStopped), repr(_cause(ei.value))
+
+
+@pytest.mark.parametrize("bad, what", [
+    (np.array([HOME, np.nan, HOME]), "not finite"),
+    (np.full((2, 5), HOME), "2 position arrays for 1 axes"),
+    ([np.full((2, 2), HOME)], "1-D"),
+    (np.array([HOME]), "at least 2 samples"),
+    (np.array([HOME, 1.0]), "outside the daemon's limits"),
+])
+def test_bad_positions_are_refused_before_anything_is_sent(rig_, bad, what):
+    with pytest.raises(Exception) as ei:
+        rig_.RE(bps.prepare(rig_.fx, bad, wait=True))
+    exc = _cause(ei.value)
+    assert isinstance(exc, ValueError) and what in str(exc), repr(exc)
+
