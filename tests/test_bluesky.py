@@ -319,6 +319,12 @@ def test_a_fly_plan_collects_every_tick_as_the_daemon_recorded_it(rig_):
     t0 = c.hello()["clock"]["tick0_realtime"]
     assert np.allclose(pages[0]["timestamps"]["x"], t0 + rows[skip:, fields.index("t")],
                        rtol=0, atol=1e-6)
+    # rows lost in transit are refilled from the ring: the same rows
+    f = fx._flights[0]
+    f.rows, f.seqs, f.gaps = [f.rows[0][:10]], [f.seqs[0][:10]], 1
+    call_in_bluesky_event_loop(fx._from_ring(f))
+    again = fx.rows()["x"]
+    assert np.array_equal(again["x"], data["x"]) and np.array_equal(again["seq"], data["x-tick"])
 
 
 def test_two_axes_fly_from_one_start_instant(rig_):
