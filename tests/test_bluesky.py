@@ -373,3 +373,54 @@ def test_bad_positions_are_refused_before_anything_is_sent(rig_, bad, what):
     exc = _cause(ei.value)
     assert isinstance(exc, ValueError) and what in str(exc), repr(exc)
 
+
+# ---------------------------------------------------------------------- the docs
+def test_the_docs_example_runs(rig_):
+    """docs/bluesky.md's example, run as it is written (in a fresh interpreter) against the
+    first daemon, prints what the doc says it does."""
+    import re
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parent.parent / "docs" / "bluesky.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", doc, re.S)
+    assert len(blocks) == 1, "docs/bluesky.md should hold one python example"
+    r = subprocess.run([sys.executable, "-c", blocks[0]], capture_output=True, text=True,
+                       timeout=60, env={**os.environ, "PZ_DIR": str(rig_.rds[0])})
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    m = re.match(r"on target: True at (\S+) m$", lines[0])
+    assert m and abs(float(m.group(1)) - 20e-6) <= rig_.cx.status()["on_target_tolerance"]
+    assert sum(line.startswith("x = ") for line in lines) == 5
+    assert re.match(r"500 rows, gap-free: True max \|e\|: ", lines[-1]), lines[-1]
+
+
+# ---------------------------------------------------------------------- bad input
+GOOD_HELLO = {"protocol": 1, "units": {"position": "m"}, "rate_hz": 1000.0,
+              "limits": {"x_min": 5e-7, "x_max": 3.75e-5}, "clock": {"tick0_realtime": 1.0}}
+
+
+@pytest.mark.parametrize("change, what", [
+    ({"protocol": 2}, "protocol 1"),
+    ({"units": {"position": "um"}}, "not m"),
+    ({"limits": {"x_min": 1e-5, "x_max": 1e-6}}, "position limits"),
+    ({"limits": {"x_min": float("nan"), "x_max": 1e-6}}, "position limits"),
+    ({"rate_hz": 0}, "rate_hz"),
+    ({"clock": None}, "no clock"),
+])
+def test_a_hello_that_is_not_a_piezod_axis_is_refused_by_name(change, what):
+    with pytest.raises(ConnectionError, match=what):
+        PiezodAxis._check_hello({**GOOD_HELLO, **change}, "ipc://somewhere")
+    PiezodAxis._check_hello(GOOD_HELLO, "ipc://somewhere")
+
+
+def test_bad_device_arguments_are_refused_by_name():
+    with pytest.raises(ValueError, match="move_timeout"):
+        PiezodAxis(runtime_dir="/nonexistent", move_timeout=0)
+    with pytest.raises(ValueError, match="lead"):
+        PiezodFlyer(PiezodAxis(runtime_dir="/nonexistent"), lead=0.01)
+    with pytest.raises(ValueError, match="PiezodAxis"):
+        PiezodFlyer([])
+    with pytest.raises(Exception, match="not connected"):
+        PiezodAxis(runtime_dir="/nonexistent").client

@@ -53,9 +53,9 @@ class _DaemonConnector(DeviceConnector):
         await super().connect_real(device, timeout, force_reconnect)
 
 
-def _number(value: Any, what: str) -> float:
+def _number(value: Any, what: str, unit: str = "metres") -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ValueError(f"{what} must be a finite number of metres, got {value!r}")
+        raise ValueError(f"{what} must be a finite number of {unit}, got {value!r}")
     return float(value)
 
 
@@ -166,11 +166,14 @@ class PiezodAxis(StandardReadable):
     @property
     def limits(self) -> tuple[float, float]:
         """The daemon's position limits (x_min, x_max), m."""
+        self.client                         # ClientError unless connected
         lim = self.hello_info["limits"]
         return float(lim["x_min"]), float(lim["x_max"])
 
     @property
     def rate_hz(self) -> float:
+        """The daemon's loop rate, Hz."""
+        self.client
         return float(self.hello_info["rate_hz"])
 
     def wall_clock(self, t: float) -> float:
@@ -253,7 +256,9 @@ class PiezodAxis(StandardReadable):
                     ) -> AsyncGenerator[WatcherUpdate[float], None]:
         await self.check_value(value)
         x = float(value)
-        wait = self.move_timeout if timeout is None else _number(timeout, "timeout")
+        wait = self.move_timeout if timeout is None else _number(timeout, "timeout", "seconds")
+        if wait <= 0:
+            raise ValueError(f"timeout must be a positive number of seconds, got {timeout!r}")
         c = self.client
         initial = float((await self._status())["position"])
         self._moves += 1
