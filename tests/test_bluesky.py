@@ -424,3 +424,17 @@ def test_bad_device_arguments_are_refused_by_name():
         PiezodFlyer([])
     with pytest.raises(Exception, match="not connected"):
         PiezodAxis(runtime_dir="/nonexistent").client
+
+
+@pytest.mark.parametrize("args, what", [
+    (["--moves", "0"], "--moves must be at least 1"),
+    (["--points", "1"], "--points must be at least 2"),
+    (["--step", "1e-3"], "--step must be in"),
+    (["--rate", "-5"], "--rate must be a positive"),
+])
+def test_the_bench_names_a_bad_argument(args, what, capsys):
+    from piezod.bluesky.bench import main
+
+    with pytest.raises(SystemExit) as ei:
+        main(args)
+    assert ei.value.code == 2 and what in capsys.readouterr().err
