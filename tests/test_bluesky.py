@@ -232,9 +232,16 @@ def test_rel_scan_is_about_the_setpoint_and_returns_there(rig_):
 def test_a_stop_during_a_move_fails_the_plan(rig_):
     x, c = rig_.x, rig_.cx
 
+    def playing():
+        """Until the daemon plays the move (a deadline, not a guess at its timing)."""
+        deadline = time.monotonic() + 5
+        while not c.status()["trajectory"]:
+            assert time.monotonic() < deadline, "the move did not start"
+            yield from bps.sleep(0.005)
+
     def plan_stopped_by_the_plan():
         yield from bps.abs_set(x, HOME + 10e-6, group="m")
-        yield from bps.sleep(0.1)
+        yield from playing()
         yield from bps.stop(x)
         yield from bps.wait("m")
 
@@ -247,7 +254,7 @@ def test_a_stop_during_a_move_fails_the_plan(rig_):
 
     def plan_stopped_by_another_client():
         yield from bps.abs_set(x, HOME, group="m")
-        yield from bps.sleep(0.1)
+        yield from playing()
         with Client(runtime_dir=rig_.rds[0]) as other:
             other.stop()
         yield from bps.wait("m")
