@@ -191,6 +191,18 @@ def test_mv_returns_on_target_at_the_point_with_progress_in_metres(rig_):
     assert st["on_target"] is True and st["setpoint"] == pytest.approx(HOME, abs=1e-15)
 
 
+def test_a_move_not_on_target_in_time_fails_with_a_timeout(rig_):
+    from piezod.client import DaemonTimeout
+
+    # 1 us past its planned duration: it starts 20 ms after the request and settles 10 ms
+    with pytest.raises(FailedStatus) as ei:
+        rig_.RE(bps.abs_set(rig_.x, HOME + 1e-6, timeout=1e-6, wait=True))
+    assert isinstance(_cause(ei.value), DaemonTimeout), repr(_cause(ei.value))
+    with pytest.raises(FailedStatus) as ei:
+        rig_.RE(bps.abs_set(rig_.x, HOME, timeout=-1, wait=True))
+    assert "timeout must be a positive number of seconds" in str(_cause(ei.value))
+
+
 def test_a_target_outside_the_limits_fails_the_plan_and_moves_nothing(rig_):
     lim = rig_.cx.hello()["limits"]
     with pytest.raises(Exception) as ei:
