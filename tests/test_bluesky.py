@@ -33,17 +33,25 @@ pytestmark = pytest.mark.e2e
 HOME = 20e-6             # m: inside the simulated plant's limits
 
 
+# consecutive late ticks that fault: 200, not 50, so that a busy machine (a shared VM) does
+# not fault the loop under these tests; debug_stall's 0.5 s (500 ticks) still does
+OVERRUN_LIMIT = 200
+STALL = 0.5              # s
+
+
 def _start(rd):
     os.environ["PIEZOD_TEST_HOOKS"] = "1"          # debug_stall, for the fault test
     try:
-        proc = start_sim_daemon(rd)
+        return start_sim_daemon(rd, "--set", f"safety.overrun_limit={OVERRUN_LIMIT}")
     finally:
         del os.environ["PIEZOD_TEST_HOOKS"]
+
+
+def _ready(rd):
     with Client(runtime_dir=rd) as c:
         c.enable()
         wait_for(lambda: c.status()["state"] == "running", what="closed loop")
         c.move_to(HOME, on_target=True)
-    return proc
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +60,8 @@ def daemons(tmp_path_factory):
     procs = []
     try:
         for rd in rds:
-            procs.append(_start(rd))
+            procs.append(_start(rd))        # kept first: stopped whatever fails next
+            _ready(rd)
         yield rds
     finally:
         for p in procs:
@@ -97,6 +106,12 @@ def rig_(rig):
 def _events(docs, stream="primary"):
     desc = {d["uid"] for n, d in docs if n == "descriptor" and d["name"] == stream}
     return [d for n, d in docs if n == "event" and d["descriptor"] in desc]
+
+
+def _quiet(c: Client) -> bool:
+    """Nothing playing or queued on the daemon (by one status)."""
+    st = c.status()
+    return not (st["trajectory"] or st["queued"])
 
 
 def _cause(exc: BaseException) -> BaseException:
@@ -260,12 +275,14 @@ def test_a_stop_during_a_move_fails_the_plan(rig_):
     with pytest.raises(FailedStatus) as ei:
         rig_.RE(plan_stopped_by_the_plan())
     assert isinstance(_cause(ei.value), MoveStopped), repr(_cause(ei.value))
-    wait_for(lambda: not c.status()["trajectory"], 5.0, "the stop played")
+    # quiet: nothing playing or queued (the RunEngine's own stop at the run's end queues
+    # one), so the next trajectory seen playing is the next plan's move
+    wait_for(lambda: _quiet(c), 5.0, "the stops played")
     st = c.status()
     assert abs(st["setpoint"] - (HOME + 10e-6)) > 1e-6     # it stopped on the way
 
-    def plan_stopped_by_another_client():
-        yield from bps.abs_set(x, HOME, group="m")
+    def plan_stopped_by_another_client():       # a move of more than 1 um: > 0.3 s
+        yield from bps.abs_set(x, HOME + 10e-6, group="m")
         yield from playing()
         with Client(runtime_dir=rig_.rds[0]) as other:
             other.stop()
@@ -277,13 +294,31 @@ def test_a_stop_during_a_move_fails_the_plan(rig_):
     assert "cancelled on the daemon" in str(_cause(ei.value))
 
 
+def test_a_stop_right_after_set_fails_it_before_anything_moves(rig_):
+    x, c = rig_.x, rig_.cx
+
+    async def set_then_stop():
+        st = x.set(HOME + 5e-6)
+        await x.stop()                     # before the move was sent
+        try:
+            await st
+        except MoveStopped as exc:
+            return exc
+        return None
+
+    exc = call_in_bluesky_event_loop(set_then_stop())
+    assert isinstance(exc, MoveStopped) and "before it was sent" in str(exc), repr(exc)
+    wait_for(lambda: _quiet(c), 5.0, "quiet")
+    assert abs(c.status()["setpoint"] - HOME) < 1e-9      # it never went
+
+
 def test_a_fault_of_the_daemon_fails_the_move(rig_):
     x, c = rig_.x, rig_.cx
     done = threading.Event()
 
     def stall_once_moving():
         wait_for(lambda: c.status()["trajectory"], 5.0, "the move playing")
-        c.call("debug_stall", {"seconds": 0.3})     # 300 late ticks: an overrun fault
+        c.call("debug_stall", {"seconds": STALL})   # 500 late ticks: an overrun fault
         done.set()
 
     t = threading.Thread(target=stall_once_moving)
@@ -391,6 +426,17 @@ def test_bad_positions_are_refused_before_anything_is_sent(rig_, bad, what):
         rig_.RE(bps.prepare(rig_.fx, bad, wait=True))
     exc = _cause(ei.value)
     assert isinstance(exc, ValueError) and what in str(exc), repr(exc)
+
+
+def test_positions_the_daemon_refuses_fail_prepare_with_its_error(rig_):
+    from piezod.client import DaemonError
+    from piezod.protocol import Code
+
+    jump = np.array([HOME, HOME, HOME + 5e-6, HOME + 5e-6])   # 5 um in a tick: past v_max
+    with pytest.raises(FailedStatus) as ei:
+        rig_.RE(bps.prepare(rig_.fx, jump, wait=True))
+    exc = _cause(ei.value)
+    assert isinstance(exc, DaemonError) and exc.code == Code.LIMIT, repr(exc)
 
 
 # ---------------------------------------------------------------------- the docs

@@ -76,7 +76,7 @@ class PiezodAxis(StandardReadable):
         self.hello_info: dict[str, Any] = {}
         self._clock: dict[str, Any] | None = None
         self._moves = 0                     # set()s in progress
-        self._stop_asked = False
+        self._stops = 0                     # stop()s asked so far
         self._status = Fetch(self._fetch_status)
         self._config = Fetch(self._fetch_config)
 
@@ -250,10 +250,18 @@ class PiezodAxis(StandardReadable):
     def set(self, value: float, timeout: float | None = None) -> WatchableAsyncStatus[float]:
         """Move to `value` (m); done when the daemon says the axis is on target after the
         move.  `timeout` (s, on top of the move's duration; default move_timeout)."""
-        return WatchableAsyncStatus(self._move(value, timeout), name=self.name)
+        self._moves += 1                    # at once: a stop() from now on stops it
+        status = WatchableAsyncStatus(self._move(value, timeout, self._stops), name=self.name)
+        status.add_callback(self._one_move_less)
+        return status
 
-    async def _move(self, value: float, timeout: float | None
+    def _one_move_less(self, _status: Any) -> None:
+        self._moves -= 1
+
+    async def _move(self, value: float, timeout: float | None, stops: int
                     ) -> AsyncGenerator[WatcherUpdate[float], None]:
+        """The move; `stops` is the count of stop()s when it was asked (one asked since
+        fails it, even before anything was sent)."""
         await self.check_value(value)
         x = float(value)
         wait = self.move_timeout if timeout is None else _number(timeout, "timeout", "seconds")
@@ -261,8 +269,9 @@ class PiezodAxis(StandardReadable):
             raise ValueError(f"timeout must be a positive number of seconds, got {timeout!r}")
         c = self.client
         initial = float((await self._status())["position"])
-        self._moves += 1
-        self._stop_asked = False
+        if self._stops != stops:
+            raise MoveStopped(f"{self.name or 'axis'}: the move to {x!r} m was stopped by "
+                              f"stop() before it was sent")
         sub = _Telemetry(c)
         move = asyncio.ensure_future(c.move_to(x, on_target=True, timeout=wait))
         try:
@@ -275,15 +284,17 @@ class PiezodAxis(StandardReadable):
             try:
                 move.result()
             except NotOnTarget as exc:
-                raise await self._why_not(x, exc) from exc
+                raise await self._why_not(x, exc, self._stops != stops) from exc
             except DaemonError as exc:
                 if exc.code == Code.FAULT:
-                    raise await self._why_not(x, exc) from exc
+                    raise await self._why_not(x, exc, self._stops != stops) from exc
                 raise
+            if self._stops != stops:        # asked while the move was on its way: it failed
+                raise MoveStopped(f"{self.name or 'axis'}: stop() was asked during the move to "
+                                  f"{x!r} m")
             st = await self._status()      # the readbacks are those of now, after the move
             yield self._update(float(st["position"]), initial, x)
         finally:
-            self._moves -= 1
             if not move.done():
                 move.cancel()
             sub.close()
@@ -294,7 +305,7 @@ class PiezodAxis(StandardReadable):
         return WatcherUpdate(current=current, initial=initial, target=target, name=self.name,
                              unit="m", precision=PRECISION, fraction=frac)
 
-    async def _why_not(self, x: float, exc: Exception) -> Exception:
+    async def _why_not(self, x: float, exc: Exception, stopped: bool) -> Exception:
         """Why a move to x (m) will not end on target: AxisFault or MoveStopped."""
         who = self.name or "axis"
         try:
@@ -304,7 +315,7 @@ class PiezodAxis(StandardReadable):
         if st.get("state") == "fault":
             return AxisFault(f"{who}: the daemon's loop faulted ({st.get('fault')}) during the "
                              f"move to {x!r} m; clear_fault, then enable_output")
-        why = "stopped by stop()" if self._stop_asked else "cancelled on the daemon"
+        why = "stopped by stop()" if stopped else "cancelled on the daemon"
         return MoveStopped(f"{who}: the move to {x!r} m was {why} before it was on target "
                            f"({exc})")
 
@@ -313,7 +324,7 @@ class PiezodAxis(StandardReadable):
         (hold the setpoint now).  A set() in progress fails (MoveStopped) either way: the
         axis is not where it was asked to go.  Nothing is sent when nothing moves."""
         c = self.client
-        self._stop_asked = True
+        self._stops += 1
         if not self._moves:
             st = await c.status()
             if not (st.get("trajectory") or st.get("queued")):
