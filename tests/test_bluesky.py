@@ -349,7 +349,7 @@ def _wave(n: int, x0: float, amp: float) -> np.ndarray:
 
 
 def test_a_fly_plan_collects_every_tick_as_the_daemon_recorded_it(rig_):
-    x, fx, c = rig_.x, rig_.fx, rig_.cx
+    fx, c = rig_.fx, rig_.cx
     pos = _wave(400, HOME + 0.5e-6, 1e-6)
 
     def plan():
