@@ -97,7 +97,11 @@ def test_paper_sine_and_ramp_track_over_the_apt_links(rig, tmp_path):
         assert true_iae < 3e-6 and true_max < 1e-6, (name, true_iae, true_max)
     st = c.status()
     b = st["backend"]
-    assert st["state"] == "running" and b["connected"] and b["output_enabled"]
+    assert st["state"] == "running" and b["connected"] and b["output_enabled"], (
+        st["state"], st["fault"], {k: b.get(k) for k in ("connected", "output_enabled",
+                                                         "error", "io_errors", "last_io_error",
+                                                         "no_reply", "reconnects")},
+        st["timing"]["misses"])
     # a reading a tick and at most a write a tick, counted over the whole run: the last
     # second's rates (sensor_hz, actuator_hz) swing by 3-20 % with this VM's stalls (256.9
     # and 205 Hz seen at 250 Hz in clean-clone CI runs); a write is skipped when it is late

@@ -207,7 +207,9 @@ class Client:
         """A named reference (with its parameters) or sampled positions x (m) at the loop
         rate, optionally with x' (m/s) and x'' (m/s^2)."""
         p, frames = load_request(name, x, v, a, params)
-        return self.call("load_trajectory", p, frames=frames, timeout=max(self.timeout, 30.0))
+        # an upload's frames may take long to send and check: a longer wait for those
+        return self.call("load_trajectory", p, frames=frames,
+                         timeout=max(self.timeout, 30.0) if frames else None)
 
     def run_trajectory(self, name: str | None = None, x: np.ndarray | None = None,
                        approach: bool = True, timeout: float = 60.0,

@@ -119,7 +119,7 @@ class AsyncClient:
         """As Client.load_trajectory: a named reference, or positions x (m) at the loop rate."""
         p, frames = load_request(name, x, v, a, params)
         return await self.call("load_trajectory", p, frames=frames,
-                               timeout=max(self.timeout, 30.0))
+                               timeout=max(self.timeout, 30.0) if frames else None)
 
     async def start_trajectory(self, tid: int, wait: bool = False, on_target: bool = False,
                                timeout: float = 30.0, **params: Any) -> dict[str, Any]:
