@@ -233,3 +233,17 @@ def test_safe_off_ramps_to_the_configured_safe_voltage_and_holds_it_there(tmp_pa
         kpz.link.close()
     finally:
         emu.close()
+
+
+def test_output_cut_off_by_its_reader_ends_quietly_with_141():
+    """`piezod ... | head -1`: a closed pipe is no error to report (it was one line and exit
+    2, "[Errno 32] Broken pipe")."""
+    import subprocess
+
+    from piezod.testing.daemon import piezod_command
+
+    p = subprocess.Popen(piezod_command("systemd", "show", "piezod.service"),
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    p.stdout.close()                          # the reader is gone before anything is written
+    err = p.stderr.read()
+    assert p.wait(timeout=60) == 141 and err == b""

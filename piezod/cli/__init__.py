@@ -48,13 +48,19 @@ def _report(exc: PiezodError) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one command; its exit status.  An error piezod raises on purpose (PiezodError) is
     one line and status 2, as is an OSError (a file or device named on the command line that
-    cannot be opened); any other exception is a bug and keeps its traceback."""
+    cannot be opened); output cut off by its reader (a closed pipe) is status 141, without a
+    message; any other exception is a bug and keeps its traceback."""
     a = _parser().parse_args(list(sys.argv[1:] if argv is None else argv))
     try:
         return a.func(a)
     except PiezodError as exc:
         _report(exc)
         return 2
+    except BrokenPipeError:           # stdout's reader stopped reading (`| head`): quietly
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141                    # as a shell reports a process ended by SIGPIPE
     except OSError as exc:            # a path or device named on the command line
         print(f"piezod: error: {exc}", file=sys.stderr)
         return 2
