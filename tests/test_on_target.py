@@ -143,7 +143,8 @@ def test_the_cli_moves_and_waits_on_target(daemon):
     r = piezod_cli("wait", "--on-target", *rd, check=True)          # nothing plays
     got = re.fullmatch(r"on target at (\d+\.\d+) um\n", r.stdout)
     assert got and abs(float(got[1]) - 19.5) <= 0.03 + 1e-4, r.stdout
-    r = piezod_cli("trajectory", "ramp", "--settle", "5 ms", *rd, check=True)
+    r = piezod_cli("trajectory", "sine", "-p", "freq=1 Hz", "-p", "cycles=1", "-p",
+                   "amplitude=2 um", "-p", "offset=20 um", "--settle", "5 ms", *rd, check=True)
     tid = int(r.stdout.split()[1])
     r = piezod_cli("wait", "--on-target", *rd, check=True)
     assert r.stdout.strip() == f"trajectory {tid} done, on target"
