@@ -108,9 +108,9 @@ def bench_core(repeats: int = 7, plant: str = "pk4fyc2", rate: float = 10000.0,
         p = core.Plant(preset.plant, o, rate, x0=float(xd[0]), seed=1)
         core.run_open_loop(p, u_applied, out=open_out)
 
-    def batch(out: np.ndarray | None = trace_out, isa: str = "auto") -> None:
+    def batch(out: np.ndarray | None = trace_out, isa: str = "auto", gains=cp) -> None:
         p = core.Plant(preset.plant, opts, rate, x0=float(xd[0]), seed=1)
-        c = core.Controller(cp, preset.model, rate, float(xd[0]), p.u0)
+        c = core.Controller(gains, preset.model, rate, float(xd[0]), p.u0)
         core.run_closed_loop(p, c, xd, xd1, xd2, out=out, isa=isa)
 
     m = min(python_steps, n)
@@ -126,6 +126,8 @@ def bench_core(repeats: int = 7, plant: str = "pk4fyc2", rate: float = 10000.0,
     b_s = _median_time(batch, repeats)
     bf_s = _median_time(lambda: batch(None), repeats)
     bb_s = _median_time(lambda: batch(isa="baseline"), repeats)
+    law = cp.with_(hysteresis_mode="law")    # the paper's h: no inverse of the reference
+    bl_s = _median_time(lambda: batch(gains=law), repeats)
     pl_s = _median_time(plant_only, repeats)
     pq_s = _median_time(lambda: plant_only(PlantOptions()), repeats)   # without sensor noise
     p_s = _median_time(py_steps, max(3, repeats // 2))
@@ -145,6 +147,8 @@ def bench_core(repeats: int = 7, plant: str = "pk4fyc2", rate: float = 10000.0,
         "plant_noiseless_ns_per_tick": pq_s / n * 1e9,
         "realtime_factor": (n / rate) / b_s,
         "baseline_realtime_factor": (n / rate) / bb_s,
+        "batch_law_ns_per_tick": bl_s / n * 1e9,
+        "law_realtime_factor": (n / rate) / bl_s,
         "rate_hz": rate,
         "ticks": n,
         "repeats": repeats,

@@ -25,6 +25,9 @@ def _show_core(r: dict) -> None:
           f"the {r['batch_isa']} build")
     print(f"  the baseline build    {r['batch_baseline_ns_per_tick']:8.1f} ns/tick, "
           f"{r['baseline_realtime_factor']:.0f} x (what a CPU without AVX2 and FMA runs)")
+    print(f"  hysteresis_mode law   {r['batch_law_ns_per_tick']:8.1f} ns/tick, "
+          f"{r['law_realtime_factor']:.0f} x (the paper's h; the default, reference, also "
+          f"inverts the model along the reference each tick)")
     print(f"  of which the plant    {r['plant_ns_per_tick']:8.1f} ns/tick (with its sensor noise; "
           f"the same voltages open loop)")
     print(f"  the plant without noise {r['plant_noiseless_ns_per_tick']:6.1f} ns/tick (so the "
