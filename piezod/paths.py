@@ -5,7 +5,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-__all__ = ["default_runtime_dir", "default_recording_dir", "recording_dir", "endpoints"]
+__all__ = ["default_runtime_dir", "default_recording_dir", "recording_dir", "endpoints",
+           "sync_dir"]
 
 
 def default_runtime_dir() -> Path:
@@ -40,3 +41,17 @@ def recording_dir(value: str) -> Path:
 def endpoints(runtime_dir: Path) -> tuple[str, str]:
     """The command and telemetry endpoints of the daemon that owns `runtime_dir`."""
     return f"ipc://{runtime_dir}/command.sock", f"ipc://{runtime_dir}/telemetry.sock"
+
+
+def sync_dir(directory: Path) -> None:
+    """fsync the directory, so that the rename itself survives a crash (best effort)."""
+    try:
+        fd = os.open(directory, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from piezod.errors import PiezodError
+from piezod.paths import sync_dir
 
 __all__ = ["RecordError", "record_target", "save_npz"]
 
@@ -75,19 +76,5 @@ def save_npz(path: Path, **arrays: Any) -> Path:
         if isinstance(exc, OSError):
             raise RecordError(path, "write", exc.errno or errno.EIO, exc.strerror) from None
         raise
-    _sync_dir(path.parent)
+    sync_dir(path.parent)
     return path
-
-
-def _sync_dir(directory: Path) -> None:
-    """fsync the directory, so that the rename itself survives a crash (best effort)."""
-    try:
-        fd = os.open(directory, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)

@@ -41,6 +41,7 @@ import numpy as np
 
 from piezod import __version__
 from piezod.protocol import Code, ProtocolError
+from piezod.paths import sync_dir
 from piezod.records import (FIELD_NAMES, FIELD_UNITS, H5_FORMAT, H5_SUFFIX, H5_VERSION,
                             NAME_RULE, NO_H5PY, PART_SUFFIX, valid_name)
 
@@ -294,16 +295,7 @@ class _Writer(threading.Thread):
                 raise RuntimeError(f"{final} appeared while recording: the recording is "
                                    f"left as {part}") from None
             os.rename(part, final)
-        try:
-            fd = os.open(final.parent, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
-        except OSError:
-            return
-        try:
-            os.fsync(fd)
-        except OSError:
-            pass
-        finally:
-            os.close(fd)
+        sync_dir(final.parent)
 
 
 def _model_info(d: Daemon) -> dict[str, Any]:
