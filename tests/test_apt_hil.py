@@ -54,10 +54,14 @@ def rig(tmp_path):
         emu.close()
 
 
+ON = 0.5e-6             # m: on target here (a loose tolerance: the loop at 250 Hz, noise)
+
+
 def hold_at(c, x):
-    """Output enabled, moved to x (m) and holding there."""
+    """Output enabled, moved to x (m) and holding there: on target within ON, not merely the
+    setpoint there (the stage may still lag it by a micrometre after a long move)."""
     c.enable()
-    c.move_to(x, wait=True)
+    c.move_to(x, on_target=True, tolerance=ON, timeout=10.0)
 
 
 def fault_within(c, timeout, what):
@@ -318,5 +322,6 @@ def test_replies_later_than_the_timeout_are_a_stale_fault(rig):
     assert "stale sensor" in st["fault"]
     emu.inject("delay", "ksg", 0)
     s0 = c.status()["backend"]["samples"]
-    wait_for(lambda: c.status()["backend"]["samples"] > s0 + 50, 5.0, "samples again")
+    # 1.2 s of samples again: the replies the delay held back (0.5 s of them) are through
+    wait_for(lambda: c.status()["backend"]["samples"] > s0 + 300, 10.0, "samples again")
     clear_and_move(c, 16e-6)

@@ -17,7 +17,7 @@ import time
 
 import pytest
 
-from piezod.client import Client, DaemonError
+from piezod.client import Client, DaemonError, DaemonTimeout, NotOnTarget
 from piezod.core.mailbox import now_ns
 from piezod.core.rtloop import State
 from piezod.hw.apt.backend import AptBackend
@@ -80,6 +80,9 @@ def set_controller(c, params):
     wait_for(once, 3.0, f"set_controller {params}")
 
 
+ON = 0.5e-6             # m: on target here (a loose tolerance: the loop at 250 Hz, noise)
+
+
 def hold_steady(c, x):
     """Output enabled, at x (m), then held in open loop: the voltage stays where it is, so
     every change after this is the backend's or the fault ramp's.  The setting up is tried
@@ -88,7 +91,11 @@ def hold_steady(c, x):
     for attempt in range(2):
         set_controller(c, {"kind": "smcpe-pid", "lambda1": 300.0})  # holds (test_apt_hil)
         c.enable()
-        c.move_to(x, wait=True)
+        try:
+            c.move_to(x, on_target=True, tolerance=ON, timeout=10.0)
+        except (NotOnTarget, DaemonTimeout):      # a fault cut the move: looked at below
+            if attempt or c.status()["state"] != "fault":
+                raise
         set_controller(c, {"kind": "open"})
         st = c.status()
         if st["state"] == "running" or attempt or "stale sensor" not in (st["fault"] or ""):
@@ -104,7 +111,7 @@ def recovers_to(c, x):
     c.call("clear_fault")
     set_controller(c, {"kind": "smcpe-pid", "lambda1": 300.0})
     c.enable()
-    c.move_to(x, wait=True)
+    c.move_to(x, on_target=True, tolerance=ON, timeout=10.0)
     st = c.status()
     assert st["state"] == "running" and abs(st["position"] - x) < 1e-6, st["fault"]
 
