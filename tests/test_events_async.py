@@ -66,18 +66,17 @@ def test_a_move_gives_started_done_and_on_target_at_its_ticks(daemon):
         assert e["realtime"] == pytest.approx(clock["tick0_realtime"] + e["time"], abs=1e-6)
 
 
-def test_the_async_client_awaits_a_move_on_its_events_and_reports_the_latency(daemon):
+def test_the_async_client_awaits_a_move_on_its_events(daemon):
     async def main():
         async with AsyncClient(runtime_dir=daemon) as c:
-            lat = []
+            done = []
             for x in (18e-6, 20e-6, 19e-6):
                 r = await c.move_to(x, on_target=True)
-                back = asyncio.get_running_loop().time()   # CLOCK_MONOTONIC, as events
                 st = await c.status()
                 assert st["on_target"] and abs(st["setpoint"] - x) < 1e-12
                 ts = await c.call("trajectory_status", {"id": r["id"]})
                 assert ts["on_target"] is True
-                lat.append(back)
+                done.append(r["id"])
             # errors are the daemon's, raised at once
             with pytest.raises(DaemonError) as ei:
                 await c.call("move_to", {"x": 1.0})
@@ -85,8 +84,9 @@ def test_the_async_client_awaits_a_move_on_its_events_and_reports_the_latency(da
             # concurrent coroutines take turns on the one socket
             replies = await asyncio.gather(*(c.status() for _ in range(20)))
             assert all(r["state"] == "running" for r in replies)
-            return lat
-    assert len(asyncio.run(main())) == 3
+            return done
+    ids = asyncio.run(main())
+    assert len(ids) == 3 and ids == sorted(ids) and len(set(ids)) == 3
 
 
 def test_the_async_client_says_a_cancelled_trajectory_will_not_be_on_target(daemon):

@@ -38,9 +38,9 @@ def test_switching_a_closed_loop_to_the_open_kind_starts_from_the_voltage(kind, 
     first = default_gains(kind).with_(hysteresis_mode=mode)
     second = default_gains("open").with_(hysteresis_mode=mode)
     before, after, _ = hold_then_switch(first, second)
-    # noise-free at a hold: the first output is the voltage it found, to rounding (it
-    # stepped by 0.8 V with the law's h, 4.0 V with the reference's), and from there it
-    # moves at most OPEN_OFFSET_RATE a tick
+    # noise-free at a hold: the first output is the voltage it found, to rounding (before,
+    # it stepped by what the feedback had corrected), and from there it moves at most
+    # OPEN_OFFSET_RATE a tick
     assert abs(after[0] - before[-1]) < 1e-9, after[0] - before[-1]
     steps = np.abs(np.diff(np.concatenate([before[-1:], after])))
     assert steps.max() <= OPEN_OFFSET_RATE / RATE + 0.01, steps.max()
@@ -70,9 +70,9 @@ def test_the_open_kind_reaches_its_feedforward_at_the_offset_rate():
 def test_a_round_trip_through_the_open_kind_at_a_hold_is_bumpless(kind):
     """Closed loop, a tick of the open kind (its offset still whole), a closed kind again:
     the output moves by less than 0.05 V a tick.  The PID surface restarts on the surface
-    (before, it restarted with its integral at 0 and the switching term jumped 0.9 V for
-    the 24 nm this hold still had); PI's integrator takes the voltage.  (SMCPE's PD surface
-    has no state to start from: it acts on the error it finds, 0.58 V here.)"""
+    (before, it restarted with its integral at 0 and the switching term jumped by what the
+    hold's residual error gave); PI's integrator takes the voltage.  (SMCPE's PD surface has
+    no state to start from: it acts on the error it finds, so it is not among these.)"""
     pre = load_preset("pk4fyc2")
     pl = core.Plant(pre.plant, PlantOptions(), RATE, x0=10e-6, seed=3)
     ct = core.Controller(default_gains("smcpe-pid"), pre.model, RATE, 10e-6, pl.u0)
