@@ -35,13 +35,16 @@ def _runs_job(runs) -> int:
     return len(runs)
 
 
-def _parallel(preset, cp, rate: float, repeats: int, runs_per_cpu: int = 4) -> dict[str, Any]:
+def _parallel(preset, cp, rate: float, repeats: int, runs_per_cpu: int = 16) -> dict[str, Any]:
     """run_many on every usable CPU against the same runs on one thread, in this process:
     rounds alternate (one thread, then all, then the runs split over as many processes), so
     a neighbour's load falls on each; the speed-ups are the medians of the rounds' ratios.
     cpu_per_wall: the process's CPU time over the wall time of the threaded runs (how many
     cores they held on average).  Processes have no GIL: threads doing as well as they do
-    means the GIL is not what bounds the threads (the machine's free CPU is)."""
+    means the GIL is not what bounds the threads (the machine's free CPU is).  16 runs a CPU:
+    with 4, one run's wait at the end of a round (a thread idle while the other finishes its
+    last run) was a tenth of the round; one untimed round of all three first, as the first
+    timed one-thread round ran slow (ratios above 2.2 in every run)."""
     from concurrent.futures import ProcessPoolExecutor
 
     cpus = core.usable_cpus()
@@ -55,6 +58,9 @@ def _parallel(preset, cp, rate: float, repeats: int, runs_per_cpu: int = 4) -> d
     parts = [runs[i::cpus] for i in range(cpus)]
     with ProcessPoolExecutor(cpus) as pool:
         list(pool.map(_runs_job, [p[:1] for p in parts]))     # warm the workers
+        core.run_many(runs, out=out, threads=1)               # and one untimed round
+        core.run_many(runs, out=out, threads=cpus)
+        list(pool.map(_runs_job, parts))
         for _ in range(max(3, repeats)):
             t0 = time.perf_counter()
             core.run_many(runs, out=out, threads=1)
