@@ -458,7 +458,7 @@ def test_the_loop_takes_no_page_faults_on_its_first_pass_over_the_ring():
 def test_requests_during_the_shutdown_ramp_get_coded_replies(tmp_path):
     # a slow ramp (20 V/s from ~60 V: 3 s): state changes are BUSY "shutting down", status
     # is answered (state shutdown), nothing goes unanswered until the sockets close
-    from piezod.client import DaemonError, DaemonTimeout
+    from piezod.client import DaemonError
 
     proc = start_daemon(tmp_path, "--set", "safety.ramp_rate=20 V/s")
     try:

@@ -228,7 +228,7 @@ def test_dither_keeps_the_pi_loop_and_collapses_bouc_wen(pi_preset):
     bw = load_preset("pk4fyc2").plant
     w_pi0, w_pi1, pi = _dithered_width(pi_preset.plant)
     w_bw0, w_bw1, b = _dithered_width(bw)
-    print(f"\n5000 ticks of 0.2 V RMS dither at 75 V (10 kHz), loop width h_up - h_down:")
+    print("\n5000 ticks of 0.2 V RMS dither at 75 V (10 kHz), loop width h_up - h_down:")
     print(f"  Prandtl-Ishlinskii (pk4fyc2-pi): {w_pi0 * 1e6:.4f} um -> {w_pi1 * 1e6:.4f} um "
           f"({100 * w_pi1 / w_pi0:.2f} %); h up {pi['up'][0] * 1e6:.4f} -> "
           f"{pi['up'][1] * 1e6:.4f} um")

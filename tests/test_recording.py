@@ -9,7 +9,6 @@ through the CLI.  Waits are for conditions, with deadlines."""
 
 from __future__ import annotations
 
-import json
 import os
 import threading
 from contextlib import contextmanager
@@ -22,7 +21,7 @@ import pytest
 from piezod import __version__, records
 from piezod.daemon.commands.params import check
 from piezod.protocol import Code, ProtocolError
-from piezod.records import FIELD_NAMES, RECORD_FIELDS, BadRecord
+from piezod.records import RECORD_FIELDS, BadRecord
 from helpers import RATE, Client, in_process_daemon, piezod_cli, start_sim_daemon, stop_daemon, \
     wait_for
 

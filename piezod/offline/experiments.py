@@ -77,7 +77,7 @@ def format_hysteresis(rows: list[dict[str, Any]]) -> str:
     hy = [r for r in rows if r["experiment"] == "hysteresis"]
     names = list(HYSTERESIS_VARIANTS)
     head = "".join(f" {n + ' IAE':>17s}" for n in names)
-    lines = [f"Section 3.1, hysteresis compensation (IAE m s; du RMS V per tick):",
+    lines = ["Section 3.1, hysteresis compensation (IAE m s; du RMS V per tick):",
              f"  {'controller':10s} {'ref':5s}{head}   law/none  ref/none"]
     for kind in dict.fromkeys(r["controller"] for r in hy):
         got = {r["variant"]: r for r in hy if r["controller"] == kind}

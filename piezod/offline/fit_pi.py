@@ -28,7 +28,6 @@ where the loop bends most, right after a reversal.  Regenerate the preset with
 from __future__ import annotations
 
 import argparse
-import re
 import sys
 from importlib import resources
 
