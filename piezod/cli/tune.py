@@ -25,6 +25,17 @@ def _bound(text: str) -> tuple[str, tuple[float, float]]:
                                          f"(e.g. lambda1=100:2000), got {text!r}") from None
 
 
+def _factors(text: str) -> tuple[float, ...]:
+    try:
+        out = tuple(float(v) for v in text.split(","))
+        if not out or not all(math.isfinite(v) and v > 0 for v in out):
+            raise ValueError
+        return out
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--layer-starts takes positive factors separated by "
+                                         f"commas (e.g. 1,10,100), got {text!r}") from None
+
+
 def _from_daemon(a: argparse.Namespace) -> dict[str, Any]:
     """The rate (Hz), delays (s) and sensor noise (m RMS) of the running daemon: hello's
     rate_hz, the controller's delays (get_controller; apt: the link's measured sample age
@@ -71,7 +82,8 @@ def _spec(a: argparse.Namespace):
                     chatter_weight=a.chatter_weight, saturation_weight=a.saturation_weight,
                     bounds=dict(a.bound or []), method=a.method, maxiter=a.maxiter,
                     starts=a.starts, references=tuple(a.references),
-                    popsize=a.popsize)
+                    popsize=a.popsize, **({"layer_starts": a.layer_starts}
+                                          if a.layer_starts else {}))
 
 
 def _row(figs: list[dict], ref: str, key: str = "true_iae") -> str:
@@ -332,11 +344,17 @@ def _add_tune(sub) -> None:
     t.add_argument("--method", choices=("nelder-mead", "de"), default="nelder-mead",
                    help="scipy's Nelder-Mead from the defaults (default) or differential "
                         "evolution (each generation's runs at once)")
-    t.add_argument("--maxiter", type=positive(int, "--maxiter"), default=30,
-                   help="de: generations; nelder-mead: 10 x this many evaluations (default 30)")
-    t.add_argument("--starts", type=positive(int, "--starts"), default=1,
-                   help="nelder-mead: runs, the first from the defaults, each next from the "
-                        "best so far with a fresh simplex (default 1)")
+    t.add_argument("--maxiter", type=positive(int, "--maxiter"), default=None,
+                   help="de: generations (default 30); nelder-mead: 10 x this many "
+                        "evaluations a run (default 10)")
+    t.add_argument("--starts", type=positive(int, "--starts"), default=3,
+                   help="nelder-mead: rounds; the first a run from each --layer-starts point, "
+                        "each next one run from the best so far with a fresh simplex "
+                        "(default 3)")
+    t.add_argument("--layer-starts", type=_factors, default=None, metavar="F,F,...",
+                   help="nelder-mead's first round: from the defaults with eta and delta both "
+                        "divided by each F (the same eta/delta, a thinner boundary layer); "
+                        "default 1,10,100")
     t.add_argument("--popsize", type=positive(int, "--popsize"), default=6, help="de only")
     t.add_argument("--verify", type=int, nargs="?", const=16, default=0, metavar="N",
                    help="then run both gain sets on N new plants (default 16)")

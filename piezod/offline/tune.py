@@ -1,6 +1,6 @@
 """Gains from a model (issue 21): the controller's gains that do best in the worst case over a
-sample of plants perturbed within a stated uncertainty, found by scipy's differential
-evolution, every candidate's runs on all cores (core.run_many).
+sample of plants perturbed within a stated uncertainty, found by scipy's Nelder-Mead (or
+differential evolution), every candidate's runs on all cores (core.run_many).
 
 The objective, for gains g over the sample P (the nominal plant first, then `samples` drawn
 uniformly in the uncertainty box):
@@ -53,6 +53,15 @@ TUNED_KEYS = {"lambda1": "1/s", "lambda2": "1/s^2", "eta": "V", "delta": "m/s",
               "filter_hz": "Hz"}
 DEFAULT_BOUNDS = {"lambda1": (30.0, 5000.0), "lambda2": (1.0, 1.0e6), "eta": (0.1, 100.0),
                   "delta": (1e-6, 1e-2), "filter_hz": (25.0, 200.0)}
+# Nelder-Mead's first round starts from the base gains with the boundary layer (eta and delta
+# together, eta/delta kept) 1, 10 and 100 times thinner: inside the layer the switching term
+# is (eta/delta) s whatever the layer's width, but the width sets where `reach` takes over
+# and bounds lambda2 * integral(e), and J has separate minima along that ridge (at 390 Hz over
+# the APT link with the delay known: J 1.00 at the defaults' width, lambda1 272, and 0.971 at
+# 1/40 of it, lambda1 179; from either, J passes 1.1 on the way along the ridge to the other),
+# which a simplex of +-0.3 decades from the defaults does not cross (docs/controller.md)
+LAYER_STARTS = (1.0, 10.0, 100.0)
+MAXITER = {"nelder-mead": 10, "de": 30}
 
 
 class TuneError(PiezodError, ValueError):
@@ -97,8 +106,13 @@ class TuneSpec:
     saturation_weight: float = 10.0
     bounds: dict[str, tuple[float, float]] = field(default_factory=dict)
     method: str = "nelder-mead"         # or "de": differential evolution
-    maxiter: int = 30                   # de: generations; nelder-mead: evaluations / 10
-    starts: int = 1                     # nelder-mead: runs, each from the best so far
+    maxiter: int | None = None          # de: generations (30); nelder-mead: evaluations / 10
+                                        # a run (10)
+    starts: int = 3                     # nelder-mead: rounds, the first from layer_starts,
+                                        # each next from the best so far
+    # nelder-mead's first round: one run from the base gains with eta and delta both divided
+    # by each factor (the same eta/delta, a thinner boundary layer)
+    layer_starts: tuple[float, ...] = LAYER_STARTS
     popsize: int = 8
     threads: int | None = None
     base: ControllerParams | None = None    # default: the preset's gains for kind, else piezod's
@@ -177,6 +191,11 @@ def check(spec: TuneSpec) -> None:
               f"{', '.join(references.NAMES)}")
     if spec.starts < 1:
         _fail(f"--starts {spec.starts}: 1 or more")
+    if spec.maxiter is not None and spec.maxiter < 1:
+        _fail(f"--maxiter {spec.maxiter}: 1 or more")
+    if not spec.layer_starts or not all(math.isfinite(f) and f > 0 for f in spec.layer_starts):
+        _fail(f"--layer-starts {','.join(f'{f:g}' for f in spec.layer_starts)}: one or more "
+              f"positive factors (1: the base gains' own boundary layer)")
     if spec.samples < 0:
         _fail(f"--samples {spec.samples}: 0 or more")
     try:
@@ -373,35 +392,54 @@ def tune(spec: TuneSpec, progress: Callable[[str], None] | None = None,
     ub = np.log10([box[k][1] for k in keys])
     x0 = np.clip(x0, lb, ub)
 
+    where = [spec.method]
+
     def cb(intermediate_result):
         if progress:
-            progress(f"  {spec.method}: J {intermediate_result.fun:.4g} after {count[0]} gain "
+            progress(f"  {where[0]}: J {intermediate_result.fun:.4g} after {count[0]} gain "
                      f"sets, {time.perf_counter() - t0:.1f} s")
 
+    maxiter = spec.maxiter or MAXITER[spec.method]
     if spec.method == "de":
         from scipy.optimize import differential_evolution
 
         res = differential_evolution(f, list(zip(lb, ub)), x0=x0, vectorized=True,
-                                     updating="deferred", maxiter=spec.maxiter,
+                                     updating="deferred", maxiter=maxiter,
                                      popsize=spec.popsize, seed=spec.seed, tol=1e-3,
                                      polish=False, callback=cb)
+        nit = int(res.nit)
     else:
         from scipy.optimize import minimize
 
-        # a simplex of +-0.3 decades about the start (inside the box); each restart from
-        # the best point so far, with a fresh simplex (Nelder-Mead's own shrinks)
-        start, res = x0, None
-        for _ in range(spec.starts):
+        def run(start: np.ndarray):
+            # a simplex of +-0.3 decades about the start (inside the box)
             simplex = [start] + [np.clip(start + 0.3 * np.eye(len(keys))[i]
                                          * (1 if start[i] + 0.3 <= ub[i] else -1), lb, ub)
                                  for i in range(len(keys))]
-            r = minimize(lambda x: float(f(x[:, None])[0]), start, method="Nelder-Mead",
-                         bounds=list(zip(lb, ub)), callback=cb,
-                         options={"maxfev": 10 * spec.maxiter, "xatol": 0.005, "fatol": 1e-3,
-                                  "initial_simplex": np.array(simplex)})
-            if res is None or r.fun < res.fun:
-                res = r
-            start = res.x
+            return minimize(lambda x: float(f(x[:, None])[0]), start, method="Nelder-Mead",
+                            bounds=list(zip(lb, ub)), callback=cb,
+                            options={"maxfev": 10 * maxiter, "xatol": 0.005, "fatol": 1e-3,
+                                     "initial_simplex": np.array(simplex)})
+
+        # the first round: a run from each width of the boundary layer (LAYER_STARTS); each
+        # next round one run from the best point so far, with a fresh simplex (Nelder-Mead's
+        # own shrinks)
+        layer = np.array([k in ("eta", "delta") for k in keys], dtype=float)
+        firsts: list[np.ndarray] = []
+        for fac in spec.layer_starts:
+            s0 = np.clip(x0 - math.log10(fac) * layer, lb, ub)
+            if not any(np.array_equal(s0, s1) for s1 in firsts):
+                firsts.append(s0)
+        res, nit = None, 0
+        for rnd in range(spec.starts):
+            for i, start in enumerate(firsts if rnd == 0 else [res.x]):
+                where[0] = (f"nelder-mead from the layer / {spec.layer_starts[i]:g}"
+                            if rnd == 0 and len(firsts) == len(spec.layer_starts)
+                            else f"nelder-mead round {rnd + 1}")
+                r = run(start)
+                nit += int(r.nit)
+                if res is None or r.fun < res.fun:
+                    res = r
     tuned = _gains_of(res.x, base, keys)
     d1 = evaluate(spec, [tuned], cases, refs, executor)[0]
     j0, j1 = objective(spec, d0, norm), objective(spec, d1, norm)
@@ -411,7 +449,7 @@ def tune(spec: TuneSpec, progress: Callable[[str], None] | None = None,
             "default": {"gains": _gains_row(base), "J": j0, "figures": d0},
             "tuned": {"gains": _gains_row(tuned), "J": j1, "figures": d1},
             "tuned_params": tuned, "default_params": base,
-            "evaluations": count[0], "iterations": int(res.nit), "seconds":
+            "evaluations": count[0], "iterations": nit, "seconds":
                 time.perf_counter() - t0}
 
 
@@ -436,7 +474,9 @@ def describe(spec: TuneSpec) -> dict[str, Any]:
             "samples": spec.samples, "seed": spec.seed, "quantile": spec.quantile,
             "references": list(spec.references), "chatter_weight": spec.chatter_weight,
             "saturation_weight": spec.saturation_weight, "bounds": bounds(spec),
-            "method": spec.method, "starts": spec.starts, "maxiter": spec.maxiter, "popsize": spec.popsize}
+            "method": spec.method, "starts": spec.starts,
+            "layer_starts": list(spec.layer_starts),
+            "maxiter": spec.maxiter or MAXITER[spec.method], "popsize": spec.popsize}
 
 
 def _case_row(c: PlantCase) -> dict[str, Any]:
