@@ -35,6 +35,9 @@ def test_tune_reads_the_daemon_and_applies_the_gains_unless_a_trajectory_runs(tm
             assert s["rate"] == 390.0
             assert s["sensor_delay"] == pytest.approx(2.6e-3 * 390) and \
                 s["actuator_delay"] == pytest.approx(1.26e-3 * 390)
+            # the sim measures no delay: the controller's (the [sim] delays), said so
+            assert out["daemon"]["delays_from"] == {"sensor": "get_controller",
+                                                    "actuator": "get_controller"}
             # measured at hold: the sensor noise (3 nm) from the record's tick-to-tick steps
             assert 1.5e-9 < out["daemon"]["noise"] < 6e-9 and s["noise"] == out["daemon"]["noise"]
             # the tuned gains beside those the daemon ran, which --apply replaced

@@ -38,9 +38,11 @@ def _factors(text: str) -> tuple[float, ...]:
 
 def _from_daemon(a: argparse.Namespace) -> dict[str, Any]:
     """The rate (Hz), delays (s) and sensor noise (m RMS) of the running daemon: hello's
-    rate_hz, the controller's delays (get_controller; apt: the link's measured sample age
-    where status has it), the noise from a second of its record while holding (the RMS of
-    the measured position's tick-to-tick difference over sqrt 2: white sensor noise)."""
+    rate_hz; the delays the link measures where status has them (apt: `backend.sample_age`'s
+    p50_ms and `backend.actuator_delay`'s ms, the medians over the last second), else the
+    controller's (get_controller: the configured or simulated delays); the noise from a second
+    of its record while holding (the RMS of the measured position's tick-to-tick difference
+    over sqrt 2: white sensor noise)."""
     import numpy as np
 
     with client(a) as c:
@@ -55,11 +57,22 @@ def _from_daemon(a: argparse.Namespace) -> dict[str, Any]:
             if len(x) > 10:
                 noise = float(np.std(np.diff(x)) / math.sqrt(2))
     be = st.get("backend") or {}
-    sensor = be.get("sample_age_s") or cp.get("sensor_delay") or 0.0
-    actuator = be.get("actuator_delay_s") or cp.get("actuator_delay") or 0.0
+    age, act = be.get("sample_age"), be.get("actuator_delay")
+    measured = {"sample_age": age if isinstance(age, dict) else None,
+                "actuator_delay": act if isinstance(act, dict) else None}
+    if measured["sample_age"] is not None:
+        sensor, sensor_from = measured["sample_age"]["p50_ms"] * 1e-3, "status"
+    else:
+        sensor, sensor_from = cp.get("sensor_delay") or 0.0, "get_controller"
+    if measured["actuator_delay"] is not None:
+        actuator, actuator_from = measured["actuator_delay"]["ms"] * 1e-3, "status"
+    else:
+        actuator, actuator_from = cp.get("actuator_delay") or 0.0, "get_controller"
     return {"rate": float(hello["rate_hz"]), "sensor_delay_s": float(sensor),
             "actuator_delay_s": float(actuator), "noise": noise, "plant": hello.get("plant"),
-            "kind": cp.get("kind"), "state": st.get("state"), "gains": cp}
+            "kind": cp.get("kind"), "state": st.get("state"), "gains": cp,
+            "backend": be.get("name"), "measured": measured,
+            "delays_from": {"sensor": sensor_from, "actuator": actuator_from}}
 
 
 def _spec(a: argparse.Namespace):
@@ -199,10 +212,14 @@ def _cmd_tune(a: argparse.Namespace) -> int:
         src = _from_daemon(a)
         if a.rate is None:
             a.rate = src["rate"]
-        if a.sensor_delay == (0.0, "ticks"):
-            a.sensor_delay = (src["sensor_delay_s"], "s")
-        if a.actuator_delay == (0.0, "ticks"):
-            a.actuator_delay = (src["actuator_delay_s"], "s")
+        said = {"status": "measured by the link", "get_controller": "the controller's"}
+        how = {}
+        for k in ("sensor", "actuator"):
+            if getattr(a, f"{k}_delay") == (0.0, "ticks"):
+                setattr(a, f"{k}_delay", (src[f"{k}_delay_s"], "s"))
+                how[k] = said[src["delays_from"][k]]
+            else:
+                how[k] = "given"
         if a.plant is None:
             from piezod.params import PRESETS
 
@@ -213,8 +230,11 @@ def _cmd_tune(a: argparse.Namespace) -> int:
         if a.noise is None and src["noise"] is not None:
             a.noise = src["noise"]
         if not a.json:
-            say(f"from the daemon: {a.rate:g} Hz, delays sensor {a.sensor_delay[0] * 1e3:.3g} "
-                f"+ actuator {a.actuator_delay[0] * 1e3:.3g} ms, noise "
+            ms = {k: ticks_at(getattr(a, f"{k}_delay"), a.rate, f"--{k}-delay") / a.rate * 1e3
+                  for k in ("sensor", "actuator")}
+            say(f"from the daemon: {a.rate:g} Hz, delays sensor {ms['sensor']:.3g} ms "
+                f"({how['sensor']}) + actuator {ms['actuator']:.3g} ms ({how['actuator']}), "
+                f"noise "
                 + (f"{src['noise']:.3g} m RMS (measured at hold)" if src["noise"] is not None
                    else "not measured (not holding): --noise's"))
     if a.noise is None:
