@@ -73,3 +73,39 @@ def test_a_wrong_block_is_refused_naming_its_shape():
         core.run_many(runs, out=[np.empty((7, 3000)), np.empty((7, 10))])
     with pytest.raises(core.CoreError, match="one .* block per run"):
         core.run_many(runs, out=np.empty((3, 7, 3000)))
+
+
+def _figs(i, run, tr):
+    """A reduce: module level, so that it pickles for the process pool."""
+    return i, run.seed, float(np.sum(np.abs(tr.x_true - tr.x_d))), tr.u.copy()
+
+
+def test_reduce_gives_each_runs_figures_in_order_from_blocks_the_threads_reuse():
+    runs = _runs(6, 2000)
+    alone = [_figs(i, r, core.run_one(r)) for i, r in enumerate(runs)]
+    assert len({a[2] for a in alone}) == len(runs)          # the runs' figures differ
+    for threads in (1, 2):
+        got = core.run_many(runs, threads=threads, reduce=_figs)
+        assert [g[:3] for g in got] == [a[:3] for a in alone]   # bitwise, in order
+        assert all(np.array_equal(g[3], a[3]) for g, a in zip(got, alone))
+    # a list of blocks and a reduce: refused, naming both
+    with pytest.raises(core.CoreError, match="out and reduce"):
+        core.run_many(runs, out=np.empty((6, 7, 2000)), reduce=_figs)
+
+
+def test_reduce_reuses_a_block_a_thread():
+    runs = _runs(6, 500)
+    # the blocks themselves, kept alive by the list: a new block a run would give 6
+    seen = core.run_many(runs, threads=2, reduce=lambda i, r, tr: tr.u.base)
+    assert all(isinstance(b, np.ndarray) and b.shape == (7, 500) for b in seen)
+    assert len({id(b) for b in seen}) <= 2
+
+
+@pytest.mark.e2e            # worker processes
+def test_reduce_runs_in_the_process_pools_workers():
+    runs = _runs(4, 1500)
+    alone = [_figs(i, r, core.run_one(r)) for i, r in enumerate(runs)]
+    with ProcessPoolExecutor(max_workers=2) as ex:
+        got = core.run_many(runs, executor=ex, chunk=1, reduce=_figs)
+    assert [g[:3] for g in got] == [a[:3] for a in alone]
+    assert all(np.array_equal(g[3], a[3]) for g, a in zip(got, alone))

@@ -11,14 +11,20 @@ are the plant's).  C threads would save only that Python setup and would need a 
 in the core.  An `executor` (any concurrent.futures.Executor: a ProcessPoolExecutor, Dask's
 or Ray's) takes chunks of runs instead; each chunk returns its traces' rows, which are copied
 into the caller's block.  Either way a run's result is bitwise that of the same run alone.
+
+A sweep that wants figures, not traces, passes `reduce`: a function of (index, run, trace)
+called on the thread (or in the worker) that ran it, into a block that thread reuses, so the
+memory is a block a thread rather than a block a run, the figures are computed on the
+threads too (in parallel with the other threads' C loops), and only they come back.
 """
 
 from __future__ import annotations
 
 import os
+import threading
 from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -77,6 +83,19 @@ def _chunk_rows(runs: Sequence[Run]) -> list[np.ndarray]:
     return blocks
 
 
+def _chunk_reduced(first: int, runs: Sequence[Run], reduce: Callable[[int, Run, Trace], Any]
+                   ) -> list[Any]:
+    """An executor's task with a reduce: one block per length, reused; the results."""
+    blocks: dict[int, np.ndarray] = {}
+    out = []
+    for i, r in enumerate(runs):
+        b = blocks.get(r.ticks)
+        if b is None:
+            b = blocks[r.ticks] = np.empty((len(TRACE_SIGNALS), r.ticks))
+        out.append(reduce(first + i, r, run_one(r, b)))
+    return out
+
+
 def _blocks(runs: Sequence[Run], out) -> list[np.ndarray]:
     """The caller's block for each run (a 3-D array, one (signals, ticks) slab a run, or a
     sequence of 2-D ones), checked; new ones where out is None."""
@@ -103,15 +122,26 @@ def _trace(run: Run, rows: np.ndarray) -> Trace:
 
 
 def run_many(runs: Sequence[Run], out=None, threads: int | None = None,
-             executor: Executor | None = None, chunk: int | None = None) -> list[Trace]:
+             executor: Executor | None = None, chunk: int | None = None,
+             reduce: Callable[[int, Run, Trace], Any] | None = None) -> list[Any]:
     """Run every Run; one Trace each, in order, whose arrays are rows of the caller's block
     `out` (a C-contiguous float64 array of shape (len(runs), len(TRACE_SIGNALS), ticks) when
     the runs are of one length, or a sequence of (len(TRACE_SIGNALS), ticks_i) arrays), else
     of new arrays.  threads: the thread pool's size (default usable_cpus(); 1 runs them one
     by one in this thread).  executor: run chunks of `chunk` runs (default: the runs split in
     4 x usable_cpus() chunks) there instead, e.g. a ProcessPoolExecutor or a cluster's; the
-    Runs and the rows are pickled both ways.  Results are bitwise those of run_one."""
+    Runs and the rows are pickled both ways.  Results are bitwise those of run_one.
+
+    reduce(index, run, trace): instead of the traces, return what it returns for each run,
+    in order; it is called on the thread (or in the worker: it must pickle then) that ran the
+    run, with the trace in a block that thread reuses for its next run of the same length
+    (copy what you keep).  `out` is then not taken."""
     runs = list(runs)
+    if reduce is not None:
+        if out is not None:
+            raise CoreError("run_many: out and reduce exclude each other (with reduce the "
+                            "traces go to blocks each thread reuses)")
+        return _run_reduced(runs, threads, executor, chunk, reduce)
     blocks = _blocks(runs, out)
     if executor is not None:
         size = chunk or max(1, -(-len(runs) // (4 * usable_cpus())))
@@ -123,10 +153,40 @@ def run_many(runs: Sequence[Run], out=None, threads: int | None = None,
                 blocks[i][...] = rows
                 i += 1
         return [_trace(r, b) for r, b in zip(runs, blocks)]
-    n = usable_cpus() if threads is None else threads
-    if n < 1:
-        raise CoreError(f"threads must be at least 1 (got {n})")
+    n = _threads(threads)
     if n == 1 or len(runs) <= 1:
         return [run_one(r, b) for r, b in zip(runs, blocks)]
     with ThreadPoolExecutor(max_workers=min(n, len(runs))) as pool:
         return list(pool.map(run_one, runs, blocks))
+
+
+def _threads(threads: int | None) -> int:
+    n = usable_cpus() if threads is None else threads
+    if n < 1:
+        raise CoreError(f"threads must be at least 1 (got {n})")
+    return n
+
+
+def _run_reduced(runs: list[Run], threads, executor, chunk, reduce) -> list[Any]:
+    if executor is not None:
+        size = chunk or max(1, -(-len(runs) // (4 * usable_cpus())))
+        futures = [executor.submit(_chunk_reduced, i, runs[i:i + size], reduce)
+                   for i in range(0, len(runs), size)]
+        return [v for f in futures for v in f.result()]
+    n = _threads(threads)
+    if n == 1 or len(runs) <= 1:
+        return _chunk_reduced(0, runs, reduce)
+    local = threading.local()
+
+    def job(i: int) -> Any:
+        blocks = getattr(local, "blocks", None)
+        if blocks is None:
+            blocks = local.blocks = {}
+        r = runs[i]
+        b = blocks.get(r.ticks)
+        if b is None:
+            b = blocks[r.ticks] = np.empty((len(TRACE_SIGNALS), r.ticks))
+        return reduce(i, r, run_one(r, b))
+
+    with ThreadPoolExecutor(max_workers=min(n, len(runs))) as pool:
+        return list(pool.map(job, range(len(runs))))

@@ -312,6 +312,13 @@ def _figures(run: core.Run, tr: core.Trace, name: str) -> dict[str, float]:
             "stable": bool(du_rms < CHATTER_LIMIT and trip is None)}
 
 
+def _figures_at(names: tuple[str, ...], i: int, run: core.Run, tr: core.Trace
+                ) -> dict[str, float]:
+    """run_many's reduce: the runs go gain set by gain set, plant by plant, reference by
+    reference (names, in order)."""
+    return _figures(run, tr, names[i % len(names)])
+
+
 def evaluate(spec: TuneSpec, gains: list[ControllerParams], cases: list[PlantCase],
              refs=None, executor=None) -> list[list[dict[str, dict[str, float]]]]:
     """For each gain set, for each plant case, each reference's figures: true_iae (m s),
@@ -321,14 +328,10 @@ def evaluate(spec: TuneSpec, gains: list[ControllerParams], cases: list[PlantCas
     runs = [r for cp in gains for r in _runs(spec, cp, cases, refs)]
     out: list[list[dict[str, dict[str, float]]]] = []
     names = list(refs)
-    # in blocks of a few hundred runs: a block of traces is 56 bytes a tick a run
-    step = max(1, 256 // max(1, len(cases) * len(names))) * len(cases) * len(names)
-    flat: list[dict[str, float]] = []
-    for i in range(0, len(runs), step):
-        part = runs[i:i + step]
-        trs = core.run_many(part, threads=spec.threads, executor=executor)
-        flat.extend(_figures(r, t, names[(i + j) % len(names)])
-                    for j, (r, t) in enumerate(zip(part, trs)))
+    # each run's figures on the thread (or worker) that ran it, its trace in a block that
+    # thread reuses: only the figures come back
+    flat = core.run_many(runs, threads=spec.threads, executor=executor,
+                         reduce=functools.partial(_figures_at, tuple(names)))
     k = 0
     for _ in gains:
         per_gain = []
