@@ -396,11 +396,18 @@ def tune(spec: TuneSpec, progress: Callable[[str], None] | None = None,
     x0 = np.clip(x0, lb, ub)
 
     where = [spec.method]
+    said = [-math.inf]
+
+    def say(j: float, final: bool = False) -> None:
+        # at most a line a second, and one at the end of each run
+        now = time.perf_counter()
+        if progress and (final or now - said[0] >= 1.0):
+            said[0] = now
+            progress(f"  {where[0]}: J {j:.4g}{' (run ended)' if final else ''} after "
+                     f"{count[0]} gain sets, {now - t0:.1f} s")
 
     def cb(intermediate_result):
-        if progress:
-            progress(f"  {where[0]}: J {intermediate_result.fun:.4g} after {count[0]} gain "
-                     f"sets, {time.perf_counter() - t0:.1f} s")
+        say(float(intermediate_result.fun))
 
     maxiter = spec.maxiter or MAXITER[spec.method]
     if spec.method == "de":
@@ -410,6 +417,7 @@ def tune(spec: TuneSpec, progress: Callable[[str], None] | None = None,
                                      updating="deferred", maxiter=maxiter,
                                      popsize=spec.popsize, seed=spec.seed, tol=1e-3,
                                      polish=False, callback=cb)
+        say(float(res.fun), final=True)
         nit = int(res.nit)
     else:
         from scipy.optimize import minimize
@@ -440,6 +448,7 @@ def tune(spec: TuneSpec, progress: Callable[[str], None] | None = None,
                             if rnd == 0 and len(firsts) == len(spec.layer_starts)
                             else f"nelder-mead round {rnd + 1}")
                 r = run(start)
+                say(float(r.fun), final=True)
                 nit += int(r.nit)
                 if res is None or r.fun < res.fun:
                     res = r
