@@ -27,10 +27,15 @@ def test_the_tuned_gains_beat_the_defaults_on_their_objective():
     r = T.tune(_spec())
     d, t = r["default"], r["tuned"]
     assert t["J"] < 0.9 * d["J"], (d["J"], t["J"])
-    # J is the worst case over the sample: recomputed from the figures it reports
-    norm = d["figures"][0]
-    spec = _spec()
-    assert t["J"] == pytest.approx(max(T._score(spec, f, norm) for f in t["figures"]))
+    # J is the worst case over the sample: recomputed from the figures it reports (one
+    # reference: its worst IAE over the plants over the defaults' nominal, the worst du's
+    # excess over the defaults', the worst share of ticks at a rail x 10)
+    norm = d["figures"][0]["sine"]
+    col = [f["sine"] for f in t["figures"]]
+    j = (max(f["true_iae"] for f in col) / norm["true_iae"]
+         + max(0.0, max(f["du_rms"] for f in col) / norm["du_rms"] - 1.0)
+         + 10.0 * max(f["saturated"] for f in col))
+    assert t["J"] == pytest.approx(j, rel=1e-12)
     assert len(t["figures"]) == 3 and all(f["sine"]["stable"] for f in t["figures"])
     assert T.worst(t["figures"], "sine") < T.worst(d["figures"], "sine")
 
@@ -101,3 +106,26 @@ def test_gains_toml_units_are_the_config_schemas():
     text = T.gains_toml(cp, "a note")
     for k, u in re.findall(r'^(\w+) = "\S+ (\S+)"$', text, re.M):
         assert GAIN_UNITS[k] == u
+
+
+def test_the_objective_takes_each_references_worst_plant():
+    """J is the mean over the references of each one's worst plant, not the worst plant's
+    mean: a plant bad on the sine cannot hide behind its good ramp."""
+    def fig(iae, du=0.1, sat=0.0, stable=True):
+        return {"true_iae": iae, "du_rms": du, "saturated": sat, "stable": stable}
+
+    norm = {"ramp": fig(1.0), "sine": fig(1.0)}
+    cases = [{"ramp": fig(1.0), "sine": fig(1.0)},
+             {"ramp": fig(0.5), "sine": fig(3.0)},      # bad on the sine
+             {"ramp": fig(2.0), "sine": fig(0.5)}]      # bad on the ramp
+    spec = _spec(references=("ramp", "sine"))
+    assert T.objective(spec, cases, norm) == pytest.approx((2.0 + 3.0) / 2)
+    # the worst du over the plants, beyond the defaults', per reference (ramp and sine)
+    cases[2]["sine"] = fig(0.5, du=0.15)
+    assert T.objective(spec, cases, norm) == pytest.approx(2.5 + 0.5)
+    # a quantile below 1: per reference, the quantile over the plants ("higher")
+    q = _spec(references=("ramp", "sine"), quantile=0.5)
+    assert T.objective(q, cases, norm) == pytest.approx((1.0 + 1.0) / 2 + 0.0)
+    # a limit cycle on any plant, any reference
+    cases[0]["ramp"] = fig(1.0, stable=False)
+    assert T.objective(spec, cases, norm) > T.UNSTABLE

@@ -112,11 +112,12 @@ def _print(r: dict[str, Any]) -> None:
           f"{s['noise']:g} m RMS; sample: the nominal plant + {s['samples']} within +-"
           f"{s['uncertainty'] * 100:g} % (m, b, k, hysteresis) and +-{s['delay_uncertainty']:g} "
           f"ticks of unmodelled sensor delay (seed {s['seed']})")
-    q = "the worst case" if s["quantile"] >= 1 else f"the {s['quantile']:g} quantile"
-    print(f"objective: {q} over the sample of mean(true IAE / the defaults' nominal IAE) over "
-          f"{', '.join(s['references'])} + {s['chatter_weight']:g} x du RMS beyond the "
-          f"defaults' + {s['saturation_weight']:g} x share of ticks at a rail (+1000 a "
-          f"limit cycle); {s['method']}, {r['evaluations']} gain sets in {r['seconds']:.1f} s")
+    q = "worst case" if s["quantile"] >= 1 else f"{s['quantile']:g} quantile"
+    print(f"objective: the mean over {', '.join(s['references'])} of each one's {q} over the "
+          f"sample of true IAE / the defaults' nominal IAE, + {s['chatter_weight']:g} x its "
+          f"du RMS beyond the defaults' + {s['saturation_weight']:g} x its share of ticks at a "
+          f"rail (+1000 a limit cycle); {s['method']}, {r['evaluations']} gain sets in "
+          f"{r['seconds']:.1f} s")
     d, t = r["default"], r["tuned"]
     if r.get("daemon"):
         print("  (default: the gains the daemon runs now)")
@@ -352,7 +353,8 @@ def _add_tune(sub) -> None:
     t.add_argument("--samples", type=int, default=7, help="perturbed plants beside the nominal")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--quantile", type=float, default=1.0,
-                   help="of the per-plant objective over the sample (default 1: the worst case)")
+                   help="of each reference's figures over the sample (default 1: the worst "
+                        "case)")
     t.add_argument("--references", nargs="+", default=["ramp", "sine", "step-1um"],
                    metavar="REF", help="the references the objective averages (and the "
                                        "report and --verify show); default ramp sine step-1um")

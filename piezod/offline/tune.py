@@ -5,13 +5,18 @@ differential evolution), every candidate's runs on all cores (core.run_many).
 The objective, for gains g over the sample P (the nominal plant first, then `samples` drawn
 uniformly in the uncertainty box):
 
-    J(g) = max over p in P of  j(g, p)          (quantile < 1: that quantile instead)
-    j(g, p) = mean over the references r of  IAE_r(g, p) / IAE_r(g0, nominal)
-              + chatter_weight * max(0, du_r(g, p) / du_r(g0, nominal) - 1)  (ramp, sine)
-              + saturation_weight * (share of ticks at a rail)
-              + UNSTABLE (1000) if any run limit-cycles
+    J(g) = mean over the references r of  W_p IAE_r(g, p) / IAE_r(g0, nominal)
+           + sum over r of  chatter_weight * max(0, W_p du_r(g, p) / du_r(g0, nominal) - 1)
+                                                                        (ramp, sine)
+           + sum over r of  saturation_weight * W_p (share of ticks at a rail)
+           + UNSTABLE (1000) if any run limit-cycles
 
-with IAE the *true* error's (the stage against the reference at the same instant, m s), du
+W_p the worst case over p in P, the largest (quantile < 1: that quantile instead): each
+reference's worst plant counts, whichever plant it is, so J falls only as the worst-case
+figures the report gives fall (a maximum over the plants of the mean over the references
+would let a plant bad on the sine hide behind its good step).
+
+IAE the *true* error's (the stage against the reference at the same instant, m s), du
 the command's RMS step per tick (V), g0 the kind's default gains, the references the
 paper's ramp and sine and a 1 um step each way (step-1um; its du, the step's own, is not
 penalised, and its limit-cycle test takes du from 0.2 s after the last edge), "limit-cycles" robustness.py's test: du RMS over CHATTER_LIMIT or the
@@ -56,10 +61,9 @@ DEFAULT_BOUNDS = {"lambda1": (30.0, 5000.0), "lambda2": (1.0, 1.0e6), "eta": (0.
 # Nelder-Mead's first round starts from the base gains with the boundary layer (eta and delta
 # together, eta/delta kept) 1, 10 and 100 times thinner: inside the layer the switching term
 # is (eta/delta) s whatever the layer's width, but the width sets where `reach` takes over
-# and bounds lambda2 * integral(e), and J has separate minima along that ridge (at 390 Hz over
-# the APT link with the delay known: J 1.00 at the defaults' width, lambda1 272, and 0.971 at
-# 1/40 of it, lambda1 179; from either, J passes 1.1 on the way along the ridge to the other),
-# which a simplex of +-0.3 decades from the defaults does not cross (docs/controller.md)
+# and bounds lambda2 * integral(e), and J has separate minima along that ridge, which a
+# simplex of +-0.3 decades from the defaults does not cross (docs/controller.md, "Tuning":
+# the first round's J from each start at 390 Hz over the APT link)
 LAYER_STARTS = (1.0, 10.0, 100.0)
 MAXITER = {"nelder-mead": 10, "de": 30}
 
@@ -342,23 +346,27 @@ def evaluate(spec: TuneSpec, gains: list[ControllerParams], cases: list[PlantCas
     return out
 
 
-def _score(spec: TuneSpec, figs: dict[str, dict[str, float]], norm) -> float:
-    j = 0.0
-    for n, f in figs.items():
-        j += f["true_iae"] / norm[n]["true_iae"] / len(figs)
-        if not isinstance(_ref(n), references.Step):
-            j += spec.chatter_weight * max(0.0, f["du_rms"] / norm[n]["du_rms"] - 1.0)
-        j += spec.saturation_weight * f["saturated"]
-        if not f["stable"]:
-            j += UNSTABLE
-    return j
+def _over(spec: TuneSpec, values: list[float]) -> float:
+    """The quantile (1: the worst, the largest) of values over the plant cases."""
+    return (float(np.quantile(values, spec.quantile, method="higher")) if spec.quantile < 1
+            else float(max(values)))
 
 
 def objective(spec: TuneSpec, per_case: list[dict[str, dict[str, float]]], norm) -> float:
-    """J: the quantile (1: the worst) over the plant cases of j."""
-    js = [_score(spec, f, norm) for f in per_case]
-    return float(np.quantile(js, spec.quantile, method="higher")) if spec.quantile < 1 \
-        else float(max(js))
+    """J: the mean over the references of each one's worst case (or quantile) over the plant
+    cases, normalised by the defaults' nominal figure, plus the penalties (module doc)."""
+    names = list(per_case[0])
+    j = 0.0
+    for n in names:
+        col = [c[n] for c in per_case]
+        j += _over(spec, [f["true_iae"] for f in col]) / norm[n]["true_iae"] / len(names)
+        if not isinstance(_ref(n), references.Step):
+            j += spec.chatter_weight * max(0.0, _over(spec, [f["du_rms"] for f in col])
+                                           / norm[n]["du_rms"] - 1.0)
+        j += spec.saturation_weight * _over(spec, [f["saturated"] for f in col])
+        if not all(f["stable"] for f in col):
+            j += UNSTABLE
+    return j
 
 
 def _gains_of(x: np.ndarray, base: ControllerParams, keys: list[str]) -> ControllerParams:
