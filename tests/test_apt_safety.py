@@ -458,6 +458,7 @@ def test_a_safe_voltage_above_0_v_is_held_enabled_never_dropped_to_0_v(tmp_path,
             t0 = time.monotonic()
             c.enable()
             c.move_to(25e-6, wait=True)
+            t_disable = time.monotonic()
             c.disable()
             wait_for(lambda: abs(c.status()["voltage"] - 20.0) < TOL, 10.0, "at the safe voltage")
             b = c.status()["backend"]
@@ -467,8 +468,44 @@ def test_a_safe_voltage_above_0_v_is_held_enabled_never_dropped_to_0_v(tmp_path,
     st = emu.state()["kpz"]
     assert st["enabled"] and abs(st["volts"] - 20.0) < TOL, st    # the daemon left it there
     ev = [e for e in emu.output_log(tmp_path / "out.csv") if e.t >= t0]
-    # no event takes the output from above a ramp step to 0 V
-    outs = [0.0] + [e.out_v for e in ev]
-    drops = [(a, b) for a, b in zip(outs, outs[1:]) if b == 0.0 and a > STEP + TOL]
+    # from the disable on (out of closed loop, where the law may take the output to its 0 V
+    # rail within the slew limit), no event takes the output from above a ramp step to 0 V,
+    # and none moves it more than a ramp step
+    after = [e.out_v for e in ev if e.t >= t_disable]
+    assert after and abs(after[-1] - 20.0) < TOL
+    drops = [(a, b) for a, b in zip(after, after[1:]) if b == 0.0 and a > STEP + TOL]
     assert not drops, drops
+    assert max(abs(b - a) for a, b in zip(after, after[1:])) <= STEP + TOL
     assert not [e for e in ev if e.event == "disable"]
+
+
+def test_enabling_moves_the_output_at_most_a_tick_of_the_slew_from_where_it_is(tmp_path, emu):
+    """The loop ramps its own voltage while the KPZ101's output is disabled (at 0 V, whatever
+    voltage is set), and may be several ramps ahead of it when the I/O thread was late:
+    enabling writes from the device's 0 V, at most one tick of the slew limit (V), and each
+    write after moves on at most that much (the real KPZ101 protocol, on the emulator)."""
+    from piezod.hw.apt.connect import make_link
+    from piezod.hw.apt.devices import Kpz101
+    from piezod.hw.apt.output import HvOutput
+
+    posted: list[float] = []
+    kpz = Kpz101(make_link(emu.paths["KPZ101"], "KPZ101", 0.05).open(), 150.0)
+    try:
+        out = HvOutput(150.0, 0.0, posted.append, ramp_step=1.2, slew_step=4.0)
+        kpz.link.send(kpz.set_volts_bytes(9.0))     # set, disabled: the output is at 0 V
+        out.found(kpz.configure())
+        assert not out.on and posted == [0.0]
+        # the loop closes with its own voltage at 9 V (ramped while the output was off)
+        assert out.drive(kpz, 9.0, new=True, running=True, faulted=False)
+        st = kpz.status()
+        assert st.has("enabled") and abs(kpz.read_volts() - 4.0) < 0.01, kpz.read_volts()
+        assert posted[-1] == pytest.approx(4.0, abs=0.01)
+        out.drive(kpz, 9.0, new=True, running=True, faulted=False)
+        assert abs(kpz.read_volts() - 8.0) < 0.01
+        out.drive(kpz, 9.0, new=True, running=True, faulted=False)
+        assert abs(kpz.read_volts() - 9.0) < 0.01
+    finally:
+        kpz.link.close()
+    log = [e for e in emu.output_log(tmp_path / "emu-out.csv")]
+    outs = [e.out_v for e in log]
+    assert max(abs(b - a) for a, b in zip(outs, outs[1:])) <= 4.0 + 0.01, outs

@@ -1,6 +1,7 @@
 """The command line, run as a real subprocess."""
 
 import json
+import re
 import os
 import subprocess
 import sys
@@ -247,3 +248,44 @@ def test_output_cut_off_by_its_reader_ends_quietly_with_141():
     p.stdout.close()                          # the reader is gone before anything is written
     err = p.stderr.read()
     assert p.wait(timeout=60) == 141 and err == b""
+
+
+def test_simulate_and_robustness_take_a_gains_file(tmp_path):
+    """--gains FILE.toml: a [controller] table (tune --out's) is the controller simulate runs
+    and robustness measures; keys it leaves out keep the defaults; bad files are refused."""
+    from piezod.gains import default_gains
+    from piezod.offline.simulate import simulate
+
+    g = tmp_path / "gains.toml"
+    g.write_text('[controller]\nkind = "smcpe-pid"\nlambda1 = "290 1/s"\nlambda2 = "406 1/s^2"\n'
+                 'eta = "0.8 V"\ndelta = "6.5 um/s"\nfilter_hz = "51 Hz"\n')
+    r = json.loads(piezod("simulate", "--gains", g, "--reference", "step-1um", "--rate", "1000",
+                          "--json").stdout)
+    cp = default_gains("smcpe-pid").with_(lambda1=290.0, lambda2=406.0, eta=0.8, delta=6.5e-6,
+                                          filter_hz=51.0)
+    want = simulate("pk4fyc2", cp, "step-1um", 1000.0).metrics
+    assert r["controller"] == "smcpe-pid"
+    assert r["true_iae"] == want["true_iae"] and r["step_t90"] == want["step_t90"]
+    # not the defaults' run (the file's gains did something)
+    assert r["true_iae"] != simulate("pk4fyc2", "smcpe-pid", "step-1um", 1000.0).metrics["true_iae"]
+    # the table's kind is the controller run, whatever --controller's default
+    k = tmp_path / "smcpe.toml"
+    k.write_text('[controller]\nkind = "smcpe"\n')
+    r = json.loads(piezod("simulate", "--gains", k, "--rate", "2000", "--json").stdout)
+    assert r["controller"] == "smcpe"
+    assert r["true_iae"] == simulate("pk4fyc2", "smcpe", "sine", 2000.0).metrics["true_iae"]
+    rb = json.loads(piezod("robustness", "--gains", g, "--rate", "1000", "--sensor-delay", "0",
+                           "--actuator-delay", "0", "--json").stdout)
+    assert rb["controller"]["lambda1"] == 290.0 and rb["controller"]["delta"] == 6.5e-6
+    for text, msg in (("x = 1\n", "no \\[controller\\] table"),
+                      ('[controller]\nkind = "foo"\n', "controller.kind 'foo'"),
+                      ('[controller]\neta = "nan V"\n', "controller.eta"),
+                      ("[controller\n", "Expected .\\]. at the end of a table")):
+        bad = tmp_path / "bad.toml"
+        bad.write_text(text)
+        for cmd in ("simulate", "robustness"):
+            p = piezod(cmd, "--gains", bad, check=False)
+            assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+            assert re.search(f"--gains .*bad.toml: .*{msg}", p.stderr), p.stderr
+    p = piezod("simulate", "--gains", tmp_path / "none.toml", check=False)
+    assert p.returncode == 2 and "No such file" in p.stderr

@@ -167,6 +167,31 @@ def unknown(what: str, key: str, names) -> CliError:
                     + f"; it has {', '.join(names)}")
 
 
+def gains_file(path: str, base, flag: str = "--gains"):
+    """The gains of a [controller] table (piezod tune --out's, or a daemon config's): keys
+    not in the table keep base's (ControllerParams), or, when the table names another kind,
+    that kind's defaults."""
+    import tomllib
+
+    from piezod.gains import default_gains
+    from piezod.params import ParamError, controller_from_dict
+
+    try:
+        data = tomllib.loads(open(path, encoding="utf-8").read())
+        table = data.get("controller")
+        if not isinstance(table, dict):
+            raise ParamError("no [controller] table")
+        kind = table.get("kind")
+        if isinstance(kind, str) and kind != base.kind:
+            try:
+                base = default_gains(kind)
+            except (KeyError, ValueError):
+                raise ParamError(f"controller.kind {kind!r}: not a controller kind") from None
+        return controller_from_dict(table, base, where="controller.")
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError, ParamError) as exc:
+        raise CliError(f"{flag} {path}: {exc}") from None
+
+
 def say(msg: str) -> None:
     """Progress, on stderr (stdout carries the result)."""
     print(msg, file=sys.stderr, flush=True)

@@ -7,8 +7,8 @@ import argparse
 import json
 import sys
 
-from piezod.cli._common import (CliError, add_commands, client, client_opts, delay, nonneg,
-                                positive, say, ticks_at)
+from piezod.cli._common import (CliError, add_commands, client, client_opts, delay,
+                                gains_file, nonneg, positive, say, ticks_at)
 from piezod.params import CONTROLLER_KINDS, MAX_DELAY_TICKS
 
 __all__ = ["register"]
@@ -24,6 +24,9 @@ def _cmd_simulate(a: argparse.Namespace) -> int:
 
     preset = load_preset(a.plant)
     cp = preset.gains.get(a.controller) or default_gains(a.controller)
+    if a.gains:
+        # a [controller] table (piezod tune --out's): its kind, if it names one, wins
+        cp = gains_file(a.gains, cp)
     if a.no_hysteresis:
         cp = cp.with_(hysteresis_compensation=False)
     if a.switching:
@@ -55,15 +58,15 @@ def _cmd_simulate(a: argparse.Namespace) -> int:
 
         tr = r.trace
         plot_run(tr.t, tr.x, tr.x_d, tr.u, a.plot,
-                 title=f"{a.reference}: {a.controller} on {preset.name} at {a.rate:g} Hz")
+                 title=f"{a.reference}: {cp.kind} on {preset.name} at {a.rate:g} Hz")
     if a.json:
-        print(json.dumps({**m, "plant": preset.name, "controller": a.controller,
+        print(json.dumps({**m, "plant": preset.name, "controller": cp.kind,
                           "reference": a.reference, "rate": a.rate, "noise": a.noise,
                           "seed": a.seed, "sensor_delay_ticks": opts.sensor_delay,
                           "actuator_delay_ticks": opts.total_actuator_delay,
                           "predictor": r.controller.predictor}))
     else:
-        print(f"{a.reference} | {a.controller} | {preset.name} | {a.rate:g} Hz | "
+        print(f"{a.reference} | {cp.kind} | {preset.name} | {a.rate:g} Hz | "
               f"noise {a.noise:g} m RMS | seed {a.seed}")
         if opts.sensor_delay or opts.total_actuator_delay:
             print(f"  delays         sensor {opts.sensor_delay:g}, actuator "
@@ -119,8 +122,11 @@ def _cmd_robustness(a: argparse.Namespace) -> int:
     from piezod.params import load_preset
 
     preset = load_preset(a.plant)
-    cp = (preset.gains.get(a.controller) if a.gains == "default" else None) or \
-        default_gains(a.controller, link=a.gains == "link")
+    if a.gains in ("default", "link"):
+        cp = (preset.gains.get(a.controller) if a.gains == "default" else None) or \
+            default_gains(a.controller, link=a.gains == "link")
+    else:
+        cp = gains_file(a.gains, preset.gains.get(a.controller) or default_gains(a.controller))
     if a.no_predictor:
         cp = cp.with_(predictor=False)
     r = robustness(preset, cp, a.rate, ticks_at(a.sensor_delay, a.rate, "--sensor-delay"),
@@ -222,6 +228,11 @@ def _add_simulate(sub) -> None:
     s.add_argument("--plant", default="pk4fyc2",
                    help=f"preset ({', '.join(PRESETS)}) or a model TOML file")
     s.add_argument("--controller", default="smcpe-pid", choices=CONTROLLER_KINDS)
+    s.add_argument("--gains", metavar="FILE.toml",
+                   help="the gains of a [controller] table (piezod tune --out's, or a daemon "
+                        "config's): keys it leaves out keep the controller's defaults; its "
+                        "kind, if it names one, is the controller run; the flags below apply "
+                        "on top")
     s.add_argument("--reference", default="sine", choices=references.NAMES,
                    help="the paper's references, or step-1um / step-10um (ideal steps up and "
                         "back: t90, overshoot, settling) and sine-overrange (-10..160 V: the "
@@ -269,8 +280,9 @@ def _add_robustness(sub) -> None:
                                           "their delay and gain margins (simulated)")
     r.add_argument("--plant", default="pk4fyc2")
     r.add_argument("--controller", default="smcpe-pid", choices=CONTROLLER_KINDS)
-    r.add_argument("--gains", choices=("default", "link"), default="link",
-                   help="the default gains, or those the daemon takes on apt (default)")
+    r.add_argument("--gains", default="link", metavar="default|link|FILE.toml",
+                   help="the default gains, those the daemon takes on apt (link, the default), "
+                        "or a [controller] table (piezod tune --out's)")
     r.add_argument("--rate", type=positive(float, "--rate"), default=558.0,
                    help="loop rate, Hz (default: apt's default at a 1 ms latency timer)")
     r.add_argument("--sensor-delay", type=delay("--sensor-delay"), default=(2.63e-3, "s"),

@@ -7,8 +7,8 @@ import json
 import math
 from typing import Any
 
-from piezod.cli._common import (CliError, add_commands, client, client_opts, delay, nonneg,
-                                positive, say, ticks_at)
+from piezod.cli._common import (CliError, add_commands, client, client_opts, delay,
+                                gains_file, nonneg, positive, say, ticks_at)
 
 __all__ = ["register"]
 
@@ -126,7 +126,7 @@ def _print(r: dict[str, Any]) -> None:
     for k, u in units.items():
         print(f"  {k:10s} {d['gains'][k]:11.4g} {t['gains'][k]:11.4g}  {u}")
     print(f"  {'J':10s} {d['J']:11.4g} {t['J']:11.4g}")
-    print(f"  true IAE (m s), nominal plant / worst over the sample: default, then tuned")
+    print("  true IAE (m s), nominal plant / worst over the sample: default, then tuned")
     for ref in s["references"]:
         print(f"  {ref:10s} {d['figures'][0][ref]['true_iae']:10.3e} / {_row(d['figures'], ref)}"
               f"   {t['figures'][0][ref]['true_iae']:10.3e} / {_row(t['figures'], ref)}")
@@ -251,7 +251,7 @@ def _cmd_tune(a: argparse.Namespace) -> int:
         spec.base = ControllerParams(**{k: v for k, v in src["gains"].items() if k in names})
     r = T.tune(spec, progress=None if a.json else say)
     r["daemon"] = src
-    given = _given(a.gains, r["default_params"]) if a.gains else None
+    given = gains_file(a.gains, r["default_params"]) if a.gains else None
     if given is not None:
         r["given_params"] = given
         cases = T.sample_plants(spec, spec.samples, spec.seed)
@@ -295,19 +295,6 @@ def _cmd_tune(a: argparse.Namespace) -> int:
 
 def _sets(r: dict[str, Any]) -> tuple[str, ...]:
     return ("default", "tuned", "given") if "given" in r else ("default", "tuned")
-
-
-def _given(path: str, base):
-    """The gains of a [controller] table (piezod tune --out's, or a daemon config's)."""
-    import tomllib
-
-    from piezod.params import ParamError, controller_from_dict
-
-    try:
-        data = tomllib.loads(open(path, encoding="utf-8").read())
-        return controller_from_dict(data.get("controller") or {}, base, where="controller.")
-    except (OSError, tomllib.TOMLDecodeError, ParamError) as exc:
-        raise CliError(f"--gains {path}: {exc}") from None
 
 
 def _apply(a: argparse.Namespace, cp) -> dict[str, Any]:

@@ -19,8 +19,10 @@ timing.  In closed loop the voltage is written as the loop computed it (its enve
 each tick), but never more than one tick of the slew limit (`slew_step`, V: the envelope's
 slew times the period) from the last voltage written: after a write skipped (the I/O thread
 late) the output follows the loop a tick behind until it catches up, instead of moving two ticks'
-worth at once.  So every write, in every state, moves the KPZ101 at most one tick of the
-slew limit, whatever the I/O thread's timing.
+worth at once.  Enabling is such a write too, from the voltage the output is at (0 V: it was
+disabled), whatever voltage the loop had ramped its own to meanwhile.  So every write, in
+every state, moves the KPZ101 at most one tick of the slew limit, whatever the I/O thread's
+timing.
 """
 
 from __future__ import annotations
@@ -67,10 +69,15 @@ class HvOutput:
         voltage (as written: `u` itself may be further on).  Whether a voltage was written."""
         u = self.clip(u)
         if running and not self.on and not faulted:
+            # from the voltage the output is at (0 V while disabled), at most a tick of the
+            # slew limit: the loop's own voltage may be ramps ahead of the device's (it ramps
+            # between postings, and the I/O thread may have been late for several ticks)
+            u = min(max(u, self.volts - self.slew_step), self.volts + self.slew_step)
             kpz.link.send(kpz.set_volts_bytes(u))
             kpz.enable(True)
             self.on = True
             self._at(u)
+            return True                  # this tick's write (the next moves on from it)
         if new:
             if self.on and not running:
                 step = self.ramp_step
