@@ -588,4 +588,7 @@ def load_preset(name_or_path: str) -> Preset:
     if name_or_path in PRESETS:
         text = resources.files("piezod").joinpath(f"presets/{name_or_path}.toml").read_text()
         return _preset_from_toml(name_or_path, tomllib.loads(text))
+    if not Path(name_or_path).exists():
+        raise ParamError(f"{name_or_path}: not a preset ({', '.join(PRESETS)}) nor a model "
+                         f"file (No such file or directory)")
     return load_model_file(name_or_path)

@@ -109,3 +109,14 @@ def test_reduce_runs_in_the_process_pools_workers():
         got = core.run_many(runs, executor=ex, chunk=1, reduce=_figs)
     assert [g[:3] for g in got] == [a[:3] for a in alone]
     assert all(np.array_equal(g[3], a[3]) for g, a in zip(got, alone))
+
+
+@pytest.mark.parametrize("chunk", [0, -1, 2.5])
+def test_a_chunk_that_is_not_a_whole_number_of_runs_is_refused(chunk):
+    from concurrent.futures import ThreadPoolExecutor
+
+    runs = _runs(3, 200)
+    with ThreadPoolExecutor(2) as ex:
+        for reduce in (None, _figs):
+            with pytest.raises(core.CoreError, match="chunk must be a whole number of runs"):
+                core.run_many(runs, executor=ex, chunk=chunk, reduce=reduce)

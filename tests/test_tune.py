@@ -3,6 +3,7 @@ Small samples and few evaluations at 390 Hz keep it quick."""
 
 import json
 import re
+import time
 from pathlib import Path
 
 import pytest
@@ -93,10 +94,29 @@ def _half_travel(tmp_path) -> Path:
     (["--uncertainty", "1.5"], r"--uncertainty 1.5: a fraction in \[0, 1\)"),
     (["--apply"], r"--apply sends the gains to a daemon: give --daemon too"),
     (["--references", "sinus"], r"--references sinus: known references are ramp, "),
+    (["--references", "sine", "sine"], r"--references: sine given more than once"),
+    (["--seed", "-1"], r"--seed -1: 0 or more"),
+    (["--layer-starts", "1,0"], r"--layer-starts takes positive factors"),
+    (["--verify", "-1"], r"--verify must be positive"),
+    (["--plant", "nosuch"], r"nosuch: not a preset \(paper, pk4fyc2, pk4fyc2-pi\)"),
+    # a gains file is read and checked at the rate before the search, not after it
+    (["--rate", "390", "--gains", "{fast}"], r"--gains .*fast.toml: filter_hz \(1e\+06 Hz\) "
+                                             r"must be below 0.45 x the loop rate"),
+    (["--gains", "{nocontroller}"], r"--gains .*none.toml: no \[controller\] table"),
 ])
 def test_bad_input_exits_2_naming_the_problem(tmp_path, capsys, args, said):
-    args = [a.replace("{short}", str(_half_travel(tmp_path))) for a in args]
-    assert cli.main(["tune", "--samples", "1", "--maxiter", "1", *args]) == 2
+    (tmp_path / "fast.toml").write_text('[controller]\nfilter_hz = "1e6 Hz"\n')
+    (tmp_path / "none.toml").write_text('[model]\nfile = "m.toml"\n')
+    files = {"{fast}": tmp_path / "fast.toml", "{nocontroller}": tmp_path / "none.toml"}
+    args = [a.replace("{short}", str(_half_travel(tmp_path))) if a == "{short}"
+            else str(files.get(a, a)) for a in args]
+    t0 = time.perf_counter()
+    try:
+        code = cli.main(["tune", "--samples", "1", "--maxiter", "1", *args])
+    except SystemExit as exc:                      # argparse's own refusals
+        code = exc.code
+    assert code == 2
+    assert time.perf_counter() - t0 < 1.5          # refused before any search
     err = capsys.readouterr().err
     assert re.search(said, err), err
 

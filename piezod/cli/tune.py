@@ -82,7 +82,7 @@ def _spec(a: argparse.Namespace):
     try:
         preset = load_preset(a.plant or "pk4fyc2")
     except (ParamError, OSError) as exc:
-        raise CliError(f"--plant {a.plant}: {exc}") from None
+        raise CliError(f"--plant {exc}") from None
     rate = a.rate
     if rate is None:
         rate = 1000.0
@@ -113,10 +113,11 @@ def _print(r: dict[str, Any]) -> None:
           f"{s['uncertainty'] * 100:g} % (m, b, k, hysteresis) and +-{s['delay_uncertainty']:g} "
           f"ticks of unmodelled sensor delay (seed {s['seed']})")
     q = "worst case" if s["quantile"] >= 1 else f"{s['quantile']:g} quantile"
-    print(f"objective: the mean over {', '.join(s['references'])} of each one's {q} over the "
-          f"sample of true IAE / the defaults' nominal IAE, + {s['chatter_weight']:g} x its "
-          f"du RMS beyond the defaults' + {s['saturation_weight']:g} x its share of ticks at a "
-          f"rail (+1000 a limit cycle); {s['method']}, {r['evaluations']} gain sets in "
+    print(f"objective: W = each reference's {q} over the sample; J = mean over "
+          f"{', '.join(s['references'])} of W(true IAE) / the defaults' nominal IAE, + the "
+          f"sum over them of {s['chatter_weight']:g} x W(du RMS)'s excess over the defaults' "
+          f"and {s['saturation_weight']:g} x W(share of ticks at a rail), + 1000 if any run "
+          f"limit-cycles; {s['method']}, {r['evaluations']} gain sets in "
           f"{r['seconds']:.1f} s")
     d, t = r["default"], r["tuned"]
     if r.get("daemon"):
@@ -249,9 +250,18 @@ def _cmd_tune(a: argparse.Namespace) -> int:
 
         names = {f.name for f in dataclasses.fields(ControllerParams)}
         spec.base = ControllerParams(**{k: v for k, v in src["gains"].items() if k in names})
+    given = None
+    if a.gains:
+        # read and checked before the search (at the rate it will run at), not after it
+        from piezod.params import ParamError
+
+        given = gains_file(a.gains, T.base_gains(spec))
+        try:
+            given.check_rate(spec.rate)
+        except ParamError as exc:
+            raise CliError(f"--gains {a.gains}: {exc}") from None
     r = T.tune(spec, progress=None if a.json else say)
     r["daemon"] = src
-    given = gains_file(a.gains, r["default_params"]) if a.gains else None
     if given is not None:
         r["given_params"] = given
         cases = T.sample_plants(spec, spec.samples, spec.seed)
@@ -337,22 +347,27 @@ def _add_tune(sub) -> None:
     t.add_argument("--gain-uncertainty", type=nonneg("a fraction", ""), default=0.0,
                    help="+- fraction on the curve, the displacement per volt (default 0)")
     t.add_argument("--kind", default="smcpe-pid", choices=("smcpe", "smcpe-pid"))
-    t.add_argument("--samples", type=int, default=7, help="perturbed plants beside the nominal")
-    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--samples", type=int, default=7,
+                   help="perturbed plants beside the nominal (default 7)")
+    t.add_argument("--seed", type=int, default=0, help="of the sample (default 0; --verify's "
+                   "plants are drawn with seed + 1000003)")
     t.add_argument("--quantile", type=float, default=1.0,
                    help="of each reference's figures over the sample (default 1: the worst "
                         "case)")
     t.add_argument("--references", nargs="+", default=["ramp", "sine", "step-1um"],
                    metavar="REF", help="the references the objective averages (and the "
                                        "report and --verify show); default ramp sine step-1um")
-    t.add_argument("--chatter-weight", type=nonneg("a weight", ""), default=1.0)
-    t.add_argument("--saturation-weight", type=nonneg("a weight", ""), default=10.0)
+    t.add_argument("--chatter-weight", type=nonneg("a weight", ""), default=1.0,
+                   help="on each reference's worst du RMS beyond the defaults' (default 1)")
+    t.add_argument("--saturation-weight", type=nonneg("a weight", ""), default=10.0,
+                   help="on each reference's worst share of ticks at a rail (default 10)")
     t.add_argument("--bound", type=_bound, action="append", metavar="NAME=LOW:HIGH",
                    help="a tuned gain's search range in its unit (lambda1 1/s, lambda2 1/s^2, "
                         "eta V, delta m/s, filter_hz Hz); repeatable")
     t.add_argument("--method", choices=("nelder-mead", "de"), default="nelder-mead",
-                   help="scipy's Nelder-Mead from the defaults (default) or differential "
-                        "evolution (each generation's runs at once)")
+                   help="scipy's Nelder-Mead in rounds from the defaults (default; --starts, "
+                        "--layer-starts) or differential evolution from them (each "
+                        "generation's runs at once)")
     t.add_argument("--maxiter", type=positive(int, "--maxiter"), default=None,
                    help="de: generations (default 30); nelder-mead: 10 x this many "
                         "evaluations a run (default 10)")
@@ -361,11 +376,14 @@ def _add_tune(sub) -> None:
                         "each next one run from the best so far with a fresh simplex "
                         "(default 3)")
     t.add_argument("--layer-starts", type=_factors, default=None, metavar="F,F,...",
-                   help="nelder-mead's first round: from the defaults with eta and delta both "
-                        "divided by each F (the same eta/delta, a thinner boundary layer); "
-                        "default 1,10,100")
-    t.add_argument("--popsize", type=positive(int, "--popsize"), default=6, help="de only")
-    t.add_argument("--verify", type=int, nargs="?", const=16, default=0, metavar="N",
+                   help="nelder-mead's first round: a run from the defaults with eta and "
+                        "delta both divided by each F (the same eta/delta, a boundary layer F "
+                        "times thinner; F < 1 thicker), clipped into the search box; default "
+                        "1,10,100")
+    t.add_argument("--popsize", type=positive(int, "--popsize"), default=6,
+                   help="de only: population per gain (default 6)")
+    t.add_argument("--verify", type=positive(int, "--verify"), nargs="?", const=16, default=0,
+                   metavar="N",
                    help="then run both gain sets on N new plants (default 16)")
     t.add_argument("--gains", metavar="FILE.toml",
                    help="also report these gains (a [controller] table, e.g. another tune's "

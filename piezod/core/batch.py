@@ -137,6 +137,8 @@ def run_many(runs: Sequence[Run], out=None, threads: int | None = None,
     run, with the trace in a block that thread reuses for its next run of the same length
     (copy what you keep).  `out` is then not taken."""
     runs = list(runs)
+    if chunk is not None and not (isinstance(chunk, int) and chunk >= 1):
+        raise CoreError(f"chunk must be a whole number of runs, 1 or more (got {chunk!r})")
     if reduce is not None:
         if out is not None:
             raise CoreError("run_many: out and reduce exclude each other (with reduce the "

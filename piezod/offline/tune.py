@@ -117,7 +117,7 @@ class TuneSpec:
     # nelder-mead's first round: one run from the base gains with eta and delta both divided
     # by each factor (the same eta/delta, a thinner boundary layer)
     layer_starts: tuple[float, ...] = LAYER_STARTS
-    popsize: int = 8
+    popsize: int = 6                    # de: population per gain (as the CLI's)
     threads: int | None = None
     base: ControllerParams | None = None    # default: the preset's gains for kind, else piezod's
 
@@ -202,6 +202,11 @@ def check(spec: TuneSpec) -> None:
               f"positive factors (1: the base gains' own boundary layer)")
     if spec.samples < 0:
         _fail(f"--samples {spec.samples}: 0 or more")
+    if spec.seed < 0:
+        _fail(f"--seed {spec.seed}: 0 or more")
+    dup = sorted({n for n in spec.references if list(spec.references).count(n) > 1})
+    if dup:
+        _fail(f"--references: {', '.join(dup)} given more than once")
     try:
         spec.preset.plant.validate()
         spec.preset.model.validate()
@@ -356,7 +361,7 @@ def objective(spec: TuneSpec, per_case: list[dict[str, dict[str, float]]], norm)
     """J: the mean over the references of each one's worst case (or quantile) over the plant
     cases, normalised by the defaults' nominal figure, plus the penalties (module doc)."""
     names = list(per_case[0])
-    j = 0.0
+    j, unstable = 0.0, False
     for n in names:
         col = [c[n] for c in per_case]
         j += _over(spec, [f["true_iae"] for f in col]) / norm[n]["true_iae"] / len(names)
@@ -364,9 +369,8 @@ def objective(spec: TuneSpec, per_case: list[dict[str, dict[str, float]]], norm)
             j += spec.chatter_weight * max(0.0, _over(spec, [f["du_rms"] for f in col])
                                            / norm[n]["du_rms"] - 1.0)
         j += spec.saturation_weight * _over(spec, [f["saturated"] for f in col])
-        if not all(f["stable"] for f in col):
-            j += UNSTABLE
-    return j
+        unstable = unstable or not all(f["stable"] for f in col)
+    return j + (UNSTABLE if unstable else 0.0)
 
 
 def _gains_of(x: np.ndarray, base: ControllerParams, keys: list[str]) -> ControllerParams:
@@ -444,16 +448,16 @@ def tune(spec: TuneSpec, progress: Callable[[str], None] | None = None,
         # next round one run from the best point so far, with a fresh simplex (Nelder-Mead's
         # own shrinks)
         layer = np.array([k in ("eta", "delta") for k in keys], dtype=float)
-        firsts: list[np.ndarray] = []
+        # (clipped into the box; a factor whose start clips onto an earlier one's is run once)
+        firsts: list[tuple[float, np.ndarray]] = []
         for fac in spec.layer_starts:
             s0 = np.clip(x0 - math.log10(fac) * layer, lb, ub)
-            if not any(np.array_equal(s0, s1) for s1 in firsts):
-                firsts.append(s0)
+            if not any(np.array_equal(s0, s1) for _, s1 in firsts):
+                firsts.append((fac, s0))
         res, nit = None, 0
         for rnd in range(spec.starts):
-            for i, start in enumerate(firsts if rnd == 0 else [res.x]):
-                where[0] = (f"nelder-mead from the layer / {spec.layer_starts[i]:g}"
-                            if rnd == 0 and len(firsts) == len(spec.layer_starts)
+            for fac, start in (firsts if rnd == 0 else [(None, res.x)]):
+                where[0] = (f"nelder-mead from the layer / {fac:g}" if fac is not None
                             else f"nelder-mead round {rnd + 1}")
                 r = run(start)
                 say(float(r.fun), final=True)
