@@ -372,9 +372,11 @@ int pz_run_open(pz_plant *pl, const double *u, long n, double *x_meas, double *x
 typedef struct {
     int (*read)(void *ctx, double *x);   /* position, m; 0 = ok */
     int (*write)(void *ctx, double u);   /* voltage, V; 0 = ok */
-    /* optional: the voltage the actuator is at, as the device reports it (V); 0 = known.
-     * Outside closed loop the loop ramps from it, so a device that was reset, replugged or
-     * left enabled by someone else never sees a step.  NULL: what was last written. */
+    /* optional: the voltage the actuator is at, as the device reports it (V); 0 = known,
+     * PZ_BACKEND_HELD = known and staying there whatever is written.  Outside closed loop
+     * the loop ramps from it (holds it, when held), so a device that was reset, replugged or
+     * left enabled by someone else never sees a step, and a loop that closes starts from
+     * it.  NULL: what was last written. */
     int (*readback)(void *ctx, double *u);
     /* optional: the instant the sample last read was taken, ns on CLOCK_MONOTONIC; 0 = known.
      * The loop gives the controller each sample's age from it.  NULL: sensor_delay. */
@@ -520,6 +522,9 @@ int pz_sim_write(void *plant, double u);
  * lost, no reply) makes it fail with PZ_BACKEND_ERROR. */
 #define PZ_BACKEND_ERROR 1
 #define PZ_BACKEND_STALE 2
+/* readback only: the device is at that voltage and stays there whatever is written (a
+ * disabled output): outside closed loop the loop holds it, and a shutdown ends there */
+#define PZ_BACKEND_HELD 3
 typedef struct {
     double x;                    /* newest sample, m (I/O thread -> loop) */
     long long x_t_ns;            /* the instant it was taken, ns, CLOCK_MONOTONIC; 0 = unknown */
@@ -534,11 +539,16 @@ typedef struct {
     double u_actual;             /* the voltage the device is at, V (I/O thread -> loop) */
     long long u_actual_seq;      /* voltages posted so far */
     long long seen_actual_seq;   /* the loop's own: a posting is taken once */
+    int actual_held;             /* the last posting holds: taken at every readback */
 } pz_mailbox;
 /* The device's voltage as read back or last written with its output on (0 when off), V;
  * the loop takes each posting once (readback fails until a new one comes), so a silent I/O
  * thread leaves the loop ramping from its own last voltage */
 void pz_mailbox_post_actual(pz_mailbox *mb, double u);
+/* The same, held (held != 0): the loop takes it at every readback until the next posting,
+ * not once; for a device that stays at that voltage whatever the loop writes (a KPZ101 with
+ * its output disabled is at 0 V), so the loop's own voltage never ramps away from it */
+void pz_mailbox_post_actual_held(pz_mailbox *mb, double u, int held);
 int pz_mailbox_readback(void *mb, double *u);
 void pz_mailbox_post(pz_mailbox *mb, double x);
 /* The same with the instant the sample was taken (ns, CLOCK_MONOTONIC) */

@@ -138,21 +138,29 @@ int pz_mailbox_read(void *ctx, double *x)
     return mb->seen_seq > 0 ? 0 : PZ_BACKEND_STALE;
 }
 
-void pz_mailbox_post_actual(pz_mailbox *mb, double u)
+void pz_mailbox_post_actual_held(pz_mailbox *mb, double u, int held)
 {
     __atomic_store(&mb->u_actual, &u, __ATOMIC_RELAXED);
+    __atomic_store_n(&mb->actual_held, held != 0, __ATOMIC_RELAXED);
     __atomic_fetch_add(&mb->u_actual_seq, 1, __ATOMIC_RELEASE);
+}
+
+void pz_mailbox_post_actual(pz_mailbox *mb, double u)
+{
+    pz_mailbox_post_actual_held(mb, u, 0);
 }
 
 int pz_mailbox_readback(void *ctx, double *u)
 {
     pz_mailbox *mb = ctx;
     long long s = __atomic_load_n(&mb->u_actual_seq, __ATOMIC_ACQUIRE);
-    if (s == mb->seen_actual_seq)       /* nothing new: the loop goes on from its own */
+    int held = __atomic_load_n(&mb->actual_held, __ATOMIC_RELAXED);
+    /* nothing new: the loop goes on from its own, unless the last posting holds */
+    if (s == mb->seen_actual_seq && !held)
         return PZ_BACKEND_STALE;
     mb->seen_actual_seq = s;
     __atomic_load(&mb->u_actual, u, __ATOMIC_RELAXED);
-    return 0;
+    return held ? PZ_BACKEND_HELD : 0;
 }
 
 int pz_envelope_check(const pz_envelope *e)
@@ -416,8 +424,16 @@ static void take_requests(pz_loop *L, double x)
     if ((req & PZ_REQ_DISABLE) && L->state == PZ_STATE_RUNNING)
         L->state = PZ_STATE_IDLE;
     if ((req & PZ_REQ_ENABLE) && L->state == PZ_STATE_IDLE && isfinite(x)) {
-        /* bumpless: the controller restarts at rest where the actuator is; a refusal
-         * (parameters the controller does not take) leaves the loop idle */
+        /* bumpless: the controller restarts at rest where the actuator is (the voltage the
+         * device reports, where the backend has a new or held one: outside closed loop the
+         * loop ramps its own between postings); a refusal (parameters the controller does
+         * not take) leaves the loop idle */
+        double ua = NAN;
+        if (L->backend.readback) {
+            int rb = L->backend.readback(L->backend.ctx, &ua);
+            if ((rb == 0 || rb == PZ_BACKEND_HELD) && isfinite(ua))
+                L->u = ua;
+        }
         L->enable_status = pz_ctrl_init(L->ctrl, &L->ctrl->p, L->ctrl->T, x, L->u);
         if (L->enable_status == PZ_OK) {
             /* a fresh start: nothing from before plays on, and what is dropped is reported */
@@ -557,14 +573,25 @@ long long pz_loop_run(pz_loop *L)
             L->osc.primed = 0;             /* the guard starts afresh at the next enable */
             /* outside closed loop, from the voltage the device reports it is at */
             double ua;
-            if (L->backend.readback && L->backend.readback(L->backend.ctx, &ua) == 0 &&
-                isfinite(ua))
+            int rb = L->backend.readback ? L->backend.readback(L->backend.ctx, &ua)
+                                         : PZ_BACKEND_STALE;
+            if ((rb == 0 || rb == PZ_BACKEND_HELD) && isfinite(ua))
                 L->u = ua;
-            u = pz_bound(ramp_to_safe(L, T), L->u, L->env.u_min, L->env.u_max,
-                         L->env.slew * T, &cut_u);
-            pz_ctrl_set_applied(L->ctrl, u);
-            if (L->state == PZ_STATE_SHUTDOWN && u == L->safe_u)
-                L->state = PZ_STATE_DONE;
+            if (rb == PZ_BACKEND_HELD && isfinite(ua)) {
+                /* the device stays at ua whatever is written (an output disabled): there is
+                 * nothing to ramp, and a shutdown ends there (enabling the output to ramp it
+                 * to the safe voltage would step it) */
+                u = pz_bound(ua, ua, L->env.u_min, L->env.u_max, L->env.slew * T, &cut_u);
+                pz_ctrl_set_applied(L->ctrl, u);
+                if (L->state == PZ_STATE_SHUTDOWN)
+                    L->state = PZ_STATE_DONE;
+            } else {
+                u = pz_bound(ramp_to_safe(L, T), L->u, L->env.u_min, L->env.u_max,
+                             L->env.slew * T, &cut_u);
+                pz_ctrl_set_applied(L->ctrl, u);
+                if (L->state == PZ_STATE_SHUTDOWN && u == L->safe_u)
+                    L->state = PZ_STATE_DONE;
+            }
         }
         if (cut_u)
             L->output_cuts++;

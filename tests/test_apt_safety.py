@@ -488,18 +488,22 @@ def test_enabling_moves_the_output_at_most_a_tick_of_the_slew_from_where_it_is(t
     from piezod.hw.apt.devices import Kpz101
     from piezod.hw.apt.output import HvOutput
 
-    posted: list[float] = []
+    posted: list[tuple[float, bool]] = []
     kpz = Kpz101(make_link(emu.paths["KPZ101"], "KPZ101", 0.05).open(), 150.0)
     try:
-        out = HvOutput(150.0, 0.0, posted.append, ramp_step=1.2, slew_step=4.0)
+        out = HvOutput(150.0, 0.0, lambda u, held: posted.append((u, held)), ramp_step=1.2,
+                       slew_step=4.0)
         kpz.link.send(kpz.set_volts_bytes(9.0))     # set, disabled: the output is at 0 V
         out.found(kpz.configure())
-        assert not out.on and posted == [0.0]
-        # the loop closes with its own voltage at 9 V (ramped while the output was off)
+        # posted held: the loop's own voltage stays at the disabled output's 0 V
+        assert not out.on and posted == [(0.0, True)]
+        out.drive(kpz, 1.2, new=True, running=False, faulted=False)
+        assert posted[-1] == (0.0, True) and not kpz.status().has("enabled")
+        # the loop closes with its own voltage at 9 V (as it could before the postings held)
         assert out.drive(kpz, 9.0, new=True, running=True, faulted=False)
         st = kpz.status()
         assert st.has("enabled") and abs(kpz.read_volts() - 4.0) < 0.01, kpz.read_volts()
-        assert posted[-1] == pytest.approx(4.0, abs=0.01)
+        assert posted[-1][0] == pytest.approx(4.0, abs=0.01) and posted[-1][1] is False
         out.drive(kpz, 9.0, new=True, running=True, faulted=False)
         assert abs(kpz.read_volts() - 8.0) < 0.01
         out.drive(kpz, 9.0, new=True, running=True, faulted=False)
@@ -509,3 +513,64 @@ def test_enabling_moves_the_output_at_most_a_tick_of_the_slew_from_where_it_is(t
     log = [e for e in emu.output_log(tmp_path / "emu-out.csv")]
     outs = [e.out_v for e in log]
     assert max(abs(b - a) for a, b in zip(outs, outs[1:])) <= 4.0 + 0.01, outs
+
+
+def test_enabling_a_disabled_output_closes_the_loop_at_its_0_v_without_a_bump(tmp_path, emu):
+    """A disabled KPZ101 is at 0 V whatever voltage is set, while the idle loop ramps toward
+    the safe voltage (20 V here): the backend's postings hold it at 0 V, so the loop that
+    closes starts there and holds the stage where it is, with no excursion of the output
+    (before: it enabled at the loop's own ramp, 1.2 V or, under load, several ramp steps, and
+    the law then took the output back down: a bump of up to 3.6 V at enable)."""
+    cfg = apt_config(tmp_path, emu, RATE, extra=EXTRA.replace(
+        "[safety]\n", '[safety]\nsafe_voltage = "20 V"\n'))
+    proc = start_daemon(["--config", str(cfg)], tmp_path / "rt")
+    try:
+        with Client(runtime_dir=tmp_path / "rt", timeout=5.0) as c:
+            t_idle = c.status()["timing"]["ticks"]
+            wait_for(lambda: c.status()["timing"]["ticks"] >= t_idle + 0.3 * RATE, 10.0,
+                     "0.3 s of idle ticks (the loop's ramp toward 20 V)")
+            assert c.status()["voltage"] == 0.0         # held at the disabled output's 0 V
+            t_enable = time.monotonic()
+            c.enable()
+            wait_for(lambda: c.status()["state"] == "running", 5.0, "running")
+            t_run = c.status()["timing"]["ticks"]
+            wait_for(lambda: c.status()["timing"]["ticks"] >= t_run + 0.5 * RATE, 10.0,
+                     "0.5 s of closed loop at the hold")
+            t_end = time.monotonic()
+    finally:
+        stop_daemon(proc)          # (the shutdown then ramps the enabled output to 20 V)
+    ev = [e for e in emu.output_log(tmp_path / "out.csv") if t_enable <= e.t <= t_end]
+    on = [e for e in ev if e.enabled]
+    assert on and on[0].event == "enable"
+    # enabled at 0 V, and the hold keeps it within a ramp step of it (the law at its 0 V
+    # rail, the sensor's noise and quantum), where before it rose to the loop's own ramp
+    assert on[0].out_v < TOL, on[0]
+    assert max(e.out_v for e in on) < STEP, max(e.out_v for e in on)
+
+
+def test_a_shutdown_with_the_output_never_enabled_ends_at_once_leaving_it_at_0_v(tmp_path, emu):
+    """A safe voltage above 0 V and an output the daemon found disabled and never enabled: a
+    disabled KPZ101 is at 0 V whatever is set, so there is nothing to ramp, and enabling it
+    to ramp it up would step it.  The shutdown ends at once with exit 0, the output left
+    disabled at 0 V (before: the loop ramped a voltage the device never took until the
+    shutdown's deadline, 3.6 s, and the daemon exited 1)."""
+    cfg = apt_config(tmp_path, emu, RATE, extra=EXTRA.replace(
+        "[safety]\n", '[safety]\nsafe_voltage = "20 V"\n'))
+    proc = start_daemon(["--config", str(cfg)], tmp_path / "rt")
+    try:
+        with Client(runtime_dir=tmp_path / "rt", timeout=5.0) as c:
+            t_idle = c.status()["timing"]["ticks"]
+            wait_for(lambda: c.status()["timing"]["ticks"] >= t_idle + 0.2 * RATE, 10.0,
+                     "0.2 s of idle ticks")
+            assert c.status()["voltage"] == 0.0
+            t0 = time.monotonic()
+            c.call("shutdown")
+        assert proc.wait(timeout=10) == 0
+        took = time.monotonic() - t0
+    finally:
+        stop_daemon(proc)
+    assert took < 2.0, took
+    st = emu.state()["kpz"]
+    assert not st["enabled"] and st["volts"] == 0.0, st
+    ev = emu.output_log(tmp_path / "out.csv")
+    assert not [e for e in ev if e.enabled], [e for e in ev if e.enabled][:3]

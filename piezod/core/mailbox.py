@@ -41,10 +41,12 @@ class Mailbox:
         u = lib.pz_mailbox_take(self._mb, self._seq)
         return u, int(self._seq[0])
 
-    def post_actual(self, u: float) -> None:
+    def post_actual(self, u: float, held: bool = False) -> None:
         """The voltage the device is at (V): read back, or last written with its output on
-        (0 with it off).  Outside closed loop the loop ramps from it."""
-        lib.pz_mailbox_post_actual(self._mb, u)
+        (0 with it off).  Outside closed loop the loop ramps from it, and a loop that closes
+        starts from it.  held: the device stays there whatever is written (a disabled
+        output): the loop takes it at every tick until the next posting, not once."""
+        lib.pz_mailbox_post_actual_held(self._mb, u, 1 if held else 0)
 
     def set_error(self, code: int) -> None:
         """BACKEND_ERROR makes the loop's reads fail (a backend fault); 0 clears it."""

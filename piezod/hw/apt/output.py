@@ -7,7 +7,9 @@ voltage is held with the output enabled (idle, fault, and after the daemon has s
 enable or disable, `post(u)` gets the voltage the output is now at (V): the voltage written
 with the output enabled; 0 V with it disabled (a disabled KPZ101 outputs 0 V whatever voltage
 is set, as the emulator models it; docs/apt.md).  The backend posts it to the loop
-(Mailbox.post_actual), which outside closed loop takes each posting once and ramps from it.
+(Mailbox.post_actual), which outside closed loop takes each posting once and ramps from it;
+with the output disabled the posting is held (taken at every tick), so the loop's own voltage
+stays at the 0 V the output is at, and a loop that closes starts from there (bumpless).
 
 Outside closed loop, with the output enabled, a write is also kept within one ramp step
 (`ramp_step`, V: the loop's ramp rate times its period) of the voltage the output is at.  The
@@ -37,7 +39,7 @@ __all__ = ["HvOutput"]
 
 class HvOutput:
     def __init__(self, voltage_limit: float, safe_u: float,
-                 post: Callable[[float], None] = lambda u: None,
+                 post: Callable[[float, bool], None] = lambda u, held=False: None,
                  ramp_step: float = float("inf"), slew_step: float = float("inf")) -> None:
         self.voltage_limit, self.safe_u = voltage_limit, safe_u
         self.post = post
@@ -50,8 +52,10 @@ class HvOutput:
         return min(max(u, 0.0), self.voltage_limit)
 
     def _at(self, u: float) -> None:
+        # held while disabled: the output is at 0 V whatever is written, so the loop's own
+        # voltage stays there (and a loop that closes starts from it: bumpless)
         self.volts = u
-        self.post(u)
+        self.post(u, not self.on)
 
     def found(self, state: OutputState) -> None:
         """The output as read back from a device just (re)opened."""
