@@ -537,7 +537,7 @@ typedef struct {
     long long seen_t_ns;         /* and its instant */
     int stale, stale_limit;
     double u_actual;             /* the voltage the device is at, V (I/O thread -> loop) */
-    long long u_actual_seq;      /* voltages posted so far */
+    long long u_actual_seq;      /* twice the voltages posted; odd while one is being posted */
     long long seen_actual_seq;   /* the loop's own: a posting is taken once */
     int actual_held;             /* the last posting holds: taken at every readback */
 } pz_mailbox;

@@ -140,9 +140,14 @@ int pz_mailbox_read(void *ctx, double *x)
 
 void pz_mailbox_post_actual_held(pz_mailbox *mb, double u, int held)
 {
+    /* a sequence lock with one writer, as the sample's: odd while the voltage and its held
+     * flag are being written, so the loop never takes a new voltage with an old flag */
+    long long s = __atomic_load_n(&mb->u_actual_seq, __ATOMIC_RELAXED);
+    __atomic_store_n(&mb->u_actual_seq, s + 1, __ATOMIC_RELAXED);
+    __atomic_thread_fence(__ATOMIC_RELEASE);
     __atomic_store(&mb->u_actual, &u, __ATOMIC_RELAXED);
     __atomic_store_n(&mb->actual_held, held != 0, __ATOMIC_RELAXED);
-    __atomic_fetch_add(&mb->u_actual_seq, 1, __ATOMIC_RELEASE);
+    __atomic_store_n(&mb->u_actual_seq, s + 2, __ATOMIC_RELEASE);
 }
 
 void pz_mailbox_post_actual(pz_mailbox *mb, double u)
@@ -153,14 +158,26 @@ void pz_mailbox_post_actual(pz_mailbox *mb, double u)
 int pz_mailbox_readback(void *ctx, double *u)
 {
     pz_mailbox *mb = ctx;
-    long long s = __atomic_load_n(&mb->u_actual_seq, __ATOMIC_ACQUIRE);
-    int held = __atomic_load_n(&mb->actual_held, __ATOMIC_RELAXED);
-    /* nothing new: the loop goes on from its own, unless the last posting holds */
-    if (s == mb->seen_actual_seq && !held)
-        return PZ_BACKEND_STALE;
-    mb->seen_actual_seq = s;
-    __atomic_load(&mb->u_actual, u, __ATOMIC_RELAXED);
-    return held ? PZ_BACKEND_HELD : 0;
+    /* two tries at most (the loop never waits): a posting under way, or one that came in
+     * between, leaves this tick without one (the loop goes on from its own voltage) */
+    for (int tries = 0; tries < 2; tries++) {
+        long long s = __atomic_load_n(&mb->u_actual_seq, __ATOMIC_ACQUIRE);
+        if (s & 1)
+            continue;
+        double ua;
+        __atomic_load(&mb->u_actual, &ua, __ATOMIC_RELAXED);
+        int held = __atomic_load_n(&mb->actual_held, __ATOMIC_RELAXED);
+        __atomic_thread_fence(__ATOMIC_ACQUIRE);
+        if (__atomic_load_n(&mb->u_actual_seq, __ATOMIC_RELAXED) != s)
+            continue;
+        /* nothing new: the loop goes on from its own, unless the last posting holds */
+        if (s == mb->seen_actual_seq && !held)
+            return PZ_BACKEND_STALE;
+        mb->seen_actual_seq = s;
+        *u = ua;
+        return held ? PZ_BACKEND_HELD : 0;
+    }
+    return PZ_BACKEND_STALE;
 }
 
 int pz_envelope_check(const pz_envelope *e)

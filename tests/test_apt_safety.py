@@ -574,3 +574,47 @@ def test_a_shutdown_with_the_output_never_enabled_ends_at_once_leaving_it_at_0_v
     assert not st["enabled"] and st["volts"] == 0.0, st
     ev = emu.output_log(tmp_path / "out.csv")
     assert not [e for e in ev if e.enabled], [e for e in ev if e.enabled][:3]
+
+
+def test_enabling_posts_the_voltage_unheld_before_the_enable_goes_out(tmp_path, emu):
+    """The posting that ends the hold at 0 V comes before the KPZ101 is enabled, never after:
+    a loop that stops between the two (the I/O thread late) then ramps from that voltage to
+    the safe voltage, and never takes the disabled 0 V as where its shutdown ends."""
+    from piezod.hw.apt.connect import make_link
+    from piezod.hw.apt.devices import Kpz101
+    from piezod.hw.apt.output import HvOutput
+
+    seen: list[tuple[float, bool, bool]] = []       # (V, held, the device enabled then)
+    kpz = Kpz101(make_link(emu.paths["KPZ101"], "KPZ101", 0.05).open(), 150.0)
+    try:
+        out = HvOutput(150.0, 20.0, lambda u, held: seen.append(
+            (u, held, emu.state()["kpz"]["enabled"])), ramp_step=1.2, slew_step=4.0)
+        out.found(kpz.configure())
+        out.drive(kpz, 0.5, new=True, running=True, faulted=False)
+    finally:
+        kpz.link.close()
+    assert seen[0] == (0.0, True, False)
+    assert seen[1] == (pytest.approx(0.5), False, False)     # unheld, and not yet enabled
+
+
+def test_a_ramp_without_the_loop_reaches_a_safe_voltage_above_0_v_from_below(tmp_path, emu):
+    """An output enabled short of a safe voltage above 0 V when the loop has stopped (it
+    enabled it just before its shutdown ended): ramped up to it at the ramp rate and left
+    enabled there, not left enabled below it."""
+    from piezod.hw.apt.connect import make_link
+    from piezod.hw.apt.devices import Kpz101
+    from piezod.hw.apt.output import HvOutput
+
+    kpz = Kpz101(make_link(emu.paths["KPZ101"], "KPZ101", 0.05).open(), 150.0)
+    try:
+        out = HvOutput(150.0, 20.0, lambda u, held: None, ramp_step=1.2, slew_step=40.0)
+        out.found(kpz.configure())
+        out.drive(kpz, 0.7, new=True, running=True, faulted=False)
+        t0 = time.monotonic()
+        out.ramp_down(kpz, RAMP, 1 / RATE, sleep=lambda s: None)
+        assert abs(kpz.read_volts() - 20.0) < TOL and kpz.status().has("enabled")
+    finally:
+        kpz.link.close()
+    outs = [e.out_v for e in emu.output_log(tmp_path / "emu-out.csv") if e.t >= t0]
+    assert outs and abs(outs[-1] - 20.0) < TOL
+    assert max(abs(b - a) for a, b in zip(outs, outs[1:])) <= STEP + TOL

@@ -410,7 +410,7 @@ class AptBackend(Backend):
         self.ages.clock(t0, P)
         # the truth again: between configure's posting and now the loop has gone on from
         # its own voltage, and nothing has been written since
-        self.mailbox.post_actual(self.output.volts)
+        self.mailbox.post_actual(self.output.volts, not self.output.on)
 
         def write(kpz: Kpz101, u: float, useq: int, tick: int) -> None:
             running = self.loop.state_code == State.RUNNING

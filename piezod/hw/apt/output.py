@@ -77,10 +77,12 @@ class HvOutput:
             # slew limit: the loop's own voltage may be ramps ahead of the device's (it ramps
             # between postings, and the I/O thread may have been late for several ticks)
             u = min(max(u, self.volts - self.slew_step), self.volts + self.slew_step)
-            kpz.link.send(kpz.set_volts_bytes(u))
-            kpz.enable(True)
+            # posted, no longer held, before the enable goes out: a loop that stops meanwhile
+            # ramps from it to the safe voltage, never takes the disabled 0 V as where it ends
             self.on = True
             self._at(u)
+            kpz.link.send(kpz.set_volts_bytes(u))
+            kpz.enable(True)
             return True                  # this tick's write (the next moves on from it)
         if new:
             if self.on and not running:
@@ -100,16 +102,19 @@ class HvOutput:
 
     def ramp_down(self, kpz: Kpz101, rate: float, period: float,
                   sleep: Callable[[float], None] = time.sleep) -> None:
-        """Without the loop (stopped, never started, or its I/O thread dead): from the
-        voltage last written down to the safe voltage at `rate` (V/s), a step every `period`
-        (s), then disabled if that is 0 V (else held there, enabled: disabling would step it
-        to 0 V).  Blocks for as long as the ramp takes (nothing to ramp when the loop has
-        brought it there)."""
+        """Without the loop (stopped, never started, or its I/O thread dead): an enabled
+        output from the voltage last written to the safe voltage at `rate` (V/s), a step
+        every `period` (s), then disabled if that is 0 V (else held there, enabled:
+        disabling would step it to 0 V).  From below too: an output the loop enabled just
+        before it stopped (the I/O thread late) may be short of a safe voltage above 0 V.
+        Blocks for as long as the ramp takes (nothing to ramp when the loop has brought it
+        there)."""
         if self.on:
             u = self.volts
             step = rate * period                                          # V
-            while u > self.safe_u:
-                u = max(self.safe_u, u - step)
+            while abs(u - self.safe_u) > 1e-9:
+                u = (max(self.safe_u, u - step) if u > self.safe_u
+                     else min(self.safe_u, u + step))
                 kpz.link.send(kpz.set_volts_bytes(self.clip(u)))
                 self._at(u)
                 sleep(period)
