@@ -515,21 +515,32 @@ def test_enabling_moves_the_output_at_most_a_tick_of_the_slew_from_where_it_is(t
     assert max(abs(b - a) for a, b in zip(outs, outs[1:])) <= 4.0 + 0.01, outs
 
 
+def _idle_at_20_v(tmp_path, emu):
+    """A daemon with a safe voltage of 20 V on the emulator, its KPZ101 output disabled."""
+    cfg = apt_config(tmp_path, emu, RATE, extra=EXTRA.replace(
+        "[safety]\n", '[safety]\nsafe_voltage = "20 V"\n'))
+    return start_daemon(["--config", str(cfg)], tmp_path / "rt")
+
+
+def _idle_ticks(c, seconds):
+    """`seconds` of the idle loop's ticks (its ramp toward 20 V, where nothing held it), and
+    the loop's voltage the disabled output's 0 V, held."""
+    t_idle = c.status()["timing"]["ticks"]
+    wait_for(lambda: c.status()["timing"]["ticks"] >= t_idle + seconds * RATE, 10.0,
+             f"{seconds:g} s of idle ticks")
+    assert c.status()["voltage"] == 0.0
+
+
 def test_enabling_a_disabled_output_closes_the_loop_at_its_0_v_without_a_bump(tmp_path, emu):
     """A disabled KPZ101 is at 0 V whatever voltage is set, while the idle loop ramps toward
     the safe voltage (20 V here): the backend's postings hold it at 0 V, so the loop that
     closes starts there and holds the stage where it is, with no excursion of the output
     (before: it enabled at the loop's own ramp, 1.2 V or, under load, several ramp steps, and
     the law then took the output back down: a bump of up to 3.6 V at enable)."""
-    cfg = apt_config(tmp_path, emu, RATE, extra=EXTRA.replace(
-        "[safety]\n", '[safety]\nsafe_voltage = "20 V"\n'))
-    proc = start_daemon(["--config", str(cfg)], tmp_path / "rt")
+    proc = _idle_at_20_v(tmp_path, emu)
     try:
         with Client(runtime_dir=tmp_path / "rt", timeout=5.0) as c:
-            t_idle = c.status()["timing"]["ticks"]
-            wait_for(lambda: c.status()["timing"]["ticks"] >= t_idle + 0.3 * RATE, 10.0,
-                     "0.3 s of idle ticks (the loop's ramp toward 20 V)")
-            assert c.status()["voltage"] == 0.0         # held at the disabled output's 0 V
+            _idle_ticks(c, 0.3)
             t_enable = time.monotonic()
             c.enable()
             wait_for(lambda: c.status()["state"] == "running", 5.0, "running")
@@ -554,15 +565,10 @@ def test_a_shutdown_with_the_output_never_enabled_ends_at_once_leaving_it_at_0_v
     to ramp it up would step it.  The shutdown ends at once with exit 0, the output left
     disabled at 0 V (before: the loop ramped a voltage the device never took until the
     shutdown's deadline, 3.6 s, and the daemon exited 1)."""
-    cfg = apt_config(tmp_path, emu, RATE, extra=EXTRA.replace(
-        "[safety]\n", '[safety]\nsafe_voltage = "20 V"\n'))
-    proc = start_daemon(["--config", str(cfg)], tmp_path / "rt")
+    proc = _idle_at_20_v(tmp_path, emu)
     try:
         with Client(runtime_dir=tmp_path / "rt", timeout=5.0) as c:
-            t_idle = c.status()["timing"]["ticks"]
-            wait_for(lambda: c.status()["timing"]["ticks"] >= t_idle + 0.2 * RATE, 10.0,
-                     "0.2 s of idle ticks")
-            assert c.status()["voltage"] == 0.0
+            _idle_ticks(c, 0.2)
             t0 = time.monotonic()
             c.call("shutdown")
         assert proc.wait(timeout=10) == 0
