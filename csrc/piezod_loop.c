@@ -420,6 +420,21 @@ static double ramp_to_safe(const pz_loop *L, double T)
     return fabs(d) <= step ? L->safe_u : L->u + (d > 0 ? step : -step);
 }
 
+/* the voltage the device reports it is at, where the backend has a new or held one (V):
+ * the loop's own voltage becomes it; whether it holds (PZ_BACKEND_HELD: the device stays
+ * there whatever is written, a disabled output) */
+static int take_actual(pz_loop *L)
+{
+    double ua = NAN;
+    if (!L->backend.readback)
+        return 0;
+    int rb = L->backend.readback(L->backend.ctx, &ua);
+    if ((rb != 0 && rb != PZ_BACKEND_HELD) || !isfinite(ua))
+        return 0;
+    L->u = ua;
+    return rb == PZ_BACKEND_HELD;
+}
+
 static void take_requests(pz_loop *L, double x)
 {
     /* the bits are cleared once applied, so an owner that sees none pending also sees
@@ -445,12 +460,7 @@ static void take_requests(pz_loop *L, double x)
          * device reports, where the backend has a new or held one: outside closed loop the
          * loop ramps its own between postings); a refusal (parameters the controller does
          * not take) leaves the loop idle */
-        double ua = NAN;
-        if (L->backend.readback) {
-            int rb = L->backend.readback(L->backend.ctx, &ua);
-            if ((rb == 0 || rb == PZ_BACKEND_HELD) && isfinite(ua))
-                L->u = ua;
-        }
+        take_actual(L);
         L->enable_status = pz_ctrl_init(L->ctrl, &L->ctrl->p, L->ctrl->T, x, L->u);
         if (L->enable_status == PZ_OK) {
             /* a fresh start: nothing from before plays on, and what is dropped is reported */
@@ -588,27 +598,16 @@ long long pz_loop_run(pz_loop *L)
             }
         } else {
             L->osc.primed = 0;             /* the guard starts afresh at the next enable */
-            /* outside closed loop, from the voltage the device reports it is at */
-            double ua;
-            int rb = L->backend.readback ? L->backend.readback(L->backend.ctx, &ua)
-                                         : PZ_BACKEND_STALE;
-            if ((rb == 0 || rb == PZ_BACKEND_HELD) && isfinite(ua))
-                L->u = ua;
-            if (rb == PZ_BACKEND_HELD && isfinite(ua)) {
-                /* the device stays at ua whatever is written (an output disabled): there is
-                 * nothing to ramp, and a shutdown ends there (enabling the output to ramp it
-                 * to the safe voltage would step it) */
-                u = pz_bound(ua, ua, L->env.u_min, L->env.u_max, L->env.slew * T, &cut_u);
-                pz_ctrl_set_applied(L->ctrl, u);
-                if (L->state == PZ_STATE_SHUTDOWN)
-                    L->state = PZ_STATE_DONE;
-            } else {
-                u = pz_bound(ramp_to_safe(L, T), L->u, L->env.u_min, L->env.u_max,
-                             L->env.slew * T, &cut_u);
-                pz_ctrl_set_applied(L->ctrl, u);
-                if (L->state == PZ_STATE_SHUTDOWN && u == L->safe_u)
-                    L->state = PZ_STATE_DONE;
-            }
+            /* outside closed loop, from the voltage the device reports it is at; held (an
+             * output disabled: the device stays there whatever is written), there is nothing
+             * to ramp, and a shutdown ends there (enabling the output to ramp it to the safe
+             * voltage would step it) */
+            int held = take_actual(L);
+            u = pz_bound(held ? L->u : ramp_to_safe(L, T), L->u, L->env.u_min, L->env.u_max,
+                         L->env.slew * T, &cut_u);
+            pz_ctrl_set_applied(L->ctrl, u);
+            if (L->state == PZ_STATE_SHUTDOWN && (held || u == L->safe_u))
+                L->state = PZ_STATE_DONE;
         }
         if (cut_u)
             L->output_cuts++;

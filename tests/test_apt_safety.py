@@ -479,37 +479,45 @@ def test_a_safe_voltage_above_0_v_is_held_enabled_never_dropped_to_0_v(tmp_path,
     assert not [e for e in ev if e.event == "disable"]
 
 
-def test_enabling_moves_the_output_at_most_a_tick_of_the_slew_from_where_it_is(tmp_path, emu):
+@pytest.fixture
+def kpz(emu):
+    """The emulated KPZ101 over its real APT link, for HvOutput alone (no daemon)."""
+    from piezod.hw.apt.connect import make_link
+    from piezod.hw.apt.devices import Kpz101
+
+    k = Kpz101(make_link(emu.paths["KPZ101"], "KPZ101", 0.05).open(), 150.0)
+    try:
+        yield k
+    finally:
+        k.link.close()
+
+
+def test_enabling_moves_the_output_at_most_a_tick_of_the_slew_from_where_it_is(tmp_path, emu,
+                                                                               kpz):
     """The loop ramps its own voltage while the KPZ101's output is disabled (at 0 V, whatever
     voltage is set), and may be several ramps ahead of it when the I/O thread was late:
     enabling writes from the device's 0 V, at most one tick of the slew limit (V), and each
     write after moves on at most that much (the real KPZ101 protocol, on the emulator)."""
-    from piezod.hw.apt.connect import make_link
-    from piezod.hw.apt.devices import Kpz101
     from piezod.hw.apt.output import HvOutput
 
     posted: list[tuple[float, bool]] = []
-    kpz = Kpz101(make_link(emu.paths["KPZ101"], "KPZ101", 0.05).open(), 150.0)
-    try:
-        out = HvOutput(150.0, 0.0, lambda u, held: posted.append((u, held)), ramp_step=1.2,
-                       slew_step=4.0)
-        kpz.link.send(kpz.set_volts_bytes(9.0))     # set, disabled: the output is at 0 V
-        out.found(kpz.configure())
-        # posted held: the loop's own voltage stays at the disabled output's 0 V
-        assert not out.on and posted == [(0.0, True)]
-        out.drive(kpz, 1.2, new=True, running=False, faulted=False)
-        assert posted[-1] == (0.0, True) and not kpz.status().has("enabled")
-        # the loop closes with its own voltage at 9 V (as it could before the postings held)
-        assert out.drive(kpz, 9.0, new=True, running=True, faulted=False)
-        st = kpz.status()
-        assert st.has("enabled") and abs(kpz.read_volts() - 4.0) < 0.01, kpz.read_volts()
-        assert posted[-1][0] == pytest.approx(4.0, abs=0.01) and posted[-1][1] is False
-        out.drive(kpz, 9.0, new=True, running=True, faulted=False)
-        assert abs(kpz.read_volts() - 8.0) < 0.01
-        out.drive(kpz, 9.0, new=True, running=True, faulted=False)
-        assert abs(kpz.read_volts() - 9.0) < 0.01
-    finally:
-        kpz.link.close()
+    out = HvOutput(150.0, 0.0, lambda u, held: posted.append((u, held)), ramp_step=1.2,
+                   slew_step=4.0)
+    kpz.link.send(kpz.set_volts_bytes(9.0))     # set, disabled: the output is at 0 V
+    out.found(kpz.configure())
+    # posted held: the loop's own voltage stays at the disabled output's 0 V
+    assert not out.on and posted == [(0.0, True)]
+    out.drive(kpz, 1.2, new=True, running=False, faulted=False)
+    assert posted[-1] == (0.0, True) and not kpz.status().has("enabled")
+    # the loop closes with its own voltage at 9 V (as it could before the postings held)
+    assert out.drive(kpz, 9.0, new=True, running=True, faulted=False)
+    st = kpz.status()
+    assert st.has("enabled") and abs(kpz.read_volts() - 4.0) < 0.01, kpz.read_volts()
+    assert posted[-1][0] == pytest.approx(4.0, abs=0.01) and posted[-1][1] is False
+    out.drive(kpz, 9.0, new=True, running=True, faulted=False)
+    assert abs(kpz.read_volts() - 8.0) < 0.01
+    out.drive(kpz, 9.0, new=True, running=True, faulted=False)
+    assert abs(kpz.read_volts() - 9.0) < 0.01
     log = [e for e in emu.output_log(tmp_path / "emu-out.csv")]
     outs = [e.out_v for e in log]
     assert max(abs(b - a) for a, b in zip(outs, outs[1:])) <= 4.0 + 0.01, outs
@@ -582,45 +590,34 @@ def test_a_shutdown_with_the_output_never_enabled_ends_at_once_leaving_it_at_0_v
     assert not [e for e in ev if e.enabled], [e for e in ev if e.enabled][:3]
 
 
-def test_enabling_posts_the_voltage_unheld_before_the_enable_goes_out(tmp_path, emu):
+def test_enabling_posts_the_voltage_unheld_before_the_enable_goes_out(tmp_path, emu, kpz):
     """The posting that ends the hold at 0 V comes before the KPZ101 is enabled, never after:
     a loop that stops between the two (the I/O thread late) then ramps from that voltage to
     the safe voltage, and never takes the disabled 0 V as where its shutdown ends."""
-    from piezod.hw.apt.connect import make_link
-    from piezod.hw.apt.devices import Kpz101
     from piezod.hw.apt.output import HvOutput
 
     seen: list[tuple[float, bool, bool]] = []       # (V, held, the device enabled then)
-    kpz = Kpz101(make_link(emu.paths["KPZ101"], "KPZ101", 0.05).open(), 150.0)
-    try:
-        out = HvOutput(150.0, 20.0, lambda u, held: seen.append(
-            (u, held, emu.state()["kpz"]["enabled"])), ramp_step=1.2, slew_step=4.0)
-        out.found(kpz.configure())
-        out.drive(kpz, 0.5, new=True, running=True, faulted=False)
-    finally:
-        kpz.link.close()
+    out = HvOutput(150.0, 20.0, lambda u, held: seen.append(
+        (u, held, emu.state()["kpz"]["enabled"])), ramp_step=1.2, slew_step=4.0)
+    out.found(kpz.configure())
+    out.drive(kpz, 0.5, new=True, running=True, faulted=False)
     assert seen[0] == (0.0, True, False)
     assert seen[1] == (pytest.approx(0.5), False, False)     # unheld, and not yet enabled
 
 
-def test_a_ramp_without_the_loop_reaches_a_safe_voltage_above_0_v_from_below(tmp_path, emu):
+def test_a_ramp_without_the_loop_reaches_a_safe_voltage_above_0_v_from_below(tmp_path, emu,
+                                                                              kpz):
     """An output enabled short of a safe voltage above 0 V when the loop has stopped (it
     enabled it just before its shutdown ended): ramped up to it at the ramp rate and left
     enabled there, not left enabled below it."""
-    from piezod.hw.apt.connect import make_link
-    from piezod.hw.apt.devices import Kpz101
     from piezod.hw.apt.output import HvOutput
 
-    kpz = Kpz101(make_link(emu.paths["KPZ101"], "KPZ101", 0.05).open(), 150.0)
-    try:
-        out = HvOutput(150.0, 20.0, lambda u, held: None, ramp_step=1.2, slew_step=40.0)
-        out.found(kpz.configure())
-        out.drive(kpz, 0.7, new=True, running=True, faulted=False)
-        t0 = time.monotonic()
-        out.ramp_down(kpz, RAMP, 1 / RATE, sleep=lambda s: None)
-        assert abs(kpz.read_volts() - 20.0) < TOL and kpz.status().has("enabled")
-    finally:
-        kpz.link.close()
+    out = HvOutput(150.0, 20.0, lambda u, held: None, ramp_step=1.2, slew_step=40.0)
+    out.found(kpz.configure())
+    out.drive(kpz, 0.7, new=True, running=True, faulted=False)
+    t0 = time.monotonic()
+    out.ramp_down(kpz, RAMP, 1 / RATE, sleep=lambda s: None)
+    assert abs(kpz.read_volts() - 20.0) < TOL and kpz.status().has("enabled")
     outs = [e.out_v for e in emu.output_log(tmp_path / "emu-out.csv") if e.t >= t0]
     assert outs and abs(outs[-1] - 20.0) < TOL
     assert max(abs(b - a) for a, b in zip(outs, outs[1:])) <= STEP + TOL

@@ -3,7 +3,6 @@ Small samples and few evaluations at 390 Hz keep it quick."""
 
 import json
 import re
-import time
 from pathlib import Path
 
 import pytest
@@ -104,19 +103,22 @@ def _half_travel(tmp_path) -> Path:
                                              r"must be below 0.45 x the loop rate"),
     (["--gains", "{nocontroller}"], r"--gains .*none.toml: no \[controller\] table"),
 ])
-def test_bad_input_exits_2_naming_the_problem(tmp_path, capsys, args, said):
+def test_bad_input_exits_2_naming_the_problem(tmp_path, capsys, monkeypatch, args, said):
     (tmp_path / "fast.toml").write_text('[controller]\nfilter_hz = "1e6 Hz"\n')
     (tmp_path / "none.toml").write_text('[model]\nfile = "m.toml"\n')
     files = {"{fast}": tmp_path / "fast.toml", "{nocontroller}": tmp_path / "none.toml"}
     args = [a.replace("{short}", str(_half_travel(tmp_path))) if a == "{short}"
             else str(files.get(a, a)) for a in args]
-    t0 = time.perf_counter()
+    # every closed-loop run of a search goes through T.evaluate: counted, not replaced
+    evaluated = []
+    real = T.evaluate
+    monkeypatch.setattr(T, "evaluate", lambda *a, **k: evaluated.append(1) or real(*a, **k))
     try:
         code = cli.main(["tune", "--samples", "1", "--maxiter", "1", *args])
     except SystemExit as exc:                      # argparse's own refusals
         code = exc.code
     assert code == 2
-    assert time.perf_counter() - t0 < 1.5          # refused before any search
+    assert evaluated == []                         # refused before any search
     err = capsys.readouterr().err
     assert re.search(said, err), err
 

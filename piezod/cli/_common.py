@@ -185,7 +185,7 @@ def gains_file(path: str, base, flag: str = "--gains"):
         if isinstance(kind, str) and kind != base.kind:
             try:
                 base = default_gains(kind)
-            except (KeyError, ValueError):
+            except ValueError:
                 raise ParamError(f"controller.kind {kind!r}: not a controller kind") from None
         return controller_from_dict(table, base, where="controller.")
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError, ParamError) as exc:

@@ -60,19 +60,16 @@ def _from_daemon(a: argparse.Namespace) -> dict[str, Any]:
     age, act = be.get("sample_age"), be.get("actuator_delay")
     measured = {"sample_age": age if isinstance(age, dict) else None,
                 "actuator_delay": act if isinstance(act, dict) else None}
-    if measured["sample_age"] is not None:
-        sensor, sensor_from = measured["sample_age"]["p50_ms"] * 1e-3, "status"
-    else:
-        sensor, sensor_from = cp.get("sensor_delay") or 0.0, "get_controller"
-    if measured["actuator_delay"] is not None:
-        actuator, actuator_from = measured["actuator_delay"]["ms"] * 1e-3, "status"
-    else:
-        actuator, actuator_from = cp.get("actuator_delay") or 0.0, "get_controller"
-    return {"rate": float(hello["rate_hz"]), "sensor_delay_s": float(sensor),
-            "actuator_delay_s": float(actuator), "noise": noise, "plant": hello.get("plant"),
-            "kind": cp.get("kind"), "state": st.get("state"), "gains": cp,
-            "backend": be.get("name"), "measured": measured,
-            "delays_from": {"sensor": sensor_from, "actuator": actuator_from}}
+    delay, delays_from = {}, {}
+    for k, key, field in (("sensor", "sample_age", "p50_ms"), ("actuator", "actuator_delay", "ms")):
+        m = measured[key]
+        delay[k], delays_from[k] = ((m[field] * 1e-3, "status") if m is not None
+                                    else (cp.get(f"{k}_delay") or 0.0, "get_controller"))
+    return {"rate": float(hello["rate_hz"]), "sensor_delay_s": float(delay["sensor"]),
+            "actuator_delay_s": float(delay["actuator"]), "noise": noise,
+            "plant": hello.get("plant"), "kind": cp.get("kind"), "state": st.get("state"),
+            "gains": cp, "backend": be.get("name"), "measured": measured,
+            "delays_from": delays_from}
 
 
 def _spec(a: argparse.Namespace):

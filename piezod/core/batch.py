@@ -83,17 +83,25 @@ def _chunk_rows(runs: Sequence[Run]) -> list[np.ndarray]:
     return blocks
 
 
+def _reduced(blocks: dict[int, np.ndarray], i: int, r: Run,
+             reduce: Callable[[int, Run, Trace], Any]) -> Any:
+    """Run i into `blocks`' block of its length (made once, then reused), reduced."""
+    b = blocks.get(r.ticks)
+    if b is None:
+        b = blocks[r.ticks] = np.empty((len(TRACE_SIGNALS), r.ticks))
+    return reduce(i, r, run_one(r, b))
+
+
 def _chunk_reduced(first: int, runs: Sequence[Run], reduce: Callable[[int, Run, Trace], Any]
                    ) -> list[Any]:
-    """An executor's task with a reduce: one block per length, reused; the results."""
+    """An executor's task with a reduce (module level, so it pickles): the results."""
     blocks: dict[int, np.ndarray] = {}
-    out = []
-    for i, r in enumerate(runs):
-        b = blocks.get(r.ticks)
-        if b is None:
-            b = blocks[r.ticks] = np.empty((len(TRACE_SIGNALS), r.ticks))
-        out.append(reduce(first + i, r, run_one(r, b)))
-    return out
+    return [_reduced(blocks, first + i, r, reduce) for i, r in enumerate(runs)]
+
+
+def _chunk_size(runs: Sequence[Run], chunk: int | None) -> int:
+    """Runs a task for an executor: `chunk`, else the runs split in 4 x usable_cpus()."""
+    return chunk or max(1, -(-len(runs) // (4 * usable_cpus())))
 
 
 def _blocks(runs: Sequence[Run], out) -> list[np.ndarray]:
@@ -146,7 +154,7 @@ def run_many(runs: Sequence[Run], out=None, threads: int | None = None,
         return _run_reduced(runs, threads, executor, chunk, reduce)
     blocks = _blocks(runs, out)
     if executor is not None:
-        size = chunk or max(1, -(-len(runs) // (4 * usable_cpus())))
+        size = _chunk_size(runs, chunk)
         parts = [runs[i:i + size] for i in range(0, len(runs), size)]
         futures = [executor.submit(_chunk_rows, p) for p in parts]
         i = 0
@@ -171,24 +179,19 @@ def _threads(threads: int | None) -> int:
 
 def _run_reduced(runs: list[Run], threads, executor, chunk, reduce) -> list[Any]:
     if executor is not None:
-        size = chunk or max(1, -(-len(runs) // (4 * usable_cpus())))
+        size = _chunk_size(runs, chunk)
         futures = [executor.submit(_chunk_reduced, i, runs[i:i + size], reduce)
                    for i in range(0, len(runs), size)]
         return [v for f in futures for v in f.result()]
     n = _threads(threads)
     if n == 1 or len(runs) <= 1:
         return _chunk_reduced(0, runs, reduce)
-    local = threading.local()
+    local = threading.local()           # each thread's blocks
 
     def job(i: int) -> Any:
-        blocks = getattr(local, "blocks", None)
-        if blocks is None:
-            blocks = local.blocks = {}
-        r = runs[i]
-        b = blocks.get(r.ticks)
-        if b is None:
-            b = blocks[r.ticks] = np.empty((len(TRACE_SIGNALS), r.ticks))
-        return reduce(i, r, run_one(r, b))
+        if not hasattr(local, "blocks"):
+            local.blocks = {}
+        return _reduced(local.blocks, i, runs[i], reduce)
 
     with ThreadPoolExecutor(max_workers=min(n, len(runs))) as pool:
         return list(pool.map(job, range(len(runs))))

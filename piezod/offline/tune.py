@@ -36,6 +36,7 @@ import dataclasses
 import functools
 import math
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -204,7 +205,7 @@ def check(spec: TuneSpec) -> None:
         _fail(f"--samples {spec.samples}: 0 or more")
     if spec.seed < 0:
         _fail(f"--seed {spec.seed}: 0 or more")
-    dup = sorted({n for n in spec.references if list(spec.references).count(n) > 1})
+    dup = sorted(n for n, c in Counter(spec.references).items() if c > 1)
     if dup:
         _fail(f"--references: {', '.join(dup)} given more than once")
     try:
@@ -407,15 +408,16 @@ def tune(spec: TuneSpec, progress: Callable[[str], None] | None = None,
     ub = np.log10([box[k][1] for k in keys])
     x0 = np.clip(x0, lb, ub)
 
-    where = [spec.method]
-    said = [-math.inf]
+    where = spec.method                 # what runs, for the progress lines
+    said = -math.inf                    # when the last line went out (perf_counter, s)
 
     def say(j: float, final: bool = False) -> None:
         # at most a line a second, and one at the end of each run
+        nonlocal said
         now = time.perf_counter()
-        if progress and (final or now - said[0] >= 1.0):
-            said[0] = now
-            progress(f"  {where[0]}: J {j:.4g}{' (run ended)' if final else ''} after "
+        if progress and (final or now - said >= 1.0):
+            said = now
+            progress(f"  {where}: J {j:.4g}{' (run ended)' if final else ''} after "
                      f"{count[0]} gain sets, {now - t0:.1f} s")
 
     def cb(intermediate_result):
@@ -457,8 +459,8 @@ def tune(spec: TuneSpec, progress: Callable[[str], None] | None = None,
         res, nit = None, 0
         for rnd in range(spec.starts):
             for fac, start in (firsts if rnd == 0 else [(None, res.x)]):
-                where[0] = (f"nelder-mead from the layer / {fac:g}" if fac is not None
-                            else f"nelder-mead round {rnd + 1}")
+                where = (f"nelder-mead from the layer / {fac:g}" if fac is not None
+                         else f"nelder-mead round {rnd + 1}")
                 r = run(start)
                 say(float(r.fun), final=True)
                 nit += int(r.nit)

@@ -51,6 +51,10 @@ class HvOutput:
     def clip(self, u: float) -> float:
         return min(max(u, 0.0), self.voltage_limit)
 
+    def _within(self, u: float, step: float) -> float:
+        """u, kept within `step` (V) of the voltage the output is at."""
+        return min(max(u, self.volts - step), self.volts + step)
+
     def _at(self, u: float) -> None:
         # held while disabled: the output is at 0 V whatever is written, so the loop's own
         # voltage stays there (and a loop that closes starts from it: bumpless)
@@ -76,7 +80,7 @@ class HvOutput:
             # from the voltage the output is at (0 V while disabled), at most a tick of the
             # slew limit: the loop's own voltage may be ramps ahead of the device's (it ramps
             # between postings, and the I/O thread may have been late for several ticks)
-            u = min(max(u, self.volts - self.slew_step), self.volts + self.slew_step)
+            u = self._within(u, self.slew_step)
             # posted, no longer held, before the enable goes out: a loop that stops meanwhile
             # ramps from it to the safe voltage, never takes the disabled 0 V as where it ends
             self.on = True
@@ -91,7 +95,7 @@ class HvOutput:
                 step = self.slew_step
             else:
                 step = float("inf")
-            u = min(max(u, self.volts - step), self.volts + step)
+            u = self._within(u, step)
             kpz.link.send(kpz.set_volts_bytes(u))
             self._at(u if self.on else 0.0)
         if self.on and not running and self.volts <= min(self.safe_u, 0.0) + 1e-6:
